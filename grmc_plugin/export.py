@@ -72,7 +72,8 @@ def headless_state_dict(encoder: nn.Module, arch: str) -> dict[str, torch.Tensor
     prefix such as ``backbone.`` or a classifier would make timm's loader
     silently drop or reject weights).
     """
-    reference = timm.create_model(arch, pretrained=False, num_classes=0)
+    with torch.device("meta"):  # keys and shapes only: no time spent initializing weights
+        reference = timm.create_model(arch, pretrained=False, num_classes=0)
     want = reference.state_dict()
     have = {k: v.detach().cpu().contiguous().clone() for k, v in encoder.state_dict().items()}
     missing = sorted(set(want) - set(have))
@@ -132,8 +133,9 @@ def export_encoder(
         atomic_write_json(sidecar_path(path), meta)
         return path
 
-    model = timm.create_model(arch, pretrained=False, num_classes=0)
-    model.load_state_dict(tensors, strict=True)
+    with torch.device("meta"):
+        model = timm.create_model(arch, pretrained=False, num_classes=0)
+    model.load_state_dict(tensors, strict=True, assign=True)
     with atomic_directory(path) as tmp:
         # timm writes config.json from the model's own pretrained_cfg, so the
         # directory carries the right mean/std/input size for this arch.

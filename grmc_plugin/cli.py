@@ -1,0 +1,165 @@
+"""The ``grmc`` command line.
+
+    grmc pretrain --data DIR --arch resnet50 --max-steps 1000
+    grmc pretrain --config examples/configs/grmc_resnet50_nyu.yaml --resume auto
+    grmc export --checkpoint runs/grmc/checkpoints/last.ckpt --out encoder.safetensors
+    grmc methods
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any, Sequence
+
+from grmc_plugin.errors import GrmcError
+
+__all__ = ["main", "build_parser"]
+
+
+def _add_pretrain(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "pretrain",
+        help="pretrain an encoder (grmc by default) on unlabeled images",
+        description="Pretrain a timm encoder with a registered method and export its query encoder. "
+        "Precedence: defaults < --config YAML < explicit flags < --set overrides.",
+    )
+    p.add_argument("--config", help="YAML config (sections: method, model, data, trainer)")
+    p.add_argument("--method", help="registered method name (see `grmc methods`)")
+    p.add_argument("--data", help="image folder (recursive) or NYU Depth v2 file; default: embedded synthetic scenes")
+    p.add_argument("--arch", help="timm model name, e.g. resnet50, densenet161")
+    p.add_argument("--input-size", nargs=2, type=int, metavar=("H", "W"), help="training crop size")
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--queue-size", type=int, help="MoCo queue length K")
+    p.add_argument("--lr", type=float)
+    p.add_argument("--epochs", type=int, dest="max_epochs", help="maximum epochs")
+    p.add_argument("--max-steps", type=int, help="stop after this many optimizer steps")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="where to train (default auto)")
+    p.add_argument("--devices", type=int, help="number of devices/processes (>1 uses Lightning DDP)")
+    p.add_argument("--precision", help="Lightning precision: 32-true, 16-mixed, bf16-mixed")
+    p.add_argument("--num-workers", type=int, help="DataLoader worker processes")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--run-dir", help="where checkpoints, logs and the exported encoder go")
+    p.add_argument("--on-bad-image", choices=["skip", "error"])
+    p.add_argument("--resume", nargs="?", const="auto", help="resume from PATH, or from RUN_DIR/checkpoints/last.ckpt")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override any config key")
+    p.add_argument("--no-progress", action="store_true", help="disable the progress bar")
+    p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+    p.set_defaults(func=cmd_pretrain)
+
+
+def resolve_pretrain_config(args: argparse.Namespace):
+    from grmc_plugin.config import PretrainConfig, apply_overrides, load_yaml
+
+    raw: dict[str, Any] = load_yaml(args.config) if args.config else {}
+    raw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in raw.items()}
+    if args.method:
+        raw["method"] = args.method
+    model = raw.setdefault("model", {}) or {}
+    data = raw.setdefault("data", {}) or {}
+    trainer = raw.setdefault("trainer", {}) or {}
+    raw["model"], raw["data"], raw["trainer"] = model, data, trainer
+    for flag, key in (("arch", "arch"), ("batch_size", "batch_size"), ("queue_size", "queue_size"), ("lr", "lr")):
+        if getattr(args, flag) is not None:
+            model[key] = getattr(args, flag)
+    if args.input_size is not None:
+        model["input_size"] = list(args.input_size)
+    if args.data is not None:
+        data["path"] = args.data
+    if args.num_workers is not None:
+        data["num_workers"] = args.num_workers
+    if args.on_bad_image is not None:
+        data["on_bad_image"] = args.on_bad_image
+    for flag in ("max_epochs", "max_steps", "device", "devices", "precision", "seed", "run_dir"):
+        if getattr(args, flag) is not None:
+            trainer[flag] = getattr(args, flag)
+    if args.no_progress:
+        trainer["progress_bar"] = False
+    raw = apply_overrides(raw, args.set)
+    return PretrainConfig.from_dict(raw, source=args.config or "command line")
+
+
+def cmd_pretrain(args: argparse.Namespace) -> int:
+    import yaml
+
+    cfg = resolve_pretrain_config(args)
+    if args.print_config:
+        print(yaml.safe_dump(cfg.to_dict(), sort_keys=False), end="")
+        return 0
+    from grmc_plugin.training import pretrain
+
+    result = pretrain(cfg, resume=args.resume)
+    if "encoder" in result:
+        print(f"exported encoder: {result['encoder']} (timm local-dir: {result['encoder_dir']})")
+        print(f"last checkpoint:  {result['last_checkpoint']}")
+        if result.get("skipped_images"):
+            print(f"skipped {len(result['skipped_images'])} unreadable image(s); list in {result['run_dir']}/result.json")
+    return 0
+
+
+def _add_export(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("export", help="export the query encoder of a pretraining checkpoint")
+    p.add_argument("--checkpoint", required=True, help="Lightning checkpoint (e.g. RUN/checkpoints/last.ckpt)")
+    p.add_argument("--out", required=True, help="NAME.safetensors (file + .json) or a directory (timm local-dir)")
+    p.set_defaults(func=cmd_export)
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from grmc_plugin.training import load_checkpoint, method_from_checkpoint
+
+    model = method_from_checkpoint(args.checkpoint)
+    ckpt = load_checkpoint(args.checkpoint)
+    meta = {"source_checkpoint": str(Path(args.checkpoint).resolve()), "global_step": int(ckpt.get("global_step", 0))}
+    out = model.export(args.out, meta)
+    print(f"exported {model.method_name} / {model.arch} encoder to {out}")
+    return 0
+
+
+def _add_methods(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("methods", help="list registered pretraining methods")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_methods)
+
+
+def cmd_methods(args: argparse.Namespace) -> int:
+    from grmc_plugin.registry import get_method, list_methods
+
+    names = list_methods()
+    if args.json:
+        print(json.dumps(names))
+    else:
+        for name in names:
+            doc = (get_method(name).__doc__ or "").strip().splitlines()
+            print(f"{name:12s} {doc[0] if doc else ''}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from grmc_plugin import __version__
+
+    parser = argparse.ArgumentParser(prog="grmc", description="Gradient-field momentum contrast for timm encoders.")
+    parser.add_argument("--version", action="version", version=f"grmc_plugin {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+    _add_pretrain(sub)
+    _add_export(sub)
+    _add_methods(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except GrmcError as exc:
+        print(f"grmc {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"grmc {args.command}: interrupted; resume with --resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,198 @@
+"""YAML run configs whose keys map one-to-one onto constructor arguments.
+
+A pretraining config has four sections::
+
+    method: grmc            # a name from grmc_plugin.list_methods()
+    model:                  # keyword arguments of that method's class
+      arch: resnet50
+      batch_size: 64
+    data:                   # fields of DataConfig
+      path: /data/nyu_data.zip
+    trainer:                # fields of TrainerConfig
+      max_epochs: 200
+
+Unknown keys are errors that list the valid ones, so a typo never silently
+falls back to a default.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import yaml
+
+from grmc_plugin.errors import ConfigError
+
+__all__ = ["DataConfig", "TrainerConfig", "PretrainConfig", "load_yaml", "parse_override"]
+
+
+@dataclass
+class DataConfig:
+    """Where the unlabeled images come from.
+
+    path: an image folder (recursive), an NYU Depth v2 file, or ``None`` for
+        the embedded synthetic scenes.
+    """
+
+    path: str | None = None
+    on_bad_image: str = "skip"
+    num_workers: int = 2
+    synthetic_images: int = 2000
+
+    def validate(self) -> None:
+        if self.on_bad_image not in ("skip", "error"):
+            raise ConfigError(f"data.on_bad_image must be 'skip' or 'error', got {self.on_bad_image!r}")
+        _nonneg_int("data.num_workers", self.num_workers)
+        _pos_int("data.synthetic_images", self.synthetic_images)
+
+
+@dataclass
+class TrainerConfig:
+    """Arguments of the Lightning run (see :func:`grmc_plugin.training.pretrain`)."""
+
+    run_dir: str = "runs/grmc"
+    max_epochs: int = 200
+    max_steps: int = -1
+    device: str = "auto"
+    devices: int = 1
+    precision: str = "32-true"
+    seed: int = 0
+    checkpoint_every_n_steps: int = 500
+    log_every_n_steps: int = 10
+    progress_bar: bool = True
+    deterministic: bool = False
+
+    def validate(self) -> None:
+        if self.device not in ("auto", "cpu", "cuda", "gpu"):
+            raise ConfigError(f"trainer.device must be auto, cpu or cuda, got {self.device!r}")
+        _pos_int("trainer.devices", self.devices)
+        _pos_int("trainer.max_epochs", self.max_epochs)
+        if not isinstance(self.max_steps, int) or isinstance(self.max_steps, bool) or (self.max_steps < 1 and self.max_steps != -1):
+            raise ConfigError(f"trainer.max_steps must be a positive integer or -1 (no limit), got {self.max_steps!r}")
+        valid_precision = ("32-true", "32", "16-mixed", "bf16-mixed", "bf16-true", "16-true", "64-true")
+        if str(self.precision) not in valid_precision:
+            raise ConfigError(f"trainer.precision must be one of {', '.join(valid_precision)}, got {self.precision!r}")
+        _nonneg_int("trainer.seed", self.seed)
+        _pos_int("trainer.checkpoint_every_n_steps", self.checkpoint_every_n_steps)
+        _pos_int("trainer.log_every_n_steps", self.log_every_n_steps)
+
+
+def _pos_int(name: str, value: Any) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+        raise ConfigError(f"{name} must be a positive integer, got {value!r}")
+
+
+def _nonneg_int(name: str, value: Any) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+        raise ConfigError(f"{name} must be an integer >= 0, got {value!r}")
+
+
+def _build_dataclass(cls: type, values: Mapping[str, Any] | None, section: str, source: str) -> Any:
+    values = dict(values or {})
+    names = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(values) - set(names))
+    if unknown:
+        raise ConfigError(f"{source}: unknown key(s) {unknown} in '{section}'; valid keys: {', '.join(names)}")
+    obj = cls(**values)
+    obj.validate()
+    return obj
+
+
+def load_yaml(path: str | Path) -> dict[str, Any]:
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: config file not found")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML ({exc})") from None
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level, got {type(data).__name__}")
+    return data
+
+
+def parse_override(text: str) -> tuple[str, str, Any]:
+    """``"model.lr=0.03"`` -> ``("model", "lr", 0.03)`` (the value is parsed as YAML)."""
+    if "=" not in text or "." not in text.split("=", 1)[0]:
+        raise ConfigError(f"override {text!r} must look like section.key=value (e.g. model.lr=0.03)")
+    lhs, rhs = text.split("=", 1)
+    section, key = lhs.split(".", 1)
+    try:
+        value = yaml.safe_load(rhs)
+    except yaml.YAMLError:
+        value = rhs
+    return section.strip(), key.strip(), value
+
+
+@dataclass
+class PretrainConfig:
+    method: str = "grmc"
+    model: dict[str, Any] = field(default_factory=dict)
+    data: DataConfig = field(default_factory=DataConfig)
+    trainer: TrainerConfig = field(default_factory=TrainerConfig)
+
+    SECTIONS = ("method", "model", "data", "trainer")
+
+    @classmethod
+    def from_dict(cls, raw: Mapping[str, Any], source: str = "config") -> "PretrainConfig":
+        unknown = sorted(set(raw) - set(cls.SECTIONS))
+        if unknown:
+            raise ConfigError(f"{source}: unknown top-level key(s) {unknown}; valid keys: {', '.join(cls.SECTIONS)}")
+        from grmc_plugin.methods.base import method_arguments
+        from grmc_plugin.registry import get_method, list_methods
+
+        method = raw.get("method", "grmc")
+        try:
+            method_cls = get_method(method)
+        except KeyError:
+            raise ConfigError(f"{source}: unknown method {method!r}; registered: {', '.join(list_methods())}") from None
+        model = dict(raw.get("model") or {})
+        valid = method_arguments(method_cls)
+        bad = sorted(set(model) - set(valid))
+        if bad:
+            raise ConfigError(
+                f"{source}: unknown key(s) {bad} in 'model' for method {method!r}; valid keys: {', '.join(sorted(valid))}"
+            )
+        arch = model.get("arch")
+        if arch is not None:
+            import timm
+
+            if not isinstance(arch, str) or not timm.is_model(arch):
+                raise ConfigError(f"{source}: model.arch {arch!r} is not a timm model name (see timm.list_models())")
+        return cls(
+            method=method,
+            model=model,
+            data=_build_dataclass(DataConfig, raw.get("data"), "data", source),
+            trainer=_build_dataclass(TrainerConfig, raw.get("trainer"), "trainer", source),
+        )
+
+    @classmethod
+    def from_yaml(cls, path: str | Path, overrides: list[str] | None = None) -> "PretrainConfig":
+        raw = load_yaml(path)
+        return cls.from_dict(apply_overrides(raw, overrides or []), source=str(path))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "method": self.method,
+            "model": {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.model.items()},
+            "data": dataclasses.asdict(self.data),
+            "trainer": dataclasses.asdict(self.trainer),
+        }
+
+
+def apply_overrides(raw: Mapping[str, Any], overrides: list[str]) -> dict[str, Any]:
+    out = {k: (dict(v) if isinstance(v, Mapping) else v) for k, v in raw.items()}
+    for text in overrides:
+        section, key, value = parse_override(text)
+        if section == "method":
+            raise ConfigError("set the method with method=NAME in the YAML or --method, not as an override")
+        out.setdefault(section, {})
+        if not isinstance(out[section], dict):
+            raise ConfigError(f"override {text!r}: section {section!r} is not a mapping")
+        out[section][key] = value
+    return out

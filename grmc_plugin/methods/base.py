@@ -1,0 +1,185 @@
+"""The shared base of every pretraining method.
+
+A method is one LightningModule (solo-learn style) whose constructor
+arguments are exactly the keys of the ``model:`` section of a YAML config.
+The base owns what all methods share: the timm backbone whose weights are
+exported, the SGD optimizer and learning-rate schedule of the paper, export
+metadata and the checkpoint bookkeeping. Subclasses add their pretext
+(heads, losses, extra state) and say how a batch is built (``collate_fn``).
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import pytorch_lightning as pl
+import timm
+import torch
+from lightly.utils.scheduler import cosine_schedule
+from torch import nn
+
+from grmc_plugin.errors import ConfigError
+
+__all__ = ["PretrainMethod", "method_arguments"]
+
+
+def _input_size(value: int | Sequence[int]) -> tuple[int, int]:
+    if isinstance(value, int):
+        value = (value, value)
+    try:
+        h, w = (int(v) for v in value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"input_size must be an int or [H, W], got {value!r}") from None
+    if h < 16 or w < 16:
+        raise ConfigError(f"input_size must be at least 16x16, got {h}x{w}")
+    return h, w
+
+
+def method_arguments(cls: type) -> dict[str, Any]:
+    """Constructor arguments (name -> default) of a method class and its bases."""
+    out: dict[str, Any] = {}
+    for klass in reversed(cls.__mro__):
+        if klass is object or not issubclass(klass, PretrainMethod):
+            continue
+        for name, p in inspect.signature(klass.__init__).parameters.items():
+            if name in ("self",) or p.kind in (p.VAR_KEYWORD, p.VAR_POSITIONAL):
+                continue
+            out[name] = p.default
+    return out
+
+
+class PretrainMethod(pl.LightningModule):
+    """Base class: a timm backbone (``num_classes=0``) trained by a pretext.
+
+    Args:
+        arch: any timm model name; the backbone is ``timm.create_model(arch, num_classes=0)``.
+        input_size: training crop (H, W).
+        batch_size: images per device and step.
+        lr, momentum, weight_decay: SGD (paper: 0.015, 0.9, 1e-4).
+        lr_schedule: ``"cosine"`` (per step, to 0) or ``"step"`` (x ``lr_step_gamma``
+            every ``lr_step_epochs`` epochs, as the reference code did) or ``"constant"``.
+        channels_last: run the backbone in channels-last memory format (faster on GPUs).
+        backbone_weights: optional local timm weights file to start from (never downloaded).
+    """
+
+    method_name: str = "base"
+
+    def __init__(
+        self,
+        arch: str = "resnet50",
+        input_size: int | Sequence[int] = (480, 640),
+        batch_size: int = 64,
+        lr: float = 0.015,
+        momentum: float = 0.9,
+        weight_decay: float = 1e-4,
+        lr_schedule: str = "cosine",
+        lr_step_epochs: int = 30,
+        lr_step_gamma: float = 0.1,
+        channels_last: bool = False,
+        backbone_weights: str | None = None,
+    ) -> None:
+        super().__init__()
+        # Called here, in the base, so Lightning collects the arguments of
+        # every __init__ in the subclass chain, defaults included.
+        self.save_hyperparameters()
+        if not isinstance(arch, str) or not timm.is_model(arch):
+            raise ConfigError(f"arch {arch!r} is not a timm model name (see timm.list_models())")
+        if not isinstance(batch_size, int) or isinstance(batch_size, bool) or batch_size < 1:
+            raise ConfigError(f"batch_size must be a positive integer, got {batch_size!r}")
+        for name, value in (("lr", lr), ("weight_decay", weight_decay)):
+            if not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+                raise ConfigError(f"{name} must be a finite number >= 0, got {value!r}")
+        if not 0 <= momentum < 1:
+            raise ConfigError(f"momentum must be in [0, 1), got {momentum!r}")
+        if lr_schedule not in ("cosine", "step", "constant"):
+            raise ConfigError(f"lr_schedule must be 'cosine', 'step' or 'constant', got {lr_schedule!r}")
+        self.arch = arch
+        self.input_size = _input_size(input_size)
+        self.batch_size = batch_size
+        self.backbone = self.build_backbone(arch, backbone_weights)
+        if channels_last:
+            self.backbone = self.backbone.to(memory_format=torch.channels_last)
+        # Some timm models (MobileNetV3, ...) pool into a wider pre-logits
+        # layer than num_features; head_hidden_size is what forward() returns.
+        self.feature_dim = int(getattr(self.backbone, "head_hidden_size", None) or self.backbone.num_features)
+
+    # ----------------------------------------------------------------- building
+    @staticmethod
+    def build_backbone(arch: str, weights: str | None = None) -> nn.Module:
+        if weights:
+            path = Path(weights)
+            if not path.is_file():
+                raise ConfigError(f"backbone_weights: {path} does not exist")
+            return timm.create_model(arch, pretrained=True, num_classes=0, pretrained_cfg_overlay={"file": str(path)})
+        return timm.create_model(arch, pretrained=False, num_classes=0)
+
+    @property
+    def query_encoder(self) -> nn.Module:
+        """The encoder that is exported and initializes the depth network."""
+        return self.backbone
+
+    def collate_fn(self) -> Callable[[list[Any]], Any]:
+        """The DataLoader collate function that builds this method's batches from raw images."""
+        raise NotImplementedError
+
+    # ---------------------------------------------------------------- optimizer
+    def configure_optimizers(self):
+        hp = self.hparams
+        params = [p for p in self.parameters() if p.requires_grad]
+        optimizer = torch.optim.SGD(params, lr=hp.lr, momentum=hp.momentum, weight_decay=hp.weight_decay)
+        if hp.lr_schedule == "constant":
+            return optimizer
+        if hp.lr_schedule == "step":
+            scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=hp.lr_step_epochs, gamma=hp.lr_step_gamma)
+            return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "epoch"}}
+        total = max(1, int(self.trainer.estimated_stepping_batches))
+        # lightly's schedule reaches its end value at step max_steps - 1; one
+        # extra step keeps the last real update (and a 1-step run) at lr > 0.
+        scheduler = torch.optim.lr_scheduler.LambdaLR(
+            optimizer, lambda step: cosine_schedule(min(step, total), total + 1, 1.0, 0.0)
+        )
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
+
+    def total_steps(self) -> int:
+        trainer = getattr(self, "_trainer", None)
+        if trainer is None:
+            return 1
+        return max(1, int(trainer.estimated_stepping_batches))
+
+    def log_lr(self) -> None:
+        if self._trainer is not None and self.trainer.optimizers:
+            self.log("train/lr", self.trainer.optimizers[0].param_groups[0]["lr"], prog_bar=False)
+
+    # ---------------------------------------------------------------- metadata
+    def export_metadata(self) -> dict[str, Any]:
+        from grmc_plugin import __version__
+
+        hp = {k: (list(v) if isinstance(v, tuple) else v) for k, v in dict(self.hparams).items()}
+        meta: dict[str, Any] = {
+            "plugin_version": __version__,
+            "method": self.method_name,
+            "architecture": self.arch,
+            "input_size": list(self.input_size),
+            "hparams": hp,
+        }
+        trainer = getattr(self, "_trainer", None)
+        if trainer is not None:
+            meta["global_step"] = int(trainer.global_step)
+            meta["epochs"] = int(trainer.current_epoch)
+        return meta
+
+    def export(self, path: str | Path, metadata: Mapping[str, Any] | None = None) -> Path:
+        """Export the query encoder (see :mod:`grmc_plugin.export`)."""
+        from grmc_plugin.export import export_encoder
+
+        meta = self.export_metadata()
+        meta.update(dict(metadata or {}))
+        return export_encoder(self.query_encoder, path, arch=self.arch, metadata=meta)
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        from grmc_plugin import __version__
+
+        checkpoint["grmc"] = {"method": self.method_name, "plugin_version": __version__, "arch": self.arch}

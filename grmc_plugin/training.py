@@ -1,0 +1,248 @@
+"""Running a pretraining method with Lightning: data, Trainer, run directory, export.
+
+``pretrain(config)`` is what ``grmc pretrain`` calls. The run directory holds::
+
+    config.yaml            the resolved config (every default written out)
+    environment.json       versions, seed, command line
+    checkpoints/last.ckpt  Lightning checkpoint (atomic writes; --resume reads it)
+    encoder.safetensors    exported query encoder (+ encoder.json metadata)
+    encoder/               the same in timm's local-dir layout
+    logs/version_N/        Lightning CSV logs, one folder per (re)start
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytorch_lightning as pl
+import torch
+import yaml
+from lightning_fabric.plugins.io.torch_io import TorchCheckpointIO
+from torch.utils.data import DataLoader, Dataset
+
+from grmc_plugin.config import PretrainConfig
+from grmc_plugin.errors import CheckpointError, ConfigError, DataFormatError
+from grmc_plugin.io import atomic_write, atomic_write_bytes, atomic_write_json
+
+__all__ = ["AtomicCheckpointIO", "open_unlabeled", "build_trainer", "pretrain", "load_checkpoint", "accelerator_for"]
+
+
+class AtomicCheckpointIO(TorchCheckpointIO):
+    """Lightning checkpoint IO that never leaves a half-written file and never unpickles objects.
+
+    Saving goes through a temporary file, fsync and rename, so a kill during
+    a save keeps the previous checkpoint. Loading uses ``weights_only=True``.
+    """
+
+    def save_checkpoint(self, checkpoint: dict[str, Any], path: Any, storage_options: Any | None = None) -> None:
+        atomic_write(Path(path), lambda p: torch.save(checkpoint, p))
+
+    def load_checkpoint(self, path: Any, map_location: Any | None = None, weights_only: bool | None = None) -> dict[str, Any]:
+        return load_checkpoint(path, map_location=map_location or "cpu")
+
+
+def load_checkpoint(path: str | os.PathLike, map_location: Any = "cpu") -> dict[str, Any]:
+    """Read a Lightning checkpoint safely (``weights_only=True``) with errors that name the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: checkpoint not found")
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # torch raises UnpicklingError, RuntimeError, EOFError ...
+        raise CheckpointError(
+            f"{path}: not a loadable grmc_plugin checkpoint ({type(exc).__name__}: {str(exc).splitlines()[0][:200]}); "
+            "only tensors and plain values are accepted (weights_only=True)"
+        ) from None
+
+
+def open_unlabeled(path: str | None, *, on_bad_image: str = "skip", synthetic_images: int = 2000, size=(96, 128)) -> Dataset:
+    """The unlabeled source: an image folder, an NYU Depth v2 file (RGB only), or synthetic scenes."""
+    if path is None:
+        from grmc_plugin.data.synthetic import SyntheticRGBD
+
+        return SyntheticRGBD(num_images=synthetic_images, size=tuple(size), split="unlabeled", load_depth=False)
+    p = Path(path)
+    from grmc_plugin.data.make3d import is_make3d_root
+
+    if p.is_dir() and not is_make3d_root(p):
+        from grmc_plugin.data.folder import ImageFolder
+
+        return ImageFolder(p, on_bad_image=on_bad_image)
+    if not p.exists():
+        raise DataFormatError(f"{p}: no such file or directory (expected an image folder or an NYU Depth v2 file)")
+    from grmc_plugin.data.depth_datasets import open_depth_dataset
+
+    return open_depth_dataset(p, split="train", load_depth=False)
+
+
+def accelerator_for(device: str) -> str:
+    if device in ("cuda", "gpu"):
+        if not torch.cuda.is_available():
+            raise ConfigError("--device cuda was requested but torch sees no CUDA device")
+        return "gpu"
+    return device  # "auto" or "cpu"
+
+
+def build_trainer(cfg: PretrainConfig, run_dir: Path, extra_callbacks: list[pl.Callback] | None = None) -> pl.Trainer:
+    from pytorch_lightning.callbacks import ModelCheckpoint
+    from pytorch_lightning.loggers import CSVLogger
+
+    t = cfg.trainer
+    checkpoint = ModelCheckpoint(
+        dirpath=run_dir / "checkpoints",
+        save_last=True,
+        save_top_k=0,
+        every_n_train_steps=t.checkpoint_every_n_steps,
+        save_on_train_epoch_end=True,
+    )
+    strategy: Any = "auto"
+    if t.devices > 1:
+        from pytorch_lightning.strategies import DDPStrategy
+
+        strategy = DDPStrategy(find_unused_parameters=False)
+    return pl.Trainer(
+        default_root_dir=run_dir,
+        accelerator=accelerator_for(t.device),
+        devices=t.devices,
+        strategy=strategy,
+        precision=t.precision,
+        max_epochs=t.max_epochs,
+        max_steps=t.max_steps,
+        log_every_n_steps=t.log_every_n_steps,
+        enable_progress_bar=t.progress_bar,
+        enable_model_summary=False,
+        deterministic=t.deterministic,
+        callbacks=[checkpoint, *(extra_callbacks or [])],
+        # a new version_N folder per (re)start: a resumed run never overwrites earlier logs
+        logger=CSVLogger(save_dir=run_dir, name="logs"),
+        plugins=[AtomicCheckpointIO()],
+    )
+
+
+def _environment(cfg: PretrainConfig) -> dict[str, Any]:
+    import cv2
+    import lightly
+    import numpy
+    import timm
+
+    from grmc_plugin import __version__
+
+    return {
+        "grmc_plugin": __version__,
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "timm": timm.__version__,
+        "lightly": lightly.__version__,
+        "pytorch_lightning": pl.__version__,
+        "opencv": cv2.__version__,
+        "numpy": numpy.__version__,
+        "platform": platform.platform(),
+        "cuda": torch.version.cuda if torch.cuda.is_available() else None,
+        "seed": cfg.trainer.seed,
+        "argv": sys.argv,
+    }
+
+
+def resolve_resume(resume: str | None, run_dir: Path) -> str | None:
+    if not resume:
+        return None
+    if resume in ("auto", "last"):
+        last = run_dir / "checkpoints" / "last.ckpt"
+        if not last.is_file():
+            raise CheckpointError(f"--resume: no checkpoint to resume in {run_dir} (looked for {last})")
+        return str(last)
+    if not Path(resume).is_file():
+        raise CheckpointError(f"--resume: {resume} does not exist")
+    return resume
+
+
+def _check_checkpoint(path: str, cfg: PretrainConfig) -> None:
+    ckpt = load_checkpoint(path)
+    info = ckpt.get("grmc") or {}
+    if info.get("method") and info["method"] != cfg.method:
+        raise CheckpointError(f"{path}: checkpoint is for method {info['method']!r}, the config says {cfg.method!r}")
+    arch = cfg.model.get("arch")
+    if info.get("arch") and arch and info["arch"] != arch:
+        raise CheckpointError(f"{path}: checkpoint is for architecture {info['arch']!r}, the config says {arch!r}")
+
+
+def pretrain(cfg: PretrainConfig, resume: str | None = None) -> dict[str, Any]:
+    """Pretrain ``cfg.method`` and export its query encoder. Returns paths and final metrics."""
+    from grmc_plugin.registry import get_method
+
+    run_dir = Path(cfg.trainer.run_dir)
+    ckpt_path = resolve_resume(resume, run_dir)
+    if ckpt_path:
+        _check_checkpoint(ckpt_path, cfg)
+    pl.seed_everything(cfg.trainer.seed, workers=True, verbose=False)
+    method = get_method(cfg.method)(**cfg.model)
+    dataset = open_unlabeled(
+        cfg.data.path,
+        on_bad_image=cfg.data.on_bad_image,
+        synthetic_images=cfg.data.synthetic_images,
+        size=method.input_size,
+    )
+    global_batch = method.batch_size * cfg.trainer.devices
+    if len(dataset) < global_batch:
+        raise DataFormatError(
+            f"{getattr(dataset, 'describe', lambda: repr(dataset))()}: {len(dataset)} images, but one step needs "
+            f"batch_size x devices = {global_batch}"
+        )
+    generator = torch.Generator().manual_seed(cfg.trainer.seed)
+    loader = DataLoader(
+        dataset,
+        batch_size=method.batch_size,
+        shuffle=True,
+        drop_last=True,  # every step enqueues a full batch, so the queue stays aligned
+        num_workers=cfg.data.num_workers,
+        collate_fn=method.collate_fn(),
+        persistent_workers=cfg.data.num_workers > 0,
+        pin_memory=torch.cuda.is_available() and cfg.trainer.device != "cpu",
+        generator=generator,
+    )
+    trainer = build_trainer(cfg, run_dir)
+    if trainer.is_global_zero:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(run_dir / "config.yaml", yaml.safe_dump(cfg.to_dict(), sort_keys=False).encode())
+        atomic_write_json(run_dir / "environment.json", _environment(cfg))
+    trainer.fit(method, train_dataloaders=loader, ckpt_path=ckpt_path)
+    result: dict[str, Any] = {"run_dir": str(run_dir), "global_step": int(trainer.global_step)}
+    if trainer.is_global_zero:
+        describe = getattr(dataset, "describe", None)
+        meta = {
+            "dataset": describe() if callable(describe) else repr(dataset),
+            "seed": cfg.trainer.seed,
+            "global_step": int(trainer.global_step),
+            "epochs_completed": int(trainer.current_epoch),
+        }
+        result["encoder"] = str(method.export(run_dir / "encoder.safetensors", meta))
+        result["encoder_dir"] = str(method.export(run_dir / "encoder", meta))
+        result["last_checkpoint"] = str(run_dir / "checkpoints" / "last.ckpt")
+        result["metrics"] = {k: float(v) for k, v in trainer.callback_metrics.items() if v.numel() == 1}
+        skipped = sorted(getattr(dataset, "bad_files", []) or [])
+        result["skipped_images"] = skipped
+        atomic_write_json(run_dir / "result.json", result)
+    return result
+
+
+def method_from_checkpoint(path: str | os.PathLike):
+    """Rebuild a pretraining method (weights, queue) from a Lightning checkpoint, safely."""
+    from grmc_plugin.registry import get_method
+
+    ckpt = load_checkpoint(path)
+    info = ckpt.get("grmc")
+    if not info or "method" not in info:
+        raise CheckpointError(f"{path}: not a grmc_plugin pretraining checkpoint (no 'grmc' section)")
+    cls = get_method(info["method"])
+    hparams = dict(ckpt.get("hyper_parameters") or {})
+    model = cls(**hparams)
+    missing, unexpected = model.load_state_dict(ckpt["state_dict"], strict=False)
+    if missing or unexpected:
+        raise CheckpointError(f"{path}: weights do not fit {info['method']} / {hparams.get('arch')}: "
+                              f"{len(missing)} missing, {len(unexpected)} unexpected keys")
+    model.on_load_checkpoint(ckpt)
+    return model

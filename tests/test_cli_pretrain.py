@@ -1,0 +1,90 @@
+import json
+import shutil
+import subprocess
+import sys
+
+import pytest
+import timm
+import torch
+import yaml
+
+from grmc_plugin.cli import main
+from grmc_plugin.export import read_export_metadata
+
+FAST = ["--input-size", "64", "64", "--batch-size", "4", "--queue-size", "16", "--num-workers", "0", "--no-progress"]
+
+
+def test_pretrain_on_a_folder_writes_checkpoint_and_timm_loadable_encoder(image_folder, tmp_path, capsys):
+    run = tmp_path / "run"
+    rc = main(["pretrain", "--data", str(image_folder), "--arch", "resnet18", "--max-steps", "2", "--device", "cpu",
+               "--run-dir", str(run), *FAST])
+    assert rc == 0
+    assert (run / "checkpoints" / "last.ckpt").is_file()
+    ckpt = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)
+    assert ckpt["global_step"] == 2
+    encoder = run / "encoder.safetensors"
+    model = timm.create_model("resnet18", pretrained=True, pretrained_cfg_overlay=dict(file=str(encoder), num_classes=0))
+    trained = {k[len("backbone."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("backbone.")}
+    assert all(torch.equal(model.state_dict()[k], v) for k, v in trained.items())
+    timm.create_model(f"local-dir:{run / 'encoder'}", pretrained=True)
+    meta = read_export_metadata(encoder)
+    assert meta["method"] == "grmc" and meta["global_step"] == 2 and "16 images" in meta["dataset"]
+    resolved = yaml.safe_load((run / "config.yaml").read_text())
+    assert resolved["model"]["arch"] == "resnet18" and resolved["trainer"]["max_steps"] == 2
+    env = json.loads((run / "environment.json").read_text())
+    assert env["torch"] == torch.__version__ and env["seed"] == 0
+    out = capsys.readouterr().out
+    assert "exported encoder" in out
+
+    # --resume continues from last.ckpt with the saved step count.
+    rc = main(["pretrain", "--data", str(image_folder), "--arch", "resnet18", "--max-steps", "3", "--device", "cpu",
+               "--run-dir", str(run), "--resume", *FAST])
+    assert rc == 0
+    assert torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)["global_step"] == 3
+    assert len(list((run / "logs").iterdir())) == 2  # the first run's logs are kept
+
+    # grmc export turns any checkpoint into an encoder.
+    out_file = tmp_path / "again.safetensors"
+    assert main(["export", "--checkpoint", str(run / "checkpoints" / "last.ckpt"), "--out", str(out_file)]) == 0
+    assert read_export_metadata(out_file)["global_step"] == 3
+
+
+def test_yaml_config_and_overrides(tmp_path, capsys):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(yaml.safe_dump({"method": "grmc", "model": {"arch": "resnet18", "lr": 0.1}, "trainer": {"seed": 3}}))
+    assert main(["pretrain", "--config", str(cfg), "--lr", "0.2", "--set", "model.temperature=0.2", "--print-config"]) == 0
+    resolved = yaml.safe_load(capsys.readouterr().out)
+    assert resolved["model"] == {"arch": "resnet18", "lr": 0.2, "temperature": 0.2}
+    assert resolved["trainer"]["seed"] == 3
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--arch", "resnet_nope"], "not a timm model"),
+        (["--set", "model.bogus=1"], "unknown key(s) ['bogus'] in 'model'"),
+        (["--set", "trainer.epochs=3"], "valid keys: run_dir"),
+        (["--batch-size", "-2", "--max-steps", "1"], "batch_size must be a positive integer"),
+        (["--devices", "0"], "trainer.devices must be a positive integer"),
+        (["--data", "/does/not/exist", "--max-steps", "1"], "/does/not/exist: no such file"),
+        (["--method", "nope"], "unknown method 'nope'"),
+        (["--resume", "/no/such.ckpt"], "/no/such.ckpt does not exist"),
+    ],
+)
+def test_bad_arguments_give_one_clear_line(argv, message, capsys, tmp_path):
+    rc = main(["pretrain", "--run-dir", str(tmp_path / "r"), "--device", "cpu", *argv])
+    err = capsys.readouterr().err
+    assert rc == 2 and message in err and "Traceback" not in err
+
+
+def test_too_few_images_for_a_batch(image_folder, tmp_path, capsys):
+    rc = main(["pretrain", "--data", str(image_folder), "--arch", "resnet18", "--batch-size", "32", "--queue-size", "64",
+               "--run-dir", str(tmp_path / "r"), "--device", "cpu", "--num-workers", "0"])
+    assert rc == 2 and "16 images, but one step needs batch_size x devices = 32" in capsys.readouterr().err
+
+
+def test_console_script_is_installed():
+    exe = shutil.which("grmc") or shutil.which("grmc", path=str(__import__("pathlib").Path(sys.executable).parent))
+    assert exe, "the grmc console script is not on PATH"
+    out = subprocess.run([exe, "methods"], capture_output=True, text=True, check=True).stdout
+    assert out.startswith("grmc")

@@ -1,0 +1,161 @@
+import copy
+
+import pytest
+import pytorch_lightning as pl
+import torch
+import torch.nn.functional as F
+
+from grmc_plugin import GradMoCo
+from grmc_plugin.errors import CheckpointError, ConfigError
+from helpers import cpu_trainer, loader_for, params, small_images
+
+
+def tiny_model(**kw):
+    args = dict(arch="resnet18", input_size=(32, 32), batch_size=4, queue_size=16, proj_hidden_dim=64, proj_out_dim=16)
+    args.update(kw)
+    return GradMoCo(**args)
+
+
+class KeyRecorder:
+    """Wraps encode_key to keep every key batch the model enqueues."""
+
+    def __init__(self, model):
+        self.keys = []
+        original = model.encode_key
+
+        def wrapped(key):
+            out = original(key)
+            self.keys.append(out.detach().clone())
+            return out
+
+        model.encode_key = wrapped
+
+
+def test_paper_defaults():
+    model = GradMoCo(arch="resnet18")
+    hp = model.hparams
+    assert (hp.queue_size, hp.temperature, hp.key_momentum) == (16384, 0.07, 0.999)
+    assert (hp.lr, hp.momentum, hp.weight_decay, hp.batch_size) == (0.015, 0.9, 1e-4, 64)
+    assert tuple(hp.input_size) == (480, 640) and (hp.low, hp.high) == (50, 200)
+    assert (hp.proj_hidden_dim, hp.proj_out_dim) == (2048, 128)
+    assert model.queue.shape == (16384, 128)
+    assert not any(p.requires_grad for p in model.backbone_momentum.parameters())
+
+
+def test_one_training_step(photos):
+    pl.seed_everything(0)
+    model = tiny_model()
+    q_old, k_old = params(model.backbone), params(model.backbone_momentum)
+    hq_old, hk_old = params(model.projection_head), params(model.projection_head_momentum)
+    queue_old = model.queue.clone()
+    recorder = KeyRecorder(model)
+    trainer = cpu_trainer(max_steps=1)
+    trainer.fit(model, loader_for(model, small_images(photos)))
+    m = model.hparams.key_momentum
+    # The query encoder learned something.
+    assert any(not torch.equal(a, b) for a, b in zip(q_old, params(model.backbone)))
+    # The key encoder is exactly the momentum average of the old key and query weights.
+    for old_k, old_q, new_k in zip(k_old + hk_old, q_old + hq_old, params(model.backbone_momentum) + params(model.projection_head_momentum)):
+        expected = old_k.mul(m).add(old_q, alpha=1 - m)
+        assert torch.equal(new_k, expected)
+    # The queue holds the new (normalized) keys at the front, the rest is untouched.
+    assert len(recorder.keys) == 1
+    torch.testing.assert_close(model.queue[:4], F.normalize(recorder.keys[0], dim=1), rtol=0, atol=1e-6)
+    assert torch.equal(model.queue[4:], queue_old[4:])
+    assert model.queue_ptr == 4 and int(model.queue_filled) == 4
+    metrics = trainer.callback_metrics
+    assert torch.isfinite(metrics["train/loss"])
+    for name in ("train/lr", "train/momentum", "train/pos_sim", "train/neg_sim"):
+        assert name in metrics
+    assert float(metrics["train/momentum"]) == pytest.approx(0.999)
+
+
+def test_queue_fills_with_real_keys_after_k_over_batch_steps(photos):
+    pl.seed_everything(0)
+    model = tiny_model()
+    initial = model.queue.clone()
+    recorder = KeyRecorder(model)
+    steps = model.queue_size // model.batch_size
+    cpu_trainer(max_steps=steps).fit(model, loader_for(model, small_images(photos, n=16), shuffle=True))
+    assert int(model.queue_filled) == model.queue_size and model.queue_ptr == 0
+    keys = F.normalize(torch.cat(recorder.keys), dim=1)
+    torch.testing.assert_close(model.queue, keys, rtol=0, atol=1e-6)  # FIFO order, every slot a real key
+    dist_to_init = torch.cdist(model.queue, initial).min(dim=1).values
+    assert float(dist_to_init.min()) > 1e-3
+
+
+def test_checkpoint_restores_queue_optimizer_and_step(photos, tmp_path):
+    pl.seed_everything(0)
+    model = tiny_model()
+    images = small_images(photos, n=16)
+    trainer = cpu_trainer(max_steps=3)
+    trainer.fit(model, loader_for(model, images))
+    path = tmp_path / "step3.ckpt"
+    trainer.save_checkpoint(path)
+    saved_queue, saved_ptr = model.queue.clone(), model.queue_ptr
+    saved_opt = copy.deepcopy(trainer.optimizers[0].state_dict())
+
+    seen = {}
+
+    class Probe(pl.Callback):
+        def on_train_start(self, trainer, pl_module):
+            seen["queue"] = pl_module.queue.clone()
+            seen["ptr"] = pl_module.queue_ptr
+            seen["step"] = trainer.global_step
+            seen["opt"] = copy.deepcopy(trainer.optimizers[0].state_dict())  # SGD updates buffers in place
+            seen["weights"] = params(pl_module.backbone)
+
+    restored = tiny_model()
+    assert not torch.equal(restored.queue, saved_queue)
+    cpu_trainer(max_steps=4, callbacks=[Probe()]).fit(restored, loader_for(restored, images), ckpt_path=path)
+    assert torch.equal(seen["queue"], saved_queue) and seen["ptr"] == saved_ptr == 12
+    assert seen["step"] == 3
+    for a, b in zip(seen["weights"], params(model.backbone)):
+        assert torch.equal(a, b)
+    for key, state in saved_opt["state"].items():
+        assert torch.equal(seen["opt"]["state"][key]["momentum_buffer"], state["momentum_buffer"])
+    # torch.load(weights_only=True) reads our checkpoints: nothing in them needs unpickling of objects.
+    ckpt = torch.load(path, weights_only=True)
+    assert ckpt["grmc"]["method"] == "grmc" and "grmc_queue" in ckpt
+
+
+def test_loading_a_checkpoint_with_another_queue_size_is_clear(photos, tmp_path):
+    model = tiny_model()
+    trainer = cpu_trainer(max_steps=1)
+    trainer.fit(model, loader_for(model, small_images(photos)))
+    trainer.save_checkpoint(tmp_path / "a.ckpt")
+    other = tiny_model(queue_size=32)
+    ckpt = torch.load(tmp_path / "a.ckpt", weights_only=True)
+    with pytest.raises(CheckpointError, match="queue"):
+        other.on_load_checkpoint(ckpt)
+
+
+def test_cosine_momentum_schedule_goes_to_one(photos):
+    model = tiny_model(momentum_schedule="cosine")
+    trainer = cpu_trainer(max_steps=2)
+    trainer.fit(model, loader_for(model, small_images(photos)))
+    assert model.current_key_momentum() == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(queue_size=18), "multiple of batch_size"),
+        (dict(batch_size=-4), "batch_size"),
+        (dict(temperature=0.0), "temperature"),
+        (dict(arch="not_a_model"), "timm model"),
+        (dict(key_field="gpu"), "key_field"),
+        (dict(lr_schedule="linear"), "lr_schedule"),
+        (dict(input_size=(8, 8)), "input_size"),
+    ],
+)
+def test_impossible_arguments(kwargs, match):
+    with pytest.raises(ConfigError, match=match):
+        tiny_model(**kwargs)
+
+
+@pytest.mark.parametrize("arch", ["efficientnet_b0", "convnext_atto", "mobilenetv3_small_100"])
+def test_other_timm_families_train(arch, photos):
+    model = tiny_model(arch=arch)
+    cpu_trainer(max_steps=1).fit(model, loader_for(model, small_images(photos, n=4)))
+    assert model.queue_ptr == 4

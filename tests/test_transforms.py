@@ -1,0 +1,98 @@
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from grmc_plugin.gradient_field import gradient_field
+from grmc_plugin.transforms import IMAGENET_MEAN, IMAGENET_STD, GradientFieldCollate, GradientFieldPairTransform
+
+
+def test_query_and_key_come_from_the_same_crop(photos):
+    torch.manual_seed(0)
+    t = GradientFieldPairTransform(input_size=(48, 64))
+    for rgb in photos:
+        query, key = t(rgb)
+        assert query.shape == key.shape == (3, 48, 64)
+        # Undo the query normalization: the key must be the field of exactly that crop.
+        mean = torch.tensor(IMAGENET_MEAN).view(3, 1, 1)
+        std = torch.tensor(IMAGENET_STD).view(3, 1, 1)
+        crop = (query * std + mean).mul(255).round().clamp(0, 255).byte().permute(1, 2, 0).numpy()
+        expected = gradient_field(crop)
+        np.testing.assert_allclose(key[0].numpy(), expected, atol=1e-5)
+        assert torch.equal(key[0], key[1]) and torch.equal(key[1], key[2])
+        assert 0.0 <= float(key.min()) and float(key.max()) <= 1.0
+
+
+def test_augmentation_is_random_and_seeded(photos):
+    t = GradientFieldPairTransform(input_size=(32, 32))
+    torch.manual_seed(1)
+    a = t(photos[0])[0]
+    b = t(photos[0])[0]
+    torch.manual_seed(1)
+    c = t(photos[0])[0]
+    assert not torch.equal(a, b)
+    assert torch.equal(a, c)
+
+
+def test_flip_probability_one_mirrors_the_crop():
+    img = np.zeros((40, 40, 3), np.uint8)
+    img[:, :20] = 255  # bright left half
+    t = GradientFieldPairTransform(input_size=(40, 40), scale=(1.0, 1.0), hflip_prob=1.0)
+    query, _ = t(img)
+    assert query[:, :, :10].mean() < query[:, :, 30:].mean()
+
+
+def test_key_standardize_and_device_mode(photos):
+    torch.manual_seed(0)
+    q1, k1 = GradientFieldPairTransform(input_size=(32, 32))(photos[0])
+    torch.manual_seed(0)
+    q2, k2 = GradientFieldPairTransform(input_size=(32, 32), key_standardize=True)(photos[0])
+    assert torch.equal(q1, q2)
+    torch.testing.assert_close(k2, (k1 - 0.03) / 0.10)
+    torch.manual_seed(0)
+    q3, crop = GradientFieldPairTransform(input_size=(32, 32), key_field="none")(photos[0])
+    assert torch.equal(q1, q3) and crop.dtype == torch.uint8 and crop.shape == (3, 32, 32)
+
+
+def test_collate_accepts_every_item_kind(photos):
+    collate = GradientFieldCollate(input_size=(32, 48))
+    pil = Image.fromarray(photos[0])
+    gray = photos[1][:, :, 0]
+    rgba = np.concatenate([photos[2], np.zeros(photos[2].shape[:2] + (1,), np.uint8)], -1)
+    items = [pil, gray, rgba, (photos[3], 0, "x.png"), {"rgb": photos[4], "name": "y"}, None]
+    query, key = collate(items)
+    assert query.shape == key.shape == (5, 3, 32, 48)
+    # Pre-made pairs (a LightlyDataset with the pair transform) are only stacked.
+    pair = GradientFieldPairTransform(input_size=(32, 48))(photos[0])
+    q, k = collate([(pair, 0, "a.png"), (pair, 0, "b.png")])
+    assert torch.equal(q[0], pair[0]) and torch.equal(k[1], pair[1])
+
+
+def test_collate_works_with_lightly_dataset(image_folder):
+    from lightly.data import LightlyDataset
+
+    dataset = LightlyDataset(str(image_folder), transform=GradientFieldPairTransform(input_size=(32, 32)))
+    loader = torch.utils.data.DataLoader(dataset, batch_size=4, collate_fn=GradientFieldCollate())
+    query, key = next(iter(loader))
+    assert query.shape == key.shape == (4, 3, 32, 32)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(input_size=(0, 32)), "input_size"),
+        (dict(scale=(0.0, 1.0)), "scale"),
+        (dict(scale=(0.9, 0.5)), "scale"),
+        (dict(hflip_prob=1.5), "hflip_prob"),
+        (dict(low=300, high=200), "threshold"),
+        (dict(key_field="gpu"), "key_field"),
+    ],
+)
+def test_bad_transform_arguments(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        GradientFieldPairTransform(**kwargs)
+
+
+def test_collate_of_only_bad_items_is_a_clear_error():
+    with pytest.raises(ValueError, match="unreadable"):
+        GradientFieldCollate(input_size=(32, 32))([None, None])
