@@ -1,0 +1,138 @@
+"""Open any supported labeled depth dataset from a path, detecting its format from the content.
+
+* ``nyu_data_zip`` -- DenseDepth ``nyu_data.zip`` (``data/nyu2_*.csv``): :class:`NYUDataZip`
+* ``nyu_test_zip`` -- DenseDepth ``nyu_test.zip`` (``eigen_test_*.npy``): :class:`NYUTestZip`
+* ``nyu_labeled_mat`` -- ``nyu_depth_v2_labeled.mat`` (+ ``splits.mat``): :class:`NYULabeledMat`
+* ``make3d`` -- a folder with ``Test134/`` + ``Gridlaserdata/`` and/or ``Train400Img/`` +
+  ``Train400Depth/``: :class:`Make3DDataset`
+
+Example::
+
+    >>> from grmc_plugin.data.depth_datasets import open_depth_dataset
+    >>> ds = open_depth_dataset("nyu_data.zip", split="train", load_depth=False)  # doctest: +SKIP
+    >>> ds.describe()                                                             # doctest: +SKIP
+    'nyu_data_zip nyu_data.zip [train]: 50,688 samples'
+"""
+
+from __future__ import annotations
+
+import inspect
+import os
+import zipfile
+from pathlib import Path
+from typing import Any, Callable
+
+from torch.utils.data import Dataset
+
+from grmc_plugin.data.make3d import Make3DDataset, is_make3d_root
+from grmc_plugin.data.nyu import NYUDataZip, NYULabeledMat, NYUTestZip
+from grmc_plugin.errors import DataFormatError
+
+__all__ = ["DEPTH_FORMATS", "register_depth_format", "detect_depth_format", "open_depth_dataset"]
+
+#: format name -> dataset class; each class takes ``(path, split=..., load_depth=..., **kwargs)``.
+DEPTH_FORMATS: dict[str, Callable[..., Dataset]] = {}
+
+_EXPECTED = (
+    "a DenseDepth nyu_data.zip (data/nyu2_train.csv + data/nyu2_test.csv), a DenseDepth nyu_test.zip "
+    "(eigen_test_rgb.npy, eigen_test_depth.npy, eigen_test_crop.npy), the official nyu_depth_v2_labeled.mat "
+    "(MATLAB v7.3 with 'images' and 'depths'), or a Make3D folder (Test134/ + Gridlaserdata/, Train400Img/ + "
+    "Train400Depth/)"
+)
+
+
+def register_depth_format(name: str) -> Callable[[Callable[..., Dataset]], Callable[..., Dataset]]:
+    """Register a dataset class under a format name (usable as ``open_depth_dataset(..., format=name)``)."""
+
+    def deco(cls: Callable[..., Dataset]) -> Callable[..., Dataset]:
+        if name in DEPTH_FORMATS and DEPTH_FORMATS[name] is not cls:
+            raise ValueError(f"depth format {name!r} is already registered")
+        DEPTH_FORMATS[name] = cls
+        return cls
+
+    return deco
+
+
+for _name, _cls in (
+    ("nyu_data_zip", NYUDataZip),
+    ("nyu_test_zip", NYUTestZip),
+    ("nyu_labeled_mat", NYULabeledMat),
+    ("make3d", Make3DDataset),
+):
+    register_depth_format(_name)(_cls)
+
+
+def _sniff_zip(path: Path) -> str:
+    try:
+        with zipfile.ZipFile(path) as zf:
+            names = zf.namelist()
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as exc:
+        raise DataFormatError(f"{path}: not a readable zip archive (truncated or corrupt download?): {exc}") from None
+    bases = {n.rsplit("/", 1)[-1] for n in names}
+    if bases & {"nyu2_train.csv", "nyu2_test.csv"}:
+        return "nyu_data_zip"
+    if "eigen_test_rgb.npy" in bases:
+        return "nyu_test_zip"
+    shown = ", ".join(repr(n) for n in names[:5]) or "nothing"
+    raise DataFormatError(
+        f"{path}: zip with an unknown layout (found {len(names)} members: {shown}{', ...' if len(names) > 5 else ''}); "
+        f"expected {_EXPECTED}"
+    )
+
+
+def detect_depth_format(path: str | os.PathLike) -> str:
+    """The format name of ``path`` (a key of :data:`DEPTH_FORMATS`), judged by content, not file name."""
+    path = Path(path)
+    if not path.exists():
+        raise DataFormatError(f"{path}: no such file or directory (expected {_EXPECTED})")
+    if path.is_dir():
+        if is_make3d_root(path):
+            return "make3d"
+        entries = sorted(p.name for p in path.iterdir())[:8]
+        raise DataFormatError(f"{path}: directory is not a Make3D folder (found {entries}); expected {_EXPECTED}")
+    with open(path, "rb") as fh:
+        head = fh.read(1024)
+    if head[:4] in (b"PK\x03\x04", b"PK\x05\x06") or zipfile.is_zipfile(path):
+        return _sniff_zip(path)
+    import h5py
+
+    if h5py.is_hdf5(str(path)):
+        return "nyu_labeled_mat"
+    if head.startswith(b"MATLAB 5.0 MAT-file"):
+        raise DataFormatError(
+            f"{path}: a MATLAB v5 file; the NYU labeled .mat is v7.3 (HDF5). If this is splits.mat, pass the "
+            "labeled .mat as the data and this file as splits="
+        )
+    if path.suffix.lower() == ".zip":
+        raise DataFormatError(f"{path}: not a readable zip archive (truncated or corrupt download?)")
+    raise DataFormatError(f"{path}: unrecognised file ({head[:16]!r}...); expected {_EXPECTED}")
+
+
+def open_depth_dataset(
+    path: str | os.PathLike,
+    split: str = "train",
+    load_depth: bool = True,
+    *,
+    format: str | None = None,  # noqa: A002 - mirrors the CLI flag
+    **kwargs: Any,
+) -> Dataset:
+    """Open ``path`` as a depth dataset of sample dicts (see ``sample.md``).
+
+    Args:
+        path: an NYU file or a Make3D folder (see the module table).
+        split: ``"train"`` or ``"test"`` (``"all"`` too for the labeled .mat).
+            ``nyu_test.zip`` only has ``"test"``.
+        load_depth: ``False`` returns RGB-only samples for pretraining.
+        format: skip detection and use this registered format.
+        **kwargs: passed to the dataset class (e.g. ``splits=`` for the
+            labeled .mat, ``max_depth=``).
+    """
+    name = format if format is not None else detect_depth_format(path)
+    if name not in DEPTH_FORMATS:
+        raise DataFormatError(f"unknown depth data format {name!r}; known: {sorted(DEPTH_FORMATS)}")
+    cls = DEPTH_FORMATS[name]
+    accepted = set(inspect.signature(cls).parameters)
+    unknown = sorted(set(kwargs) - accepted)
+    if unknown:  # e.g. splits= given for a zip: say so instead of a TypeError from deep inside
+        raise DataFormatError(f"{path}: the {name} format does not take option(s) {unknown}; it takes {sorted(accepted)}")
+    return cls(path, split=split, load_depth=load_depth, **kwargs)

@@ -1,0 +1,184 @@
+"""Fine-tuning augmentation and to-tensor conversion for depth samples.
+
+Input: the sample dict of every depth dataset (``rgb`` uint8 HxWx3, ``depth``
+float32 HxW metres, ``mask`` bool HxW, ``name``). Output: ``image`` float32
+3xHxW in [0, 1] (not mean/std normalized: the depth model normalizes with its
+encoder's statistics), ``depth`` float32 1xHxW, ``mask`` bool 1xHxW, ``name``.
+
+Augmentation as in the paper / DenseDepth: horizontal flip (p = 0.5, applied to
+rgb, depth and mask together) and an RGB channel swap (p = 0.5, a random
+non-identity permutation of the three channels; depth untouched).
+
+Example::
+
+    >>> import numpy as np
+    >>> from grmc_plugin.data.transforms_depth import DepthTrainTransform
+    >>> s = {"rgb": np.zeros((48, 64, 3), np.uint8), "depth": np.ones((48, 64), np.float32),
+    ...      "mask": np.ones((48, 64), bool), "name": "a"}
+    >>> out = DepthTrainTransform(size=(24, 32), seed=0)(s)
+    >>> tuple(out["image"].shape), tuple(out["depth"].shape), out["mask"].dtype
+    ((3, 24, 32), (1, 24, 32), torch.bool)
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from grmc_plugin.errors import ConfigError, DataFormatError
+
+__all__ = ["DepthTrainTransform", "DepthEvalTransform", "resize_sample", "sample_to_tensors", "CHANNEL_PERMUTATIONS"]
+
+#: The non-identity orderings of R, G, B (a "swap" that keeps RGB would be a no-op).
+CHANNEL_PERMUTATIONS: tuple[tuple[int, int, int], ...] = ((0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0))
+
+
+def _check_size(size: Sequence[int] | None) -> tuple[int, int] | None:
+    if size is None:
+        return None
+    try:
+        h, w = (int(v) for v in size)
+    except (TypeError, ValueError):
+        raise ConfigError(f"size must be (height, width) or None, got {size!r}") from None
+    if h < 1 or w < 1:
+        raise ConfigError(f"size must be positive (height, width), got {size!r}")
+    return h, w
+
+
+def resize_sample(sample: dict[str, Any], size: Sequence[int]) -> dict[str, Any]:
+    """Resize to ``size = (H, W)``: bilinear for rgb, nearest for depth and mask (no invented depths)."""
+    import cv2
+
+    h, w = _check_size(size)  # type: ignore[misc]
+    out = dict(sample)
+    rgb = sample["rgb"]
+    if rgb.shape[:2] != (h, w):
+        out["rgb"] = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_LINEAR)
+    for key in ("depth", "mask"):
+        if key in sample and sample[key].shape[:2] != (h, w):
+            src = sample[key]
+            arr = cv2.resize(src.astype(np.uint8) if src.dtype == bool else src, (w, h), interpolation=cv2.INTER_NEAREST)
+            out[key] = arr.astype(bool) if src.dtype == bool else arr
+    return out
+
+
+def sample_to_tensors(sample: dict[str, Any]) -> dict[str, Any]:
+    """Sample dict -> tensor dict (see the module docstring); ``depth``/``mask`` only if present."""
+    rgb = sample["rgb"]
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise DataFormatError(f"sample {sample.get('name')!r}: rgb must be uint8 HxWx3, got {rgb.dtype} {rgb.shape}")
+    out: dict[str, Any] = {
+        "image": torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1))).float().div_(255.0),
+        "name": sample.get("name", ""),
+    }
+    if "depth" in sample:
+        depth = np.asarray(sample["depth"], dtype=np.float32)
+        mask = sample.get("mask")
+        if mask is None:
+            mask = np.isfinite(depth) & (depth > 0)
+        if depth.shape != rgb.shape[:2] or mask.shape != rgb.shape[:2]:
+            raise DataFormatError(
+                f"sample {sample.get('name')!r}: depth {depth.shape} / mask {mask.shape} do not match rgb {rgb.shape[:2]}; "
+                "pass size= to the transform to resize them together"
+            )
+        out["depth"] = torch.from_numpy(np.ascontiguousarray(depth))[None]
+        out["mask"] = torch.from_numpy(np.ascontiguousarray(mask, dtype=bool))[None]
+    return out
+
+
+class DepthEvalTransform:
+    """Optional resize to ``size = (H, W)``, then to tensors; no randomness.
+
+    Example::
+
+        >>> import numpy as np
+        >>> s = {"rgb": np.full((4, 6, 3), 255, np.uint8), "name": "x"}
+        >>> float(DepthEvalTransform()(s)["image"].max())
+        1.0
+    """
+
+    def __init__(self, size: Sequence[int] | None = None) -> None:
+        self.size = _check_size(size)
+
+    def __call__(self, sample: dict[str, Any]) -> dict[str, Any]:
+        if self.size is not None:
+            sample = resize_sample(sample, self.size)
+        return sample_to_tensors(sample)
+
+    def __repr__(self) -> str:
+        return f"DepthEvalTransform(size={self.size})"
+
+
+class DepthTrainTransform:
+    """Resize (optional), horizontal flip and RGB channel swap, then to tensors.
+
+    Args:
+        size: ``(H, W)`` to resize every sample to (e.g. Make3D or a folder of
+            mixed sizes); ``None`` keeps the native size (NYU: 480 x 640).
+        hflip_p: probability of flipping rgb, depth and mask left-right together.
+        channel_swap_p: probability of permuting the RGB channels (depth untouched).
+        seed: ``None`` draws from torch's global RNG, which DataLoader seeds
+            differently in every worker; an int gives a reproducible stream,
+            offset by the worker id so workers do not repeat each other.
+
+    Example::
+
+        >>> import numpy as np
+        >>> t = DepthTrainTransform(hflip_p=1.0, channel_swap_p=0.0)
+        >>> s = {"rgb": np.arange(6, dtype=np.uint8).reshape(1, 2, 3), "depth": np.array([[1., 2.]], np.float32),
+        ...      "mask": np.ones((1, 2), bool), "name": "x"}
+        >>> t(s)["depth"].tolist()
+        [[[2.0, 1.0]]]
+    """
+
+    def __init__(
+        self,
+        size: Sequence[int] | None = None,
+        hflip_p: float = 0.5,
+        channel_swap_p: float = 0.5,
+        seed: int | None = None,
+    ) -> None:
+        for name, p in (("hflip_p", hflip_p), ("channel_swap_p", channel_swap_p)):
+            if not 0.0 <= float(p) <= 1.0:
+                raise ConfigError(f"{name} must be a probability in [0, 1], got {p!r}")
+        self.size = _check_size(size)
+        self.hflip_p = float(hflip_p)
+        self.channel_swap_p = float(channel_swap_p)
+        self.seed = seed
+        self._gen: torch.Generator | None = None
+        self._gen_key: tuple[int, int] | None = None
+
+    def _generator(self) -> torch.Generator | None:
+        if self.seed is None:
+            return None
+        info = torch.utils.data.get_worker_info()
+        key = (os.getpid(), info.id if info is not None else -1)
+        if self._gen is None or self._gen_key != key:
+            # A forked worker inherits the parent's generator state; re-seed per worker instead.
+            self._gen = torch.Generator().manual_seed(int(self.seed) + 1_000_003 * (key[1] + 1))
+            self._gen_key = key
+        return self._gen
+
+    def __call__(self, sample: dict[str, Any]) -> dict[str, Any]:
+        if self.size is not None:
+            sample = resize_sample(sample, self.size)
+        gen = self._generator()
+        draws = torch.rand(3, generator=gen)
+        out = dict(sample)
+        if draws[0].item() < self.hflip_p:
+            for key in ("rgb", "depth", "mask"):
+                if key in out:
+                    out[key] = np.ascontiguousarray(out[key][:, ::-1])
+        if draws[1].item() < self.channel_swap_p:
+            perm = CHANNEL_PERMUTATIONS[min(int(draws[2].item() * len(CHANNEL_PERMUTATIONS)), len(CHANNEL_PERMUTATIONS) - 1)]
+            out["rgb"] = np.ascontiguousarray(out["rgb"][:, :, list(perm)])
+        return sample_to_tensors(out)
+
+    def __repr__(self) -> str:
+        return (
+            f"DepthTrainTransform(size={self.size}, hflip_p={self.hflip_p}, "
+            f"channel_swap_p={self.channel_swap_p}, seed={self.seed})"
+        )
