@@ -93,7 +93,8 @@ def cmd_pretrain(args: argparse.Namespace) -> int:
     result = pretrain(cfg, resume=args.resume)
     if "encoder" in result:
         print(f"exported encoder: {result['encoder']} (timm local-dir: {result['encoder_dir']})")
-        print(f"last checkpoint:  {result['last_checkpoint']}")
+        if "last_checkpoint" in result:
+            print(f"last checkpoint:  {result['last_checkpoint']}")
         if result.get("skipped_images"):
             print(f"skipped {len(result['skipped_images'])} unreadable image(s); list in {result['run_dir']}/result.json")
     return 0

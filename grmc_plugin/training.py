@@ -186,6 +186,7 @@ def pretrain(cfg: PretrainConfig, resume: str | None = None) -> dict[str, Any]:
         synthetic_images=cfg.data.synthetic_images,
         size=method.input_size,
     )
+    dataset = method.prepare_dataset(dataset, seed=cfg.trainer.seed)
     global_batch = method.batch_size * cfg.trainer.devices
     if len(dataset) < global_batch:
         raise DataFormatError(
@@ -209,7 +210,8 @@ def pretrain(cfg: PretrainConfig, resume: str | None = None) -> dict[str, Any]:
         run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(run_dir / "config.yaml", yaml.safe_dump(cfg.to_dict(), sort_keys=False).encode())
         atomic_write_json(run_dir / "environment.json", _environment(cfg))
-    trainer.fit(method, train_dataloaders=loader, ckpt_path=ckpt_path)
+    if method.requires_training:
+        trainer.fit(method, train_dataloaders=loader, ckpt_path=ckpt_path)
     result: dict[str, Any] = {"run_dir": str(run_dir), "global_step": int(trainer.global_step)}
     if trainer.is_global_zero:
         describe = getattr(dataset, "describe", None)
@@ -221,7 +223,8 @@ def pretrain(cfg: PretrainConfig, resume: str | None = None) -> dict[str, Any]:
         }
         result["encoder"] = str(method.export(run_dir / "encoder.safetensors", meta))
         result["encoder_dir"] = str(method.export(run_dir / "encoder", meta))
-        result["last_checkpoint"] = str(run_dir / "checkpoints" / "last.ckpt")
+        if method.requires_training:
+            result["last_checkpoint"] = str(run_dir / "checkpoints" / "last.ckpt")
         result["metrics"] = {k: float(v) for k, v in trainer.callback_metrics.items() if v.numel() == 1}
         skipped = sorted(getattr(dataset, "bad_files", []) or [])
         result["skipped_images"] = skipped

@@ -121,9 +121,21 @@ class PretrainMethod(pl.LightningModule):
         """The encoder that is exported and initializes the depth network."""
         return self.backbone
 
+    #: False for initializations that need no training (``random``, ``imagenet``):
+    #: ``grmc pretrain`` then exports the encoder without running the Trainer.
+    requires_training: bool = True
+
     def collate_fn(self) -> Callable[[list[Any]], Any]:
         """The DataLoader collate function that builds this method's batches from raw images."""
         raise NotImplementedError
+
+    def prepare_dataset(self, dataset: Any, seed: int = 0) -> Any:
+        """Adapt the unlabeled dataset before the DataLoader is built (identity by default).
+
+        A method that needs more than the image (e.g. Exemplar's surrogate
+        class index) wraps or subsamples the dataset here.
+        """
+        return dataset
 
     # ---------------------------------------------------------------- optimizer
     def configure_optimizers(self):
