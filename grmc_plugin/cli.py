@@ -3,6 +3,9 @@
     grmc pretrain --data DIR --arch resnet50 --max-steps 1000
     grmc pretrain --config examples/configs/grmc_resnet50_nyu.yaml --resume auto
     grmc export --checkpoint runs/grmc/checkpoints/last.ckpt --out encoder.safetensors
+    grmc finetune --encoder runs/grmc/encoder.safetensors --head densedepth --data nyu_data.zip --label-fraction 0.01
+    grmc evaluate --model runs/finetune/checkpoints/last.ckpt --data nyu_test.zip
+    grmc predict --model runs/finetune/checkpoints/last.ckpt photo.jpg
     grmc methods
 """
 
@@ -118,6 +121,141 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_finetune(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "finetune",
+        help="fine-tune a depth network (DenseDepth or FCRN head) from an encoder initialization",
+        description="Precedence: defaults < --config YAML < explicit flags < --set overrides.",
+    )
+    p.add_argument("--config", help="YAML config (sections: model, data, trainer)")
+    p.add_argument("--encoder", help="random | imagenet:FILE | exported encoder file or directory")
+    p.add_argument("--arch", help="timm encoder for random / imagenet: (an export carries its own)")
+    p.add_argument("--head", help="depth head: densedepth | fcrn (or a registered head)")
+    p.add_argument("--data", help="NYU Depth v2 file (nyu_data.zip, nyu_depth_v2_labeled.mat); default: synthetic")
+    fraction = p.add_mutually_exclusive_group()
+    fraction.add_argument("--label-fraction", type=float, help="use this fraction (0, 1] of the labeled training set")
+    fraction.add_argument("--num-labels", type=int, help="use this many labeled training samples")
+    p.add_argument("--subset-seed", type=int, help="seed of the (nested) labeled subset")
+    p.add_argument("--input-size", nargs=2, type=int, metavar=("H", "W"), help="resize samples (default: native)")
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--lr", type=float)
+    _add_trainer_flags(p)
+    p.set_defaults(func=cmd_finetune)
+
+
+def _add_trainer_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--epochs", type=int, dest="max_epochs", help="maximum epochs")
+    p.add_argument("--max-steps", type=int, help="stop after this many optimizer steps")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="where to train (default auto)")
+    p.add_argument("--devices", type=int, help="number of devices/processes (>1 uses Lightning DDP)")
+    p.add_argument("--precision", help="Lightning precision: 32-true, 16-mixed, bf16-mixed")
+    p.add_argument("--num-workers", type=int, help="DataLoader worker processes")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--run-dir", help="where checkpoints and logs go")
+    p.add_argument("--resume", nargs="?", const="auto", help="resume from PATH, or from RUN_DIR/checkpoints/last.ckpt")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override any config key")
+    p.add_argument("--no-progress", action="store_true", help="disable the progress bar")
+    p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+
+
+def _apply_trainer_flags(args: argparse.Namespace, trainer: dict[str, Any]) -> None:
+    for flag in ("max_epochs", "max_steps", "device", "devices", "precision", "seed", "run_dir"):
+        if getattr(args, flag, None) is not None:
+            trainer[flag] = getattr(args, flag)
+    if getattr(args, "no_progress", False):
+        trainer["progress_bar"] = False
+
+
+def resolve_finetune_config(args: argparse.Namespace):
+    from grmc_plugin.config import FinetuneConfig, apply_overrides, load_yaml
+
+    raw: dict[str, Any] = load_yaml(args.config) if args.config else {}
+    raw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in raw.items()}
+    model = raw.setdefault("model", {}) or {}
+    data = raw.setdefault("data", {}) or {}
+    trainer = raw.setdefault("trainer", {}) or {}
+    raw["model"], raw["data"], raw["trainer"] = model, data, trainer
+    for flag in ("encoder", "arch", "head", "lr"):
+        if getattr(args, flag) is not None:
+            model[flag] = getattr(args, flag)
+    for flag in ("label_fraction", "num_labels", "subset_seed", "batch_size", "num_workers"):
+        if getattr(args, flag) is not None:
+            data[flag] = getattr(args, flag)
+    if args.data is not None:
+        data["path"] = args.data
+    if args.input_size is not None:
+        data["input_size"] = list(args.input_size)
+    _apply_trainer_flags(args, trainer)
+    raw = apply_overrides(raw, args.set)
+    return FinetuneConfig.from_dict(raw, source=args.config or "command line")
+
+
+def cmd_finetune(args: argparse.Namespace) -> int:
+    import yaml
+
+    cfg = resolve_finetune_config(args)
+    if args.print_config:
+        print(yaml.safe_dump(cfg.to_dict(), sort_keys=False), end="")
+        return 0
+    from grmc_plugin.finetuning import finetune
+
+    result = finetune(cfg, resume=args.resume)
+    print(f"fine-tuned {result['arch']} on {result['num_labeled']} of {result['num_train_available']} labeled samples")
+    print(f"checkpoint: {result['checkpoint']}")
+    return 0
+
+
+def _add_evaluate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("evaluate", help="evaluate a fine-tuned depth checkpoint (prints the paper's table row)")
+    p.add_argument("--model", required=True, help="checkpoint written by grmc finetune (RUN/checkpoints/last.ckpt)")
+    p.add_argument("--data", help="nyu_test.zip, nyu_data.zip, nyu_depth_v2_labeled.mat or a Make3D folder; default: synthetic")
+    p.add_argument("--protocol", choices=["auto", "nyu", "make3d"], default="auto")
+    p.add_argument("--no-flip", action="store_true", help="disable flip test-time augmentation")
+    p.add_argument("--no-eigen-crop", action="store_true", help="score the whole NYU image")
+    p.add_argument("--pooled", action="store_true", help="pool pixels over all images (DenseDepth's convention)")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
+    p.add_argument("--limit", type=int, help="evaluate only the first N test images")
+    p.add_argument("--out", help="directory for metrics.json / metrics.csv / per_image.csv (default: next to the model)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_evaluate)
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from grmc_plugin.finetuning import evaluate_checkpoint, write_metrics
+    from grmc_plugin.metrics import MAKE3D_TABLE_ROW, PAPER_TABLE_ROW, format_table_row
+
+    result = evaluate_checkpoint(
+        args.model, args.data, protocol=args.protocol, flip_tta=not args.no_flip, eigen_crop=not args.no_eigen_crop,
+        mode="pooled" if args.pooled else "per_image", device=args.device, progress=not args.no_progress,
+        limit=args.limit,
+    )
+    columns = MAKE3D_TABLE_ROW if result["protocol"] == "make3d" else PAPER_TABLE_ROW
+    print(" | ".join(f"{c:>5s}" for c in columns))
+    print(format_table_row(result, columns))
+    out = Path(args.out) if args.out else Path(args.model).resolve().parent.parent / f"eval_{result['protocol']}"
+    paths = write_metrics(result, out)
+    print(f"{result['num_scored']} of {result['num_images']} images scored; metrics written to {paths['json']} and {paths['csv']}")
+    return 0
+
+
+def _add_predict(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("predict", help="predict depth maps for images (16-bit PNG in mm + colourized PNG)")
+    p.add_argument("--model", required=True, help="checkpoint written by grmc finetune")
+    p.add_argument("images", nargs="+", help="image files")
+    p.add_argument("--out", default="predictions", help="output directory (default: predictions/)")
+    p.add_argument("--no-flip", action="store_true", help="disable flip test-time augmentation")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
+    p.set_defaults(func=cmd_predict)
+
+
+def cmd_predict(args: argparse.Namespace) -> int:
+    from grmc_plugin.finetuning import predict_images
+
+    for row in predict_images(args.model, args.images, args.out, flip_tta=not args.no_flip, device=args.device):
+        print(f"{row['image']}: {row['depth_png_mm']} ({row['min_m']:.2f}-{row['max_m']:.2f} m), {row['color_png']}")
+    return 0
+
+
 def _add_methods(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("methods", help="list registered pretraining methods")
     p.add_argument("--json", action="store_true")
@@ -145,6 +283,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     _add_pretrain(sub)
     _add_export(sub)
+    _add_finetune(sub)
+    _add_evaluate(sub)
+    _add_predict(sub)
     _add_methods(sub)
     return parser
 

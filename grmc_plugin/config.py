@@ -196,3 +196,91 @@ def apply_overrides(raw: Mapping[str, Any], overrides: list[str]) -> dict[str, A
             raise ConfigError(f"override {text!r}: section {section!r} is not a mapping")
         out[section][key] = value
     return out
+
+
+@dataclass
+class FinetuneDataConfig:
+    """Labeled data of a fine-tuning run.
+
+    path: an NYU Depth v2 file (``nyu_data.zip``, ``nyu_depth_v2_labeled.mat``)
+        or ``None`` for the embedded synthetic scenes (``synthetic_images`` of
+        ``synthetic_size``).
+    label_fraction / num_labels: a seeded, nested subset of the training set
+        (at most one of them; ``None`` for all labels).
+    input_size: resize every sample to [H, W]; ``None`` keeps the native size.
+    """
+
+    path: str | None = None
+    label_fraction: float | None = None
+    num_labels: int | None = None
+    subset_seed: int = 0
+    input_size: list[int] | None = None
+    batch_size: int = 4
+    num_workers: int = 2
+    hflip_p: float = 0.5
+    channel_swap_p: float = 0.5
+    synthetic_images: int = 1000
+    synthetic_size: list[int] = field(default_factory=lambda: [96, 128])
+
+    def validate(self) -> None:
+        if self.label_fraction is not None and self.num_labels is not None:
+            raise ConfigError("give either data.label_fraction or data.num_labels, not both")
+        if self.label_fraction is not None:
+            f = self.label_fraction
+            if isinstance(f, bool) or not isinstance(f, (int, float)) or not 0 < f <= 1:
+                hint = f" ({f} % is {f / 100:g})" if isinstance(f, (int, float)) and 1 < f <= 100 else ""
+                raise ConfigError(f"data.label_fraction must be in (0, 1], got {f!r}{hint}")
+        if self.num_labels is not None:
+            _pos_int("data.num_labels", self.num_labels)
+        _nonneg_int("data.subset_seed", self.subset_seed)
+        _pos_int("data.batch_size", self.batch_size)
+        _nonneg_int("data.num_workers", self.num_workers)
+        _pos_int("data.synthetic_images", self.synthetic_images)
+        for name in ("input_size", "synthetic_size"):
+            value = getattr(self, name)
+            if value is None and name == "input_size":
+                continue
+            if not isinstance(value, (list, tuple)) or len(value) != 2 or not all(isinstance(v, int) and v >= 16 for v in value):
+                raise ConfigError(f"data.{name} must be [H, W] with H, W >= 16, got {value!r}")
+        for name in ("hflip_p", "channel_swap_p"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ConfigError(f"data.{name} must be in [0, 1], got {getattr(self, name)!r}")
+
+
+FINETUNE_TRAINER_DEFAULTS = {"run_dir": "runs/finetune", "max_epochs": 20}
+
+
+@dataclass
+class FinetuneConfig:
+    """``grmc finetune`` config: ``model`` maps onto ``DepthModel(**model)``."""
+
+    model: dict[str, Any] = field(default_factory=dict)
+    data: FinetuneDataConfig = field(default_factory=FinetuneDataConfig)
+    trainer: TrainerConfig = field(default_factory=lambda: TrainerConfig(**FINETUNE_TRAINER_DEFAULTS))
+
+    SECTIONS = ("model", "data", "trainer")
+
+    @classmethod
+    def from_dict(cls, raw: Mapping[str, Any], source: str = "config") -> "FinetuneConfig":
+        import inspect
+
+        unknown = sorted(set(raw) - set(cls.SECTIONS))
+        if unknown:
+            raise ConfigError(f"{source}: unknown top-level key(s) {unknown}; valid keys: {', '.join(cls.SECTIONS)}")
+        from grmc_plugin.depth import DepthModel
+
+        model = dict(raw.get("model") or {})
+        valid = [n for n in inspect.signature(DepthModel.__init__).parameters if n != "self"]
+        bad = sorted(set(model) - set(valid))
+        if bad:
+            raise ConfigError(f"{source}: unknown key(s) {bad} in 'model'; valid keys: {', '.join(valid)}")
+        trainer = dict(FINETUNE_TRAINER_DEFAULTS)
+        trainer.update(raw.get("trainer") or {})
+        return cls(
+            model=model,
+            data=_build_dataclass(FinetuneDataConfig, raw.get("data"), "data", source),
+            trainer=_build_dataclass(TrainerConfig, trainer, "trainer", source),
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"model": dict(self.model), "data": dataclasses.asdict(self.data), "trainer": dataclasses.asdict(self.trainer)}

@@ -24,7 +24,7 @@ import yaml
 from lightning_fabric.plugins.io.torch_io import TorchCheckpointIO
 from torch.utils.data import DataLoader, Dataset
 
-from grmc_plugin.config import PretrainConfig
+from grmc_plugin.config import PretrainConfig, TrainerConfig
 from grmc_plugin.errors import CheckpointError, ConfigError, DataFormatError
 from grmc_plugin.io import atomic_write, atomic_write_bytes, atomic_write_json
 
@@ -87,11 +87,11 @@ def accelerator_for(device: str) -> str:
     return device  # "auto" or "cpu"
 
 
-def build_trainer(cfg: PretrainConfig, run_dir: Path, extra_callbacks: list[pl.Callback] | None = None) -> pl.Trainer:
+def build_trainer(t: TrainerConfig, run_dir: Path, extra_callbacks: list[pl.Callback] | None = None) -> pl.Trainer:
+    """The Lightning Trainer shared by pretraining and fine-tuning runs."""
     from pytorch_lightning.callbacks import ModelCheckpoint
     from pytorch_lightning.loggers import CSVLogger
 
-    t = cfg.trainer
     checkpoint = ModelCheckpoint(
         dirpath=run_dir / "checkpoints",
         save_last=True,
@@ -123,7 +123,8 @@ def build_trainer(cfg: PretrainConfig, run_dir: Path, extra_callbacks: list[pl.C
     )
 
 
-def _environment(cfg: PretrainConfig) -> dict[str, Any]:
+def environment(seed: int) -> dict[str, Any]:
+    """Versions, platform, seed and command line, for a run directory's environment.json."""
     import cv2
     import lightly
     import numpy
@@ -142,7 +143,7 @@ def _environment(cfg: PretrainConfig) -> dict[str, Any]:
         "numpy": numpy.__version__,
         "platform": platform.platform(),
         "cuda": torch.version.cuda if torch.cuda.is_available() else None,
-        "seed": cfg.trainer.seed,
+        "seed": seed,
         "argv": sys.argv,
     }
 
@@ -205,11 +206,11 @@ def pretrain(cfg: PretrainConfig, resume: str | None = None) -> dict[str, Any]:
         pin_memory=torch.cuda.is_available() and cfg.trainer.device != "cpu",
         generator=generator,
     )
-    trainer = build_trainer(cfg, run_dir)
+    trainer = build_trainer(cfg.trainer, run_dir)
     if trainer.is_global_zero:
         run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(run_dir / "config.yaml", yaml.safe_dump(cfg.to_dict(), sort_keys=False).encode())
-        atomic_write_json(run_dir / "environment.json", _environment(cfg))
+        atomic_write_json(run_dir / "environment.json", environment(cfg.trainer.seed))
     if method.requires_training:
         trainer.fit(method, train_dataloaders=loader, ckpt_path=ckpt_path)
     result: dict[str, Any] = {"run_dir": str(run_dir), "global_step": int(trainer.global_step)}

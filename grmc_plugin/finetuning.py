@@ -1,0 +1,256 @@
+"""Fine-tuning, evaluation and prediction runs (``grmc finetune / evaluate / predict``).
+
+A fine-tuning run directory holds::
+
+    config.yaml, environment.json     resolved config, versions and seed
+    labeled_subset.txt                the labeled samples used (with --label-fraction / --num-labels)
+    checkpoints/last.ckpt             the DepthModel (``grmc evaluate --model`` takes it)
+    logs/version_N/metrics.csv        Lightning CSV logs
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import pytorch_lightning as pl
+import torch
+import yaml
+from torch.utils.data import DataLoader, Dataset
+
+from grmc_plugin.config import FinetuneConfig
+from grmc_plugin.errors import CheckpointError, DataFormatError
+from grmc_plugin.io import atomic_write, atomic_write_bytes, atomic_write_json
+
+__all__ = [
+    "TransformedDataset",
+    "open_labeled",
+    "finetune",
+    "load_depth_model",
+    "evaluate_checkpoint",
+    "predict_images",
+    "write_metrics",
+]
+
+
+class TransformedDataset(Dataset):
+    """Apply a sample transform lazily (keeps ``names`` for bookkeeping)."""
+
+    def __init__(self, dataset: Any, transform: Any) -> None:
+        self.dataset, self.transform = dataset, transform
+        self.names = getattr(dataset, "names", None)
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, index: int) -> Any:
+        return self.transform(self.dataset[index])
+
+
+def open_labeled(path: str | None, split: str, *, synthetic_images: int = 1000, synthetic_size: Sequence[int] = (96, 128)):
+    """A labeled depth dataset: an NYU / Make3D file, or the synthetic scenes when ``path`` is None."""
+    if path is None:
+        from grmc_plugin.data.synthetic import SyntheticRGBD
+
+        return SyntheticRGBD(num_images=synthetic_images, size=tuple(synthetic_size), split=split)
+    from grmc_plugin.data.depth_datasets import open_depth_dataset
+
+    return open_depth_dataset(path, split=split)
+
+
+def _describe(dataset: Any) -> str:
+    describe = getattr(dataset, "describe", None)
+    return describe() if callable(describe) else repr(dataset)
+
+
+def finetune(cfg: FinetuneConfig, resume: str | None = None) -> dict[str, Any]:
+    """Fine-tune a depth network; returns paths and the number of labeled samples used."""
+    from grmc_plugin.data.labels import labeled_subset, read_subset_file, subset_from_names
+    from grmc_plugin.data.transforms_depth import DepthTrainTransform
+    from grmc_plugin.depth import DepthModel
+    from grmc_plugin.training import build_trainer, environment, resolve_resume
+
+    d = cfg.data
+    run_dir = Path(cfg.trainer.run_dir)
+    ckpt_path = resolve_resume(resume, run_dir)
+    pl.seed_everything(cfg.trainer.seed, workers=True, verbose=False)
+    base = open_labeled(d.path, "train", synthetic_images=d.synthetic_images, synthetic_size=d.synthetic_size)
+    subset_file = run_dir / "labeled_subset.txt"
+    if ckpt_path and subset_file.is_file():
+        # A resumed run must train on exactly the samples it started with.
+        labeled = subset_from_names(base, read_subset_file(subset_file), source=str(subset_file))
+    elif d.label_fraction is not None or d.num_labels is not None:
+        labeled = labeled_subset(base, fraction=d.label_fraction, num_labels=d.num_labels, seed=d.subset_seed)
+    else:
+        labeled = base
+    transform = DepthTrainTransform(size=d.input_size, hflip_p=d.hflip_p, channel_swap_p=d.channel_swap_p)
+    loader = DataLoader(
+        TransformedDataset(labeled, transform),
+        batch_size=min(d.batch_size, len(labeled)),
+        shuffle=True,
+        drop_last=False,
+        num_workers=d.num_workers,
+        persistent_workers=d.num_workers > 0,
+        generator=torch.Generator().manual_seed(cfg.trainer.seed),
+    )
+    model = DepthModel(**cfg.model)
+    trainer = build_trainer(cfg.trainer, run_dir)
+    if trainer.is_global_zero:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(run_dir / "config.yaml", yaml.safe_dump(cfg.to_dict(), sort_keys=False).encode())
+        atomic_write_json(run_dir / "environment.json", environment(cfg.trainer.seed))
+        if labeled is not base:
+            labeled.write(subset_file)
+    trainer.fit(model, train_dataloaders=loader, ckpt_path=ckpt_path)
+    result = {
+        "run_dir": str(run_dir),
+        "checkpoint": str(run_dir / "checkpoints" / "last.ckpt"),
+        "num_labeled": len(labeled),
+        "num_train_available": len(base),
+        "dataset": _describe(base),
+        "global_step": int(trainer.global_step),
+        "arch": model.arch,
+        "encoder": cfg.model.get("encoder", "random"),
+    }
+    if trainer.is_global_zero:
+        atomic_write_json(run_dir / "result.json", result)
+    return result
+
+
+def load_depth_model(path: str | os.PathLike, map_location: str = "cpu"):
+    """A fine-tuned ``DepthModel`` from its checkpoint (``weights_only=True``: nothing is unpickled)."""
+    from grmc_plugin.depth import DepthModel
+    from grmc_plugin.training import load_checkpoint
+
+    ckpt = load_checkpoint(path, map_location=map_location)  # safe read + clear error for foreign files
+    hp = ckpt.get("hyper_parameters")
+    if not isinstance(hp, dict) or "head" not in hp or "state_dict" not in ckpt:
+        raise CheckpointError(f"{path}: not a grmc_plugin depth checkpoint (written by `grmc finetune`)")
+    model = DepthModel(**hp)
+    missing, unexpected = model.load_state_dict(ckpt["state_dict"], strict=False)
+    if missing or unexpected:
+        raise CheckpointError(f"{path}: weights do not fit DepthModel({hp.get('head')}, {hp.get('arch')}): "
+                              f"{len(missing)} missing, {len(unexpected)} unexpected keys")
+    model.eval()
+    return model
+
+
+def _device(name: str) -> str:
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name == "cuda" and not torch.cuda.is_available():
+        from grmc_plugin.errors import ConfigError
+
+        raise ConfigError("--device cuda was requested but torch sees no CUDA device")
+    return name
+
+
+def evaluate_checkpoint(
+    model_path: str | os.PathLike,
+    data: str | None,
+    *,
+    protocol: str = "auto",
+    flip_tta: bool = True,
+    eigen_crop: bool = True,
+    mode: str = "per_image",
+    device: str = "auto",
+    progress: bool = True,
+    synthetic_images: int = 200,
+    synthetic_size: Sequence[int] = (96, 128),
+    limit: int | None = None,
+) -> dict[str, Any]:
+    """Evaluate a fine-tuned checkpoint on a test set (NYU test file, Make3D folder or synthetic)."""
+    from grmc_plugin.metrics import evaluate
+
+    model = load_depth_model(model_path)
+    dataset = open_labeled(data, "test", synthetic_images=synthetic_images, synthetic_size=synthetic_size)
+    if protocol == "auto":
+        from grmc_plugin.data.make3d import Make3DDataset
+
+        protocol = "make3d" if isinstance(dataset, Make3DDataset) else "nyu"
+    if limit is not None:
+        from grmc_plugin.data.labels import LabeledSubset
+
+        dataset = LabeledSubset(dataset, list(range(min(limit, len(dataset)))))
+    result = evaluate(model, dataset, protocol=protocol, flip_tta=flip_tta, eigen_crop=eigen_crop, mode=mode,
+                      device=_device(device), progress=progress)
+    result["model"] = str(model_path)
+    result["data"] = _describe(dataset)
+    result["protocol"] = protocol
+    return result
+
+
+def write_metrics(result: dict[str, Any], out_dir: str | os.PathLike) -> dict[str, Path]:
+    """``metrics.json`` (everything), ``metrics.csv`` (one row) and ``per_image.csv``."""
+    from grmc_plugin.metrics import METRIC_NAMES
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {"json": atomic_write_json(out / "metrics.json", result)}
+
+    def write_csv(path: Path, rows: list[dict[str, Any]], columns: list[str]) -> Path:
+        def writer(tmp: Path) -> None:
+            with open(tmp, "w", newline="") as fh:
+                w = csv.DictWriter(fh, fieldnames=columns, extrasaction="ignore")
+                w.writeheader()
+                w.writerows(rows)
+
+        return atomic_write(path, writer)
+
+    summary = {k: result.get(k) for k in ("model", "data", "protocol", "num_images", "num_scored", *METRIC_NAMES)}
+    paths["csv"] = write_csv(out / "metrics.csv", [summary], list(summary))
+    per_image = result.get("per_image") or []
+    paths["per_image"] = write_csv(out / "per_image.csv", per_image, ["name", "num_pixels", *METRIC_NAMES])
+    return paths
+
+
+def colorize_depth(depth: np.ndarray, vmin: float | None = None, vmax: float | None = None) -> np.ndarray:
+    """A depth map as an RGB uint8 image (near = bright), using OpenCV's magma colormap."""
+    import cv2
+
+    finite = np.isfinite(depth) & (depth > 0)
+    lo = float(np.percentile(depth[finite], 1)) if vmin is None and finite.any() else (vmin or 0.0)
+    hi = float(np.percentile(depth[finite], 99)) if vmax is None and finite.any() else (vmax or 1.0)
+    scaled = np.clip((hi - depth) / max(hi - lo, 1e-6), 0, 1)
+    color = cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_MAGMA)
+    color[~finite] = 0
+    return cv2.cvtColor(color, cv2.COLOR_BGR2RGB)
+
+
+def predict_images(model_path: str | os.PathLike, images: Sequence[str], out_dir: str | os.PathLike, *,
+                   flip_tta: bool = True, device: str = "auto") -> list[dict[str, str]]:
+    """Write ``<stem>_depth.png`` (16-bit, millimetres) and ``<stem>_depth_color.png`` per image."""
+    import cv2
+
+    from grmc_plugin.data.folder import load_rgb
+    from grmc_plugin.depth import predict_depth
+
+    model = load_depth_model(model_path).to(_device(device))
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for image in images:
+        path = Path(image)
+        if not path.is_file():
+            raise DataFormatError(f"{path}: no such image file")
+        rgb = np.asarray(load_rgb(path))
+        depth = predict_depth(model, rgb, flip_tta=flip_tta)
+        mm = np.clip(np.rint(depth * 1000.0), 0, 65535).astype(np.uint16)
+        raw_path, color_path = out / f"{path.stem}_depth.png", out / f"{path.stem}_depth_color.png"
+        _write_png(raw_path, mm)
+        _write_png(color_path, cv2.cvtColor(colorize_depth(depth), cv2.COLOR_RGB2BGR))
+        written.append({"image": str(path), "depth_png_mm": str(raw_path), "color_png": str(color_path),
+                        "min_m": float(depth.min()), "max_m": float(depth.max())})
+    return written
+
+
+def _write_png(path: Path, array: np.ndarray) -> None:
+    import cv2
+
+    ok, buf = cv2.imencode(".png", array)
+    if not ok:  # pragma: no cover - OpenCV encodes uint8/uint16 PNGs
+        raise RuntimeError(f"could not encode {path}")
+    atomic_write_bytes(path, buf.tobytes())
