@@ -99,7 +99,8 @@ def cmd_pretrain(args: argparse.Namespace) -> int:
         if "last_checkpoint" in result:
             print(f"last checkpoint:  {result['last_checkpoint']}")
         if result.get("skipped_images"):
-            print(f"skipped {len(result['skipped_images'])} unreadable image(s); list in {result['run_dir']}/result.json")
+            print(f"skipped {len(result['skipped_images'])} unreadable image(s), listed with the reason in "
+                  f"{result['run_dir']}/skipped_images.tsv")
     return 0
 
 

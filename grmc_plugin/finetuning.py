@@ -19,7 +19,7 @@ import numpy as np
 import pytorch_lightning as pl
 import torch
 import yaml
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import Dataset
 
 from grmc_plugin.config import FinetuneConfig
 from grmc_plugin.errors import CheckpointError, DataFormatError
@@ -71,7 +71,7 @@ def finetune(cfg: FinetuneConfig, resume: str | None = None) -> dict[str, Any]:
     from grmc_plugin.data.labels import labeled_subset, read_subset_file, subset_from_names
     from grmc_plugin.data.transforms_depth import DepthTrainTransform
     from grmc_plugin.depth import DepthModel
-    from grmc_plugin.training import build_trainer, environment, resolve_resume
+    from grmc_plugin.training import RunStateCallback, build_trainer, environment, resolve_resume, resumable_loader
 
     d = cfg.data
     run_dir = Path(cfg.trainer.run_dir)
@@ -87,17 +87,15 @@ def finetune(cfg: FinetuneConfig, resume: str | None = None) -> dict[str, Any]:
     else:
         labeled = base
     transform = DepthTrainTransform(size=d.input_size, hflip_p=d.hflip_p, channel_swap_p=d.channel_swap_p)
-    loader = DataLoader(
+    loader, sampler = resumable_loader(
         TransformedDataset(labeled, transform),
         batch_size=min(d.batch_size, len(labeled)),
-        shuffle=True,
-        drop_last=False,
+        seed=cfg.trainer.seed,
         num_workers=d.num_workers,
-        persistent_workers=d.num_workers > 0,
-        generator=torch.Generator().manual_seed(cfg.trainer.seed),
+        drop_last=False,
     )
     model = DepthModel(**cfg.model)
-    trainer = build_trainer(cfg.trainer, run_dir)
+    trainer = build_trainer(cfg.trainer, run_dir, [RunStateCallback(sampler)])
     if trainer.is_global_zero:
         run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(run_dir / "config.yaml", yaml.safe_dump(cfg.to_dict(), sort_keys=False).encode())

@@ -25,7 +25,7 @@ from lightning_fabric.plugins.io.torch_io import TorchCheckpointIO
 from torch.utils.data import DataLoader, Dataset
 
 from grmc_plugin.config import PretrainConfig, TrainerConfig
-from grmc_plugin.errors import CheckpointError, ConfigError, DataFormatError
+from grmc_plugin.errors import CheckpointError, ConfigError, DataFormatError, GrmcError
 from grmc_plugin.io import atomic_write, atomic_write_bytes, atomic_write_json
 
 __all__ = ["AtomicCheckpointIO", "open_unlabeled", "build_trainer", "pretrain", "load_checkpoint", "accelerator_for"]
@@ -59,7 +59,14 @@ def load_checkpoint(path: str | os.PathLike, map_location: Any = "cpu") -> dict[
         ) from None
 
 
-def open_unlabeled(path: str | None, *, on_bad_image: str = "skip", synthetic_images: int = 2000, size=(96, 128)) -> Dataset:
+def open_unlabeled(
+    path: str | None,
+    *,
+    on_bad_image: str = "skip",
+    synthetic_images: int = 2000,
+    size=(96, 128),
+    bad_file_log: str | os.PathLike | None = None,
+) -> Dataset:
     """The unlabeled source: an image folder, an NYU Depth v2 file (RGB only), or synthetic scenes."""
     if path is None:
         from grmc_plugin.data.synthetic import SyntheticRGBD
@@ -71,12 +78,112 @@ def open_unlabeled(path: str | None, *, on_bad_image: str = "skip", synthetic_im
     if p.is_dir() and not is_make3d_root(p):
         from grmc_plugin.data.folder import ImageFolder
 
-        return ImageFolder(p, on_bad_image=on_bad_image)
+        return ImageFolder(p, on_bad_image=on_bad_image, bad_file_log=bad_file_log)
     if not p.exists():
         raise DataFormatError(f"{p}: no such file or directory (expected an image folder or an NYU Depth v2 file)")
     from grmc_plugin.data.depth_datasets import open_depth_dataset
 
     return open_depth_dataset(p, split="train", load_depth=False)
+
+
+class NonFiniteLossError(GrmcError):
+    """Training produced a NaN or infinite loss."""
+
+
+class FiniteLossGuard(pl.Callback):
+    """Stop before a non-finite loss can reach the weights, keeping the last good checkpoint."""
+
+    def __init__(self, run_dir: Path) -> None:
+        self.run_dir = run_dir
+
+    def on_before_backward(self, trainer: pl.Trainer, pl_module: pl.LightningModule, loss: torch.Tensor) -> None:
+        bad = not bool(torch.isfinite(loss.detach()).all())
+        # Under DDP every rank must stop together, or the others hang in all-reduce.
+        bad = trainer.strategy.reduce_boolean_decision(bad, all=False)
+        if bad:
+            last = self.run_dir / "checkpoints" / "last.ckpt"
+            kept = f"the last good checkpoint is {last}" if last.is_file() else "no checkpoint was written yet"
+            raise NonFiniteLossError(
+                f"non-finite loss ({float(loss.detach().float().mean())}) at step {trainer.global_step}; training "
+                f"stopped before the update, {kept}. Try a lower learning rate or --precision 32-true, then --resume"
+            )
+
+
+class RunStateCallback(pl.Callback):
+    """Checkpoint what Lightning does not: RNG states and the position in the epoch's data order.
+
+    With it, a killed and resumed run continues with the same batches, crops
+    and shuffles as an uninterrupted one, so both end with identical weights.
+    """
+
+    def __init__(self, sampler: Any) -> None:
+        self.sampler = sampler
+        self._trainer: pl.Trainer | None = None
+        self._rng: dict[str, Any] | None = None
+
+    def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
+        self._trainer = trainer
+
+    def state_dict(self) -> dict[str, Any]:
+        import random
+
+        import numpy as np
+
+        trainer = self._trainer
+        np_state = np.random.get_state()
+        state: dict[str, Any] = {
+            "torch_rng": torch.get_rng_state(),
+            "numpy_rng": (np_state[0], torch.from_numpy(np_state[1].astype("int64")), *[int(x) if not isinstance(x, float) else x for x in np_state[2:]]),
+            "python_rng": random.getstate(),
+        }
+        if torch.cuda.is_available():
+            state["cuda_rng"] = torch.cuda.get_rng_state_all()
+        if trainer is not None:
+            state["epoch"] = int(trainer.current_epoch)
+            state["batches_in_epoch"] = int(trainer.fit_loop.epoch_loop.batch_progress.current.processed)
+        return state
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        if "epoch" in state_dict and self.sampler is not None:
+            self.sampler.resume(state_dict["epoch"], state_dict["batches_in_epoch"])
+        self._rng = state_dict
+
+    def on_train_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        if self._rng is None:
+            return
+        import random
+
+        import numpy as np
+
+        torch.set_rng_state(self._rng["torch_rng"])
+        name, keys, *rest = self._rng["numpy_rng"]
+        np.random.set_state((name, keys.numpy().astype("uint32"), *rest))
+        state = self._rng["python_rng"]
+        random.setstate((state[0], tuple(state[1]), state[2]))
+        if "cuda_rng" in self._rng and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(self._rng["cuda_rng"])
+        self._rng = None
+
+
+def resumable_loader(dataset: Dataset, *, batch_size: int, seed: int, num_workers: int, collate_fn: Any = None,
+                     drop_last: bool) -> tuple[DataLoader, Any]:
+    """A DataLoader whose order and augmentations depend only on (seed, epoch, position)."""
+    from torch.utils.data import default_collate
+
+    from grmc_plugin.data.sampling import ResumableSampler, SeededCollate, SeededDataset
+
+    sampler = ResumableSampler(len(dataset), seed=seed, batch_size=batch_size)
+    loader = DataLoader(
+        SeededDataset(dataset),
+        batch_size=batch_size,
+        sampler=sampler,
+        drop_last=drop_last,
+        num_workers=num_workers,
+        collate_fn=SeededCollate(collate_fn or default_collate),
+        persistent_workers=num_workers > 0,
+        pin_memory=torch.cuda.is_available(),
+    )
+    return loader, sampler
 
 
 def accelerator_for(device: str) -> str:
@@ -116,7 +223,9 @@ def build_trainer(t: TrainerConfig, run_dir: Path, extra_callbacks: list[pl.Call
         enable_progress_bar=t.progress_bar,
         enable_model_summary=False,
         deterministic=t.deterministic,
-        callbacks=[checkpoint, *(extra_callbacks or [])],
+        callbacks=[checkpoint, FiniteLossGuard(run_dir), *(extra_callbacks or [])],
+        # Our ResumableSampler shards across ranks itself (and must stay resumable).
+        use_distributed_sampler=False,
         # a new version_N folder per (re)start: a resumed run never overwrites earlier logs
         logger=CSVLogger(save_dir=run_dir, name="logs"),
         plugins=[AtomicCheckpointIO()],
@@ -181,11 +290,14 @@ def pretrain(cfg: PretrainConfig, resume: str | None = None) -> dict[str, Any]:
         _check_checkpoint(ckpt_path, cfg)
     pl.seed_everything(cfg.trainer.seed, workers=True, verbose=False)
     method = get_method(cfg.method)(**cfg.model)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    bad_log = run_dir / "skipped_images.tsv"
     dataset = open_unlabeled(
         cfg.data.path,
         on_bad_image=cfg.data.on_bad_image,
         synthetic_images=cfg.data.synthetic_images,
         size=method.input_size,
+        bad_file_log=bad_log,
     )
     dataset = method.prepare_dataset(dataset, seed=cfg.trainer.seed)
     global_batch = method.batch_size * cfg.trainer.devices
@@ -194,19 +306,15 @@ def pretrain(cfg: PretrainConfig, resume: str | None = None) -> dict[str, Any]:
             f"{getattr(dataset, 'describe', lambda: repr(dataset))()}: {len(dataset)} images, but one step needs "
             f"batch_size x devices = {global_batch}"
         )
-    generator = torch.Generator().manual_seed(cfg.trainer.seed)
-    loader = DataLoader(
+    loader, sampler = resumable_loader(
         dataset,
         batch_size=method.batch_size,
-        shuffle=True,
-        drop_last=True,  # every step enqueues a full batch, so the queue stays aligned
+        seed=cfg.trainer.seed,
         num_workers=cfg.data.num_workers,
         collate_fn=method.collate_fn(),
-        persistent_workers=cfg.data.num_workers > 0,
-        pin_memory=torch.cuda.is_available() and cfg.trainer.device != "cpu",
-        generator=generator,
+        drop_last=True,  # every step enqueues a full batch, so the queue stays aligned
     )
-    trainer = build_trainer(cfg.trainer, run_dir)
+    trainer = build_trainer(cfg.trainer, run_dir, [RunStateCallback(sampler)])
     if trainer.is_global_zero:
         run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(run_dir / "config.yaml", yaml.safe_dump(cfg.to_dict(), sort_keys=False).encode())
@@ -227,7 +335,7 @@ def pretrain(cfg: PretrainConfig, resume: str | None = None) -> dict[str, Any]:
         if method.requires_training:
             result["last_checkpoint"] = str(run_dir / "checkpoints" / "last.ckpt")
         result["metrics"] = {k: float(v) for k, v in trainer.callback_metrics.items() if v.numel() == 1}
-        skipped = sorted(getattr(dataset, "bad_files", []) or [])
+        skipped = sorted({line.split("\t", 1)[0] for line in bad_log.read_text().splitlines()}) if bad_log.is_file() else []
         result["skipped_images"] = skipped
         atomic_write_json(run_dir / "result.json", result)
     return result

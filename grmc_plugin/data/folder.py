@@ -68,17 +68,20 @@ class ImageFolder(Dataset):
         root: directory, searched recursively.
         on_bad_image: ``"skip"`` returns ``None`` for an unreadable file (the
             collate function drops it; a warning names the file and
-            ``bad_files`` collects it), ``"error"`` raises a
+            ``bad_files`` and the optional ``bad_file_log`` collect it), ``"error"`` raises a
             :class:`DataFormatError` naming the file.
     """
 
-    def __init__(self, root: str | os.PathLike, on_bad_image: str = "skip") -> None:
+    def __init__(self, root: str | os.PathLike, on_bad_image: str = "skip", bad_file_log: str | os.PathLike | None = None) -> None:
         if on_bad_image not in ("skip", "error"):
             raise DataFormatError(f"on_bad_image must be 'skip' or 'error', got {on_bad_image!r}")
         self.root = Path(root)
         self.files = list_images(self.root)
         self.on_bad_image = on_bad_image
         self.bad_files: set[str] = set()
+        # DataLoader workers are separate processes: a shared append-only log
+        # is how the main process learns which files they skipped.
+        self.bad_file_log = Path(bad_file_log) if bad_file_log else None
 
     def __len__(self) -> int:
         return len(self.files)
@@ -93,6 +96,9 @@ class ImageFolder(Dataset):
             if str(path) not in self.bad_files:
                 self.bad_files.add(str(path))
                 warnings.warn(f"skipping {exc}", stacklevel=2)
+                if self.bad_file_log is not None:
+                    with open(self.bad_file_log, "a") as fh:
+                        fh.write(f"{path}\t{str(exc).replace(chr(10), ' ')}\n")
             return None
 
     def describe(self) -> str:

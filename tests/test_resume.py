@@ -1,0 +1,99 @@
+"""Reproducibility and crash safety: same seed -> same weights; SIGKILL + --resume -> same weights."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from grmc_plugin.config import PretrainConfig
+from grmc_plugin.training import pretrain
+
+
+def _cfg(folder, run_dir, steps, workers=0, every=2, **model):
+    return PretrainConfig.from_dict({
+        "method": "grmc",
+        "model": {"arch": "resnet18", "input_size": [48, 48], "batch_size": 4, "queue_size": 16,
+                  "proj_hidden_dim": 64, "proj_out_dim": 16, **model},
+        "data": {"path": str(folder), "num_workers": workers},
+        "trainer": {"run_dir": str(run_dir), "max_steps": steps, "device": "cpu", "progress_bar": False,
+                    "checkpoint_every_n_steps": every, "seed": 7},
+    })
+
+
+def _weights(run_dir):
+    return load_file(str(run_dir / "encoder.safetensors"))
+
+
+def _assert_identical(a, b):
+    assert a.keys() == b.keys()
+    different = [k for k in a if not torch.equal(a[k], b[k])]
+    assert not different, f"{len(different)} tensors differ, e.g. {different[:3]}"
+
+
+def test_same_seed_gives_bit_identical_weights_with_any_worker_count(image_folder, tmp_path):
+    pretrain(_cfg(image_folder, tmp_path / "a", steps=6))
+    pretrain(_cfg(image_folder, tmp_path / "b", steps=6))
+    pretrain(_cfg(image_folder, tmp_path / "c", steps=6, workers=2))
+    _assert_identical(_weights(tmp_path / "a"), _weights(tmp_path / "b"))
+    _assert_identical(_weights(tmp_path / "a"), _weights(tmp_path / "c"))
+    other = _cfg(image_folder, tmp_path / "d", steps=6)
+    other.trainer.seed = 8
+    pretrain(other)
+    assert not torch.equal(_weights(tmp_path / "a")["conv1.weight"], _weights(tmp_path / "d")["conv1.weight"])
+
+
+def test_resume_mid_epoch_matches_uninterrupted_run(image_folder, tmp_path):
+    # 16 images / batch 4 = 4 steps per epoch: stopping at step 6 is mid-epoch. A constant
+    # schedule, because a cosine schedule over 6 steps is not the first 6 steps of one over 10.
+    pretrain(_cfg(image_folder, tmp_path / "full", steps=10, lr_schedule="constant"))
+    pretrain(_cfg(image_folder, tmp_path / "split", steps=6, lr_schedule="constant"))
+    pretrain(_cfg(image_folder, tmp_path / "split", steps=10, lr_schedule="constant"), resume="auto")
+    _assert_identical(_weights(tmp_path / "full"), _weights(tmp_path / "split"))
+    q_full = torch.load(tmp_path / "full" / "checkpoints" / "last.ckpt", weights_only=True)["grmc_queue"]["bank"]
+    q_split = torch.load(tmp_path / "split" / "checkpoints" / "last.ckpt", weights_only=True)["grmc_queue"]["bank"]
+    assert torch.equal(q_full, q_split)
+
+
+def _global_step(path):
+    try:
+        return torch.load(path, weights_only=True, map_location="cpu")["global_step"]
+    except Exception:  # being replaced right now: the rename is atomic, so retry
+        return -1
+
+
+@pytest.mark.timeout(300)
+def test_sigkill_then_resume_equals_uninterrupted(image_folder, tmp_path):
+    steps = 20
+    args = ["--data", str(image_folder), "--arch", "resnet18", "--input-size", "48", "48", "--batch-size", "4",
+            "--queue-size", "16", "--set", "model.proj_hidden_dim=64", "--set", "model.proj_out_dim=16",
+            "--set", "trainer.checkpoint_every_n_steps=2", "--seed", "7", "--device", "cpu", "--num-workers", "0",
+            "--no-progress", "--max-steps", str(steps)]
+    run = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "grmc_plugin.cli", "pretrain", "--run-dir", str(run), *args]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    last = run / "checkpoints" / "last.ckpt"
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        if last.is_file() and _global_step(last) >= 4:
+            break
+        time.sleep(0.02)
+    assert proc.poll() is None, "the run ended before it could be killed; make it longer"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    killed_at = _global_step(last)
+    assert 4 <= killed_at < steps
+    assert not (run / "encoder.safetensors").exists()  # it really died mid-run
+
+    resumed = subprocess.run([*cmd, "--resume"], capture_output=True, text=True)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    full = tmp_path / "full"
+    done = subprocess.run([sys.executable, "-m", "grmc_plugin.cli", "pretrain", "--run-dir", str(full), *args],
+                          capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert _global_step(last) == steps
+    _assert_identical(_weights(full), _weights(run))
