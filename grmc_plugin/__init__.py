@@ -11,7 +11,7 @@ module.
 __version__ = "0.1.0"
 
 from grmc_plugin.registry import get_method, list_methods, register_method
-from grmc_plugin.methods import GradMoCo, GradientFieldMoCo, PretrainMethod
+from grmc_plugin.methods import ExemplarCNN, GradMoCo, GradientFieldMoCo, ImageNetInit, MoCoV2, PretrainMethod, RandomInit, RotNet
 from grmc_plugin.transforms import GradientFieldCollate, GradientFieldPairTransform
 from grmc_plugin.export import create_encoder, export_encoder, load_encoder_into, register_grmc_models, timm_overlay
 
@@ -20,6 +20,11 @@ __all__ = [
     "GradMoCo",
     "GradientFieldMoCo",
     "PretrainMethod",
+    "MoCoV2",
+    "RotNet",
+    "ExemplarCNN",
+    "RandomInit",
+    "ImageNetInit",
     "GradientFieldCollate",
     "GradientFieldPairTransform",
     "register_method",
