@@ -66,9 +66,9 @@ class ImageFolder(Dataset):
 
     Args:
         root: directory, searched recursively.
-        on_bad_image: ``"skip"`` returns ``None`` for an unreadable file (the
-            collate function drops it; a warning names the file and
-            ``bad_files`` and the optional ``bad_file_log`` collect it), ``"error"`` raises a
+        on_bad_image: ``"skip"`` replaces an unreadable file by the next
+            readable one (a warning names the file; ``bad_files`` and the
+            optional ``bad_file_log`` collect it), ``"error"`` raises a
             :class:`DataFormatError` naming the file.
     """
 
@@ -87,19 +87,27 @@ class ImageFolder(Dataset):
         return len(self.files)
 
     def __getitem__(self, index: int) -> Any:
-        path = self.files[index]
-        try:
-            return load_rgb(path)
-        except DataFormatError as exc:
-            if self.on_bad_image == "error":
-                raise
-            if str(path) not in self.bad_files:
-                self.bad_files.add(str(path))
-                warnings.warn(f"skipping {exc}", stacklevel=2)
-                if self.bad_file_log is not None:
-                    with open(self.bad_file_log, "a") as fh:
-                        fh.write(f"{path}\t{str(exc).replace(chr(10), ' ')}\n")
-            return None
+        # A skipped file is replaced by the next readable one, so batches stay
+        # full: MoCo's queue is only aligned when every step enqueues a whole batch.
+        n = len(self.files)
+        for offset in range(n):
+            path = self.files[(index + offset) % n]
+            try:
+                return load_rgb(path)
+            except DataFormatError as exc:
+                if self.on_bad_image == "error":
+                    raise
+                self._record_bad(path, exc)
+        raise DataFormatError(f"{self.root}: none of the {n} image files could be read")
+
+    def _record_bad(self, path: Path, exc: Exception) -> None:
+        if str(path) in self.bad_files:
+            return
+        self.bad_files.add(str(path))
+        warnings.warn(f"skipping {exc}", stacklevel=3)
+        if self.bad_file_log is not None:
+            with open(self.bad_file_log, "a") as fh:
+                fh.write(f"{path}\t{str(exc).replace(chr(10), ' ')}\n")
 
     def describe(self) -> str:
         return f"image folder {self.root} ({len(self)} images)"
