@@ -144,7 +144,10 @@ class MoCoBase(PretrainMethod):
             kn = nn.functional.normalize(k, dim=1)
             pos = (qn * kn).sum(dim=1).mean()
             neg = (qn @ self.queue.T).mean()  # the queue *before* this batch enters it
-        loss = self.criterion(q, k)
+        # InfoNCE over 16K negatives at tau = 0.07 is sensitive to rounding:
+        # compute it in float32 even under bf16/fp16 autocast.
+        with torch.autocast(device_type=q.device.type, enabled=False):
+            loss = self.criterion(q.float(), k.float())
         world = self.trainer.world_size if self._trainer is not None else 1
         self.queue_filled.add_(q.shape[0] * world).clamp_(max=self.queue_size)
         if self._trainer is not None:
