@@ -1,11 +1,16 @@
-import os
-
 import numpy as np
 import pytest
 import torch
 
-# Two cores are shared between the test process and DataLoader workers.
-torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    # Two intra-op threads on a busy 2-core box spin-wait on each other
+    # (measured: up to 35x slower training steps); one thread is predictable.
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="session")

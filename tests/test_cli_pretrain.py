@@ -86,5 +86,5 @@ def test_too_few_images_for_a_batch(image_folder, tmp_path, capsys):
 def test_console_script_is_installed():
     exe = shutil.which("grmc") or shutil.which("grmc", path=str(__import__("pathlib").Path(sys.executable).parent))
     assert exe, "the grmc console script is not on PATH"
-    out = subprocess.run([exe, "methods"], capture_output=True, text=True, check=True).stdout
-    assert out.startswith("grmc")
+    out = subprocess.run([exe, "methods", "--json"], capture_output=True, text=True, check=True).stdout
+    assert {"grmc", "moco", "rotation", "exemplar", "random", "imagenet"} <= set(json.loads(out))

@@ -23,15 +23,6 @@ from grmc_plugin.errors import ConfigError, EncoderLoadError
 from grmc_plugin.export import export_encoder
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # Two intra-op threads on a shared 2-core box spin-wait on each other
-    # (measured: 35x slower training steps); one thread is also the fair choice.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
 
 ARCHS = ["densenet161", "resnet50", "convnext_atto", "efficientnet_b0", "mobilenetv3_small_100", "regnetx_002"]
 

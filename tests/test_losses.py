@@ -14,15 +14,6 @@ from grmc_plugin.losses import (
 )
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # Two intra-op threads on a shared 2-core box spin-wait on each other
-    # (measured: 35x slower training steps); one thread is also the fair choice.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
 
 def _random_depth(shape, seed, lo=0.5, hi=9.0):
     g = torch.Generator().manual_seed(seed)

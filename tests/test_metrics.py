@@ -20,15 +20,6 @@ from grmc_plugin.metrics import (
 )
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # Two intra-op threads on a shared 2-core box spin-wait on each other
-    # (measured: 35x slower training steps); one thread is also the fair choice.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
 
 # ---------------------------------------------------------------- reference implementation
 def ref_image(p, g, m, lo, hi):
