@@ -97,3 +97,28 @@ def test_sigkill_then_resume_equals_uninterrupted(image_folder, tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     assert _global_step(last) == steps
     _assert_identical(_weights(full), _weights(run))
+
+
+def _ft_cfg(run_dir, steps):
+    from grmc_plugin.config import FinetuneConfig
+
+    return FinetuneConfig.from_dict({
+        "model": {"encoder": "random", "arch": "resnet18", "head": "fcrn"},
+        "data": {"num_labels": 6, "batch_size": 2, "num_workers": 0, "synthetic_images": 12,
+                 "synthetic_size": [32, 48]},
+        "trainer": {"run_dir": str(run_dir), "max_steps": steps, "device": "cpu", "progress_bar": False,
+                    "checkpoint_every_n_steps": 1, "seed": 3},
+    })
+
+
+def test_finetune_resume_mid_epoch_matches_uninterrupted_run(tmp_path):
+    from grmc_plugin.finetuning import finetune
+
+    finetune(_ft_cfg(tmp_path / "full", steps=5))
+    finetune(_ft_cfg(tmp_path / "split", steps=2))  # 3 steps per epoch: step 2 is mid-epoch
+    finetune(_ft_cfg(tmp_path / "split", steps=5), resume="auto")
+    full = torch.load(tmp_path / "full" / "checkpoints" / "last.ckpt", weights_only=True)
+    split = torch.load(tmp_path / "split" / "checkpoints" / "last.ckpt", weights_only=True)
+    assert full["global_step"] == split["global_step"] == 5
+    _assert_identical(full["state_dict"], split["state_dict"])
+    assert (tmp_path / "full" / "labeled_subset.txt").read_text() == (tmp_path / "split" / "labeled_subset.txt").read_text()
