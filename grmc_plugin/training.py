@@ -81,9 +81,17 @@ def open_unlabeled(
         return ImageFolder(p, on_bad_image=on_bad_image, bad_file_log=bad_file_log)
     if not p.exists():
         raise DataFormatError(f"{p}: no such file or directory (expected an image folder or an NYU Depth v2 file)")
-    from grmc_plugin.data.depth_datasets import open_depth_dataset
+    from grmc_plugin.data.depth_datasets import detect_depth_format, open_depth_dataset
 
-    return open_depth_dataset(p, split="train", load_depth=False)
+    split = "train"
+    if detect_depth_format(p) == "nyu_test_zip":
+        import warnings
+
+        # Accepted (the spec allows any NYU file's RGB images), but pretraining on the
+        # evaluation images makes later test numbers optimistic: say so.
+        warnings.warn(f"{p} holds the 654 NYU *test* images; do not evaluate on them after pretraining on them")
+        split = "test"
+    return open_depth_dataset(p, split=split, load_depth=False)
 
 
 class NonFiniteLossError(GrmcError):

@@ -1,6 +1,7 @@
 import json
 import shutil
 import subprocess
+import warnings
 import sys
 
 import pytest
@@ -88,3 +89,23 @@ def test_console_script_is_installed():
     assert exe, "the grmc console script is not on PATH"
     out = subprocess.run([exe, "methods", "--json"], capture_output=True, text=True, check=True).stdout
     assert {"grmc", "moco", "rotation", "exemplar", "random", "imagenet"} <= set(json.loads(out))
+
+
+@pytest.mark.parametrize("kind", ["nyu_data_zip", "nyu_test_zip", "nyu_labeled_mat"])
+def test_pretrain_on_the_rgb_of_every_nyu_file(kind, tmp_path):
+    from depth_fixtures import make_nyu_data_zip, make_nyu_labeled_mat, make_nyu_splits_mat, make_nyu_test_zip
+
+    if kind == "nyu_data_zip":
+        path, _ = make_nyu_data_zip(tmp_path / "nyu_data.zip", n_train=8)
+    elif kind == "nyu_test_zip":
+        path, _ = make_nyu_test_zip(tmp_path / "nyu_test.zip", n=8)
+    else:
+        path, _ = make_nyu_labeled_mat(tmp_path / "nyu_depth_v2_labeled.mat", n=10)
+        make_nyu_splits_mat(tmp_path / "splits.mat", list(range(1, 9)), [9, 10])
+    run = tmp_path / "run"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rc = main(["pretrain", "--data", str(path), "--arch", "resnet18", "--max-steps", "1", "--device", "cpu",
+                   "--run-dir", str(run), *FAST])
+    assert rc == 0
+    assert str(path) in read_export_metadata(run / "encoder.safetensors")["dataset"]
