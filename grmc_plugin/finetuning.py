@@ -71,7 +71,14 @@ def finetune(cfg: FinetuneConfig, resume: str | None = None) -> dict[str, Any]:
     from grmc_plugin.data.labels import labeled_subset, read_subset_file, subset_from_names
     from grmc_plugin.data.transforms_depth import DepthTrainTransform
     from grmc_plugin.depth import DepthModel
-    from grmc_plugin.training import RunStateCallback, build_trainer, environment, resolve_resume, resumable_loader
+    from grmc_plugin.training import (
+        RunStateCallback,
+        build_trainer,
+        environment,
+        fit_resuming,
+        resolve_resume,
+        resumable_loader,
+    )
 
     d = cfg.data
     run_dir = Path(cfg.trainer.run_dir)
@@ -102,7 +109,7 @@ def finetune(cfg: FinetuneConfig, resume: str | None = None) -> dict[str, Any]:
         atomic_write_json(run_dir / "environment.json", environment(cfg.trainer.seed))
         if labeled is not base:
             labeled.write(subset_file)
-    trainer.fit(model, train_dataloaders=loader, ckpt_path=ckpt_path)
+    fit_resuming(trainer, model, loader, ckpt_path)
     result = {
         "run_dir": str(run_dir),
         "checkpoint": str(run_dir / "checkpoints" / "last.ckpt"),

@@ -278,14 +278,14 @@ def resolve_resume(resume: str | None, run_dir: Path) -> str | None:
     return resume
 
 
-def _check_checkpoint(path: str, cfg: PretrainConfig) -> None:
-    ckpt = load_checkpoint(path)
-    info = ckpt.get("grmc") or {}
-    if info.get("method") and info["method"] != cfg.method:
-        raise CheckpointError(f"{path}: checkpoint is for method {info['method']!r}, the config says {cfg.method!r}")
-    arch = cfg.model.get("arch")
-    if info.get("arch") and arch and info["arch"] != arch:
-        raise CheckpointError(f"{path}: checkpoint is for architecture {info['arch']!r}, the config says {arch!r}")
+def fit_resuming(trainer: pl.Trainer, model: pl.LightningModule, loader: DataLoader, ckpt_path: str | None) -> None:
+    """``trainer.fit``; a checkpoint the model refuses is reported with its path."""
+    try:
+        trainer.fit(model, train_dataloaders=loader, ckpt_path=ckpt_path)
+    except CheckpointError as exc:
+        if ckpt_path and ckpt_path not in str(exc):
+            raise CheckpointError(f"{ckpt_path}: {exc}") from None
+        raise
 
 
 def pretrain(cfg: PretrainConfig, resume: str | None = None) -> dict[str, Any]:
@@ -294,8 +294,6 @@ def pretrain(cfg: PretrainConfig, resume: str | None = None) -> dict[str, Any]:
 
     run_dir = Path(cfg.trainer.run_dir)
     ckpt_path = resolve_resume(resume, run_dir)
-    if ckpt_path:
-        _check_checkpoint(ckpt_path, cfg)
     pl.seed_everything(cfg.trainer.seed, workers=True, verbose=False)
     method = get_method(cfg.method)(**cfg.model)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -324,11 +322,10 @@ def pretrain(cfg: PretrainConfig, resume: str | None = None) -> dict[str, Any]:
     )
     trainer = build_trainer(cfg.trainer, run_dir, [RunStateCallback(sampler)])
     if trainer.is_global_zero:
-        run_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(run_dir / "config.yaml", yaml.safe_dump(cfg.to_dict(), sort_keys=False).encode())
         atomic_write_json(run_dir / "environment.json", environment(cfg.trainer.seed))
     if method.requires_training:
-        trainer.fit(method, train_dataloaders=loader, ckpt_path=ckpt_path)
+        fit_resuming(trainer, method, loader, ckpt_path)
     result: dict[str, Any] = {"run_dir": str(run_dir), "global_step": int(trainer.global_step)}
     if trainer.is_global_zero:
         describe = getattr(dataset, "describe", None)

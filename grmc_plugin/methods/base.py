@@ -21,7 +21,7 @@ import torch
 from lightly.utils.scheduler import cosine_schedule
 from torch import nn
 
-from grmc_plugin.errors import ConfigError
+from grmc_plugin.errors import CheckpointError, ConfigError
 
 __all__ = ["PretrainMethod", "method_arguments"]
 
@@ -195,3 +195,12 @@ class PretrainMethod(pl.LightningModule):
         from grmc_plugin import __version__
 
         checkpoint["grmc"] = {"method": self.method_name, "plugin_version": __version__, "arch": self.arch}
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        # Lightning calls this before loading the weights: a checkpoint of
+        # another method or backbone gets one clear sentence, not a key dump.
+        info = checkpoint.get("grmc") or {}
+        if info.get("method") and info["method"] != self.method_name:
+            raise CheckpointError(f"checkpoint is for method {info['method']!r}, this run is {self.method_name!r}")
+        if info.get("arch") and info["arch"] != self.arch:
+            raise CheckpointError(f"checkpoint is for architecture {info['arch']!r}, this run uses {self.arch!r}")

@@ -666,6 +666,7 @@ class ExemplarCNN(_ClassifierPretext):
         return ExemplarCollate(self.exemplar_transform)
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        super().on_load_checkpoint(checkpoint)
         saved = (checkpoint.get("state_dict") or {}).get("exemplar_indices")
         current = self.exemplar_indices
         if saved is None or bool((current < 0).any()) or bool((saved < 0).any()):

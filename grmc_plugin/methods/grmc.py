@@ -176,6 +176,7 @@ class MoCoBase(PretrainMethod):
         checkpoint["grmc_queue"] = {"bank": bank.bank.detach().cpu().clone(), "ptr": int(bank.bank_ptr)}
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        super().on_load_checkpoint(checkpoint)
         saved = checkpoint.get("grmc_queue")
         if saved is None:
             raise CheckpointError("checkpoint has no 'grmc_queue': it was not written by a MoCo-style grmc_plugin method")
