@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytorch_lightning as pl
-import torch
 from torch.utils.data import DataLoader, Dataset
 
 

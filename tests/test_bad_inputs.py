@@ -3,7 +3,6 @@
 The README's Reliability table lists these cases; this file is its proof.
 """
 
-import os
 import pickle
 import zipfile
 
