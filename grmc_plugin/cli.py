@@ -6,6 +6,8 @@
     grmc finetune --encoder runs/grmc/encoder.safetensors --head densedepth --data nyu_data.zip --label-fraction 0.01
     grmc evaluate --model runs/finetune/checkpoints/last.ckpt --data nyu_test.zip
     grmc predict --model runs/finetune/checkpoints/last.ckpt photo.jpg
+    grmc demo                  # the main job: pretrain, fine-tune, evaluate, report (synthetic data, CPU)
+    grmc benchmark --quick     # the paper's three tables (NYU / Make3D when given)
     grmc methods
 """
 
@@ -287,6 +289,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_finetune(sub)
     _add_evaluate(sub)
     _add_predict(sub)
+    from grmc_plugin.experiments import add_benchmark_parser, add_demo_parser
+
+    add_benchmark_parser(sub)
+    add_demo_parser(sub)
     _add_methods(sub)
     return parser
 

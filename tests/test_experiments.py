@@ -1,0 +1,297 @@
+"""``grmc benchmark`` (the paper's grid) and ``grmc demo`` (CPU demo + report), with the tiniest settings."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from grmc_plugin import experiments as ex
+from grmc_plugin.errors import ConfigError
+from grmc_plugin.experiments import (
+    BenchmarkSettings,
+    DemoSettings,
+    label_efficiency,
+    run_benchmark,
+    run_demo,
+)
+from grmc_plugin.metrics import METRIC_NAMES
+
+PAPER_RANDOM_D1 = {0.01: 0.469, 0.03: 0.530, 0.05: 0.623, 0.10: 0.685}
+
+
+# --------------------------------------------------------------------------------------
+# label efficiency on hand-made curves
+# --------------------------------------------------------------------------------------
+def test_label_efficiency_interpolates_the_crossing_in_log_fraction():
+    eff = label_efficiency(PAPER_RANDOM_D1, target=0.598, at=0.01)
+    # crosses between 3 % (0.530) and 5 % (0.623): t = 0.068 / 0.093 along log(3 %)..log(5 %)
+    t = (0.598 - 0.530) / (0.623 - 0.530)
+    expected = math.exp(math.log(0.03) + t * (math.log(0.05) - math.log(0.03))) / 0.01
+    assert eff.reached and eff.factor == pytest.approx(expected, rel=1e-9)
+    assert eff.factor == pytest.approx(4.36, abs=0.01)
+    assert eff.text == "4.4x"
+    assert "4.4x the labels" in eff.describe()
+    # a target met exactly at a measured point gives exactly that ratio
+    assert label_efficiency(PAPER_RANDOM_D1, target=0.530, at=0.01).factor == pytest.approx(3.0)
+    # the paper's 5 % point: random reaches grmc's 0.701 only beyond 10 %
+    assert label_efficiency(PAPER_RANDOM_D1, target=0.701, at=0.05).text == "> 2x"
+
+
+def test_label_efficiency_not_reached_and_already_matched():
+    eff = label_efficiency(PAPER_RANDOM_D1, target=0.70, at=0.01)
+    assert not eff.reached and eff.factor is None and eff.fraction is None
+    assert eff.max_factor == pytest.approx(10.0)
+    assert eff.text == "> 10x"
+    assert "does not reach" in eff.describe()
+    same = label_efficiency(PAPER_RANDOM_D1, target=0.40, at=0.01)
+    assert same.factor == 1.0 and same.text == "<= 1x"
+    # a single-point curve cannot show any gain
+    assert label_efficiency({0.01: 0.3}, target=0.5, at=0.01).text == "not reached"
+    # non-monotone curve: the first crossing counts
+    assert label_efficiency({1: 0.1, 2: 0.6, 4: 0.2, 8: 0.9}, target=0.5, at=1).factor < 2.0
+
+
+def test_label_efficiency_lower_is_better_and_errors():
+    rel = {0.01: 0.30, 0.1: 0.20}
+    eff = label_efficiency(rel, target=0.25, at=0.01, higher_is_better=False)
+    assert eff.factor == pytest.approx(math.sqrt(10.0))  # halfway in log space between 1 % and 10 %
+    with pytest.raises(ValueError, match="no point at"):
+        label_efficiency(rel, target=0.25, at=0.03)
+    with pytest.raises(ValueError, match="empty"):
+        label_efficiency({}, target=0.5, at=0.01)
+    with pytest.raises(ValueError, match="non-finite"):
+        label_efficiency({0.01: float("nan")}, target=0.5, at=0.01)
+
+
+def test_steps_multiple_lands_the_last_step_on_a_checkpoint():
+    assert ex._steps_multiple(750, 500) == (1000, 500)
+    assert ex._steps_multiple(3, 500) == (3, 3)
+    assert ex._steps_multiple(1000, 500) == (1000, 500)
+
+
+def test_cached_synthetic_lists_the_names_its_items_carry():
+    ds = ex._synthetic(4, (32, 32), split="train")
+    assert ds.names == [ds[i]["name"] for i in range(4)]
+
+
+def test_materialized_unlabeled_folder_holds_the_synthetic_renders(tmp_path):
+    from grmc_plugin.data.folder import ImageFolder
+    from grmc_plugin.data.synthetic import SyntheticRGBD
+
+    root = ex.materialize_unlabeled(tmp_path / "u", 3, (32, 40))
+    ref = SyntheticRGBD(num_images=3, size=(32, 40), split="unlabeled", load_depth=False)
+    folder = ImageFolder(root)
+    assert len(folder) == 3
+    for i in range(3):
+        assert np.array_equal(np.asarray(folder[i]), ref[i]["rgb"])  # PNG is lossless
+    mtime = (root / "000000.png").stat().st_mtime_ns
+    ex.materialize_unlabeled(root, 3, (32, 40))  # complete: not rendered again
+    assert (root / "000000.png").stat().st_mtime_ns == mtime
+    ex.materialize_unlabeled(root, 2, (32, 40))  # another spec replaces the folder
+    assert len(ImageFolder(root)) == 2
+
+
+# --------------------------------------------------------------------------------------
+# the benchmark grid
+# --------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def imagenet_weights(tmp_path_factory) -> Path:
+    """A local timm resnet18 weights file (random weights: nothing is downloaded)."""
+    import timm
+    from safetensors.torch import save_file
+
+    path = tmp_path_factory.mktemp("weights") / "resnet18.safetensors"
+    torch.manual_seed(0)
+    save_file({k: v.contiguous() for k, v in timm.create_model("resnet18").state_dict().items()}, str(path))
+    return path
+
+
+QUICK = dict(quick=True, input_size=(32, 32), synthetic_unlabeled=8, synthetic_test=4, pretrain_steps=2,
+             finetune_steps=2, progress=False)
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory, imagenet_weights):
+    out = tmp_path_factory.mktemp("bench")
+    settings = BenchmarkSettings(out=str(out), imagenet_weights=str(imagenet_weights), **QUICK)
+    return out, settings, run_benchmark(settings)
+
+
+def test_quick_benchmark_fills_every_cell_of_all_three_tables(quick_run):
+    out, _, result = quick_run
+    rows = result["rows"]
+    assert result["failed"] == []
+    assert all(r["status"] == "ok" for r in rows), [r["status"] for r in rows if r["status"] != "ok"]
+    t1 = [r for r in rows if r["table"] == 1]
+    t2 = [r for r in rows if r["table"] == 2]
+    t3 = [r for r in rows if r["table"] == 3]
+    assert {(r["head"], r["method"]) for r in t1} == {(h, m) for h in ex.HEADS for m in ex.TABLE1_METHODS}
+    assert {(r["method"], r["label_fraction"]) for r in t2} == {
+        (m, f) for m in ex.TABLE2_METHODS for f in ex.LABEL_FRACTIONS}
+    assert {r["num_labeled"] for r in t2} == {2, 6, 10, 20}  # 1/3/5/10 % of the 200 quick training scenes
+    assert {r["method"] for r in t3} == set(ex.TABLE3_METHODS) and {r["eval_set"] for r in t3} == {"shift"}
+    for r in rows:
+        for metric in METRIC_NAMES:
+            assert math.isfinite(r[metric]), (r["method"], metric)
+        assert 0.0 <= r["d1"] <= r["d2"] <= r["d3"] <= 1.0 and r["rel"] > 0
+    # 6 pretrainable methods minus random/imagenet = 4 pretraining runs (shared by the seed), 20 fine-tunes
+    assert result["trained"] == 4 + 12 + 8
+    # Table 3 evaluates the Table-1 DenseDepth models again, on another split: other numbers, same cells
+    for method in ex.TABLE3_METHODS:
+        one = next(r for r in t1 if r["head"] == "densedepth" and r["method"] == method)
+        three = next(r for r in t3 if r["method"] == method)
+        assert one["run_dir"] == three["run_dir"] and one["rel"] != three["rel"]
+
+
+def test_quick_benchmark_writes_results_md_and_csv(quick_run):
+    out, _, result = quick_run
+    md = (out / "results.md").read_text()
+    for text in ("## Table 1", "## Table 2", "## Table 3", "not comparable", "NOT Make3D", "Label efficiency (d1"):
+        assert text in md
+    assert "*paper*" not in md  # the paper's NYU numbers are never shown next to synthetic results
+    assert md.count("| imagenet |") == 2  # one row per head
+    with open(out / "results.csv", newline="") as fh:
+        table = list(csv.DictReader(fh))
+    assert len(table) == 12 + 8 + 4
+    assert set(METRIC_NAMES) <= set(table[0])
+    grmc_t1 = next(r for r in table if r["table"] == "1" and r["method"] == "grmc" and r["head"] == "fcrn")
+    row = next(r for r in result["rows"] if r["table"] == 1 and r["method"] == "grmc" and r["head"] == "fcrn")
+    assert float(grmc_t1["d1"]) == pytest.approx(row["d1"])
+    # each cell keeps its evaluation files and a complete marker
+    cell = Path(row["run_dir"])
+    assert json.loads((cell / "cell.json").read_text())["evals"]["test"]["d1"] == pytest.approx(row["d1"])
+    assert (cell / "eval_test" / "per_image.csv").is_file()
+    assert not (cell / "checkpoints" / "last.ckpt").exists()  # --quick prunes checkpoints once evaluated
+
+
+def test_rerun_skips_finished_cells_and_redoes_only_unfinished_ones(quick_run, monkeypatch):
+    out, settings, first = quick_run
+    import grmc_plugin.finetuning
+    import grmc_plugin.training
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("a finished cell was trained again")
+
+    with monkeypatch.context() as m:
+        m.setattr(grmc_plugin.training, "pretrain", no_training)
+        m.setattr(grmc_plugin.finetuning, "finetune", no_training)
+        again = run_benchmark(settings)
+    assert again["trained"] == 0 and again["evaluated"] == 0 and again["skipped"] == 4 + 20
+    assert [r["d1"] for r in again["rows"]] == [r["d1"] for r in first["rows"]]
+
+    # a cell killed before it was complete (no cell.json) is redone, and only that one
+    victim = next(r for r in first["rows"] if r["table"] == 2 and r["method"] == "grmc")
+    (Path(victim["run_dir"]) / "cell.json").unlink()
+    redo = run_benchmark(settings)
+    assert redo["trained"] == 1 and redo["skipped"] == 4 + 19
+    assert (Path(victim["run_dir"]) / "cell.json").is_file()
+
+    # other settings for the same directory are refused instead of silently mixed
+    with pytest.raises(ConfigError, match="other settings"):
+        run_benchmark(dataclass_replace(settings, finetune_steps=3))
+
+
+def dataclass_replace(settings, **changes):
+    import dataclasses
+
+    return dataclasses.replace(settings, **changes)
+
+
+def test_benchmark_cli_without_imagenet_weights_says_why(tmp_path, monkeypatch, capsys):
+    import grmc_plugin.cli as cli
+
+    original = cli.build_parser
+
+    def build_parser():
+        # cli.build_parser adds the two subcommands; register them here only where it does not (yet)
+        parser = original()
+        sub = next(a for a in parser._actions if a.dest == "command")
+        for name, add in (("benchmark", ex.add_benchmark_parser), ("demo", ex.add_demo_parser)):
+            if name not in sub.choices:
+                add(sub)
+        return parser
+
+    monkeypatch.setattr(cli, "build_parser", build_parser)
+    code = cli.main(["benchmark", "--quick", "--out", str(tmp_path), "--methods", "imagenet", "--tables", "1",
+                     "--heads", "fcrn", "--no-progress"])
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "not run (no --imagenet-weights)" in printed
+    rows = list(csv.DictReader(open(tmp_path / "results.csv", newline="")))
+    assert [r["status"] for r in rows] == ["not run (no --imagenet-weights)"] and rows[0]["d1"] == ""
+    # user errors name the flag
+    assert cli.main(["benchmark", "--quick", "--label-fractions", "5", "--out", str(tmp_path)]) == 2
+    assert "0.01 for 1 %" in capsys.readouterr().err
+    assert cli.main(["benchmark", "--quick", "--nyu", str(tmp_path / "missing.zip")]) == 2
+    assert "--nyu" in capsys.readouterr().err
+
+
+def test_benchmark_markdown_shows_the_paper_only_on_nyu():
+    rows = [dict(table=1, head="densedepth", arch="densenet161", method="grmc", label_fraction=None, num_labeled=9,
+                 seed=seed, eval_set="test", status="ok", d1=0.8 + 0.01 * seed, d2=0.9, d3=0.99, rel=0.1, rms=0.5,
+                 log10=0.05) for seed in (0, 1)]
+    # laying out the table reads no file, so the NYU path need not exist
+    nyu = BenchmarkSettings(nyu="nyu_data.zip", methods=("grmc",), heads=("densedepth",), tables=(1,), seeds=(0, 1))
+    md = ex.benchmark_markdown(rows, nyu, {"test": "NYU test"}, "make3d")
+    assert "| DenseDepth / densenet161 | grmc | 2 seeds | 0.805 ± 0.007 |" in md
+    assert "| | | *paper* | *0.801* | *0.952* | *0.986* | *0.147* | *0.532* | *0.062* |" in md
+    synthetic = BenchmarkSettings(methods=("grmc",), heads=("densedepth",), tables=(1,), seeds=(0, 1))
+    assert "*paper*" not in ex.benchmark_markdown(rows, synthetic, {"test": "synthetic"}, "shift")
+
+
+# --------------------------------------------------------------------------------------
+# the demo
+# --------------------------------------------------------------------------------------
+def test_demo_runs_end_to_end_and_writes_every_figure(tmp_path):
+    result = run_demo(DemoSettings(out=str(tmp_path / "demo"), tiny=True, progress=False))
+    report = Path(result["report_dir"])
+    assert report == tmp_path / "demo" / "report"
+    names = {p.name for p in map(Path, result["figures"].values())}
+    assert {"fig3_gradient_field.png", "fig5_kernels.png", "fig4_predictions.png",
+            "label_efficiency_d1.png"} <= names
+    for path in result["figures"].values():
+        assert Path(path).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    md = (report / "index.md").read_text()
+    html = (report / "index.html").read_text()
+    for name in names:
+        assert name in md and name in html
+    # one row per (init, budget): random and grmc at both budgets, moco at the smallest only
+    rows = [line for line in result["table"].splitlines()[2:]]
+    assert [line.split("|")[1].strip() for line in rows] == ["random", "grmc", "moco", "random", "grmc"]
+    assert len(result["results"]) == 5 * 2  # x 2 seeds
+    assert all(math.isfinite(r["d1"]) for r in result["results"])
+    verdict = result["verdict"]
+    assert verdict["seeds"] == [0, 1] and verdict["text"] in md
+    assert ("beats random" in verdict["text"]) == verdict["beats"]
+    assert result["timing"]["wall_s"] > 0 and "load average" in md
+    # a rerun reuses every finished run
+    again = run_demo(DemoSettings(out=str(tmp_path / "demo"), tiny=True, progress=False))
+    assert again["trained"] == 0 and again["skipped"] == 2 + 10
+    assert [r["d1"] for r in again["results"]] == [r["d1"] for r in result["results"]]
+
+
+def test_demo_verdict_is_paired_by_seed_and_says_no_plainly():
+    s = DemoSettings(labels=(10, 30), seeds=(0, 1, 2)).resolved()
+    rows = [dict(method=m, labels=10, seed=k, d1=v) for m, vals in
+            (("grmc", (0.60, 0.62, 0.58)), ("random", (0.55, 0.63, 0.50))) for k, v in enumerate(vals)]
+    v = ex.demo_verdict(rows, s)
+    assert v["beats"] and v["wins"] == 2 and v["diff_mean"] == pytest.approx((0.05 - 0.01 + 0.08) / 3)
+    assert "grmc beats random" in v["text"]
+    worse = [dict(r, d1=r["d1"] - 0.2) if r["method"] == "grmc" else r for r in rows]
+    w = ex.demo_verdict(worse, s)
+    assert not w["beats"] and "does NOT beat" in w["text"]
+
+
+def test_demo_settings_are_validated():
+    with pytest.raises(ConfigError, match="labels"):
+        DemoSettings(labels=(0,)).resolved()
+    with pytest.raises(ConfigError, match="queue_size"):
+        DemoSettings(queue_size=100, pretrain_batch_size=32).resolved()
+    with pytest.raises(ConfigError, match="eval_split"):
+        DemoSettings(eval_split="train").resolved()
