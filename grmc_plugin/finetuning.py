@@ -109,7 +109,7 @@ def finetune(cfg: FinetuneConfig, resume: str | None = None) -> dict[str, Any]:
         atomic_write_json(run_dir / "environment.json", environment(cfg.trainer.seed))
         if labeled is not base:
             labeled.write(subset_file)
-    fit_resuming(trainer, model, loader, ckpt_path)
+    fit_resuming(trainer, model, loader, ckpt_path, run_dir)
     result = {
         "run_dir": str(run_dir),
         "checkpoint": str(run_dir / "checkpoints" / "last.ckpt"),

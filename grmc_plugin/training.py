@@ -278,14 +278,24 @@ def resolve_resume(resume: str | None, run_dir: Path) -> str | None:
     return resume
 
 
-def fit_resuming(trainer: pl.Trainer, model: pl.LightningModule, loader: DataLoader, ckpt_path: str | None) -> None:
-    """``trainer.fit``; a checkpoint the model refuses is reported with its path."""
+def fit_resuming(trainer: pl.Trainer, model: pl.LightningModule, loader: DataLoader, ckpt_path: str | None,
+                 run_dir: Path) -> None:
+    """``trainer.fit``, then make ``last.ckpt`` the final state.
+
+    A checkpoint the model refuses is reported with its path. ModelCheckpoint
+    does not save again at the end when ``max_steps`` is not a multiple of
+    ``checkpoint_every_n_steps``, which would leave ``last.ckpt`` (what
+    ``grmc evaluate`` and ``--resume`` read) behind the finished model.
+    """
     try:
         trainer.fit(model, train_dataloaders=loader, ckpt_path=ckpt_path)
     except CheckpointError as exc:
         if ckpt_path and ckpt_path not in str(exc):
             raise CheckpointError(f"{ckpt_path}: {exc}") from None
         raise
+    last = run_dir / "checkpoints" / "last.ckpt"
+    if not trainer.interrupted and (not last.is_file() or load_checkpoint(last).get("global_step") != trainer.global_step):
+        trainer.save_checkpoint(last)
 
 
 def pretrain(cfg: PretrainConfig, resume: str | None = None) -> dict[str, Any]:
@@ -325,7 +335,7 @@ def pretrain(cfg: PretrainConfig, resume: str | None = None) -> dict[str, Any]:
         atomic_write_bytes(run_dir / "config.yaml", yaml.safe_dump(cfg.to_dict(), sort_keys=False).encode())
         atomic_write_json(run_dir / "environment.json", environment(cfg.trainer.seed))
     if method.requires_training:
-        fit_resuming(trainer, method, loader, ckpt_path)
+        fit_resuming(trainer, method, loader, ckpt_path, run_dir)
     result: dict[str, Any] = {"run_dir": str(run_dir), "global_step": int(trainer.global_step)}
     if trainer.is_global_zero:
         describe = getattr(dataset, "describe", None)

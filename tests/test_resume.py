@@ -122,3 +122,8 @@ def test_finetune_resume_mid_epoch_matches_uninterrupted_run(tmp_path):
     assert full["global_step"] == split["global_step"] == 5
     _assert_identical(full["state_dict"], split["state_dict"])
     assert (tmp_path / "full" / "labeled_subset.txt").read_text() == (tmp_path / "split" / "labeled_subset.txt").read_text()
+
+
+def test_last_checkpoint_is_the_final_step_even_off_the_save_interval(image_folder, tmp_path):
+    pretrain(_cfg(image_folder, tmp_path / "r", steps=5, every=2))
+    assert torch.load(tmp_path / "r" / "checkpoints" / "last.ckpt", weights_only=True)["global_step"] == 5
