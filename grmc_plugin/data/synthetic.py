@@ -1696,6 +1696,11 @@ class SyntheticRGBD(torch.utils.data.Dataset):
     def name_of(self, index: int) -> str:
         return f"synthetic/{self.split}/seed{self.seed}/{index:06d}"
 
+    @property
+    def names(self) -> list[str]:
+        """All item names, without rendering (label subsets are chosen by name)."""
+        return [self.name_of(i) for i in range(len(self))]
+
     def __getitem__(self, index: int) -> Dict[str, Any]:
         if isinstance(index, (int, np.integer)) and -self.num_images <= index < 0:
             index += self.num_images
