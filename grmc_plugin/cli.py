@@ -55,17 +55,23 @@ def _add_pretrain(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_pretrain)
 
 
-def resolve_pretrain_config(args: argparse.Namespace):
-    from grmc_plugin.config import PretrainConfig, apply_overrides, load_yaml
+def _config_sections(args: argparse.Namespace) -> tuple[dict[str, Any], dict, dict, dict]:
+    """The --config YAML (or nothing) with mutable model / data / trainer sections for the flags to fill."""
+    from grmc_plugin.config import load_yaml
 
     raw: dict[str, Any] = load_yaml(args.config) if args.config else {}
     raw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in raw.items()}
+    for section in ("model", "data", "trainer"):
+        raw[section] = dict(raw.get(section) or {})
+    return raw, raw["model"], raw["data"], raw["trainer"]
+
+
+def resolve_pretrain_config(args: argparse.Namespace):
+    from grmc_plugin.config import PretrainConfig, apply_overrides
+
+    raw, model, data, trainer = _config_sections(args)
     if args.method:
         raw["method"] = args.method
-    model = raw.setdefault("model", {}) or {}
-    data = raw.setdefault("data", {}) or {}
-    trainer = raw.setdefault("trainer", {}) or {}
-    raw["model"], raw["data"], raw["trainer"] = model, data, trainer
     for flag, key in (("arch", "arch"), ("batch_size", "batch_size"), ("queue_size", "queue_size"), ("lr", "lr")):
         if getattr(args, flag) is not None:
             model[key] = getattr(args, flag)
@@ -77,11 +83,7 @@ def resolve_pretrain_config(args: argparse.Namespace):
         data["num_workers"] = args.num_workers
     if args.on_bad_image is not None:
         data["on_bad_image"] = args.on_bad_image
-    for flag in ("max_epochs", "max_steps", "device", "devices", "precision", "seed", "run_dir"):
-        if getattr(args, flag) is not None:
-            trainer[flag] = getattr(args, flag)
-    if args.no_progress:
-        trainer["progress_bar"] = False
+    _apply_trainer_flags(args, trainer)
     raw = apply_overrides(raw, args.set)
     return PretrainConfig.from_dict(raw, source=args.config or "command line")
 
@@ -170,14 +172,9 @@ def _apply_trainer_flags(args: argparse.Namespace, trainer: dict[str, Any]) -> N
 
 
 def resolve_finetune_config(args: argparse.Namespace):
-    from grmc_plugin.config import FinetuneConfig, apply_overrides, load_yaml
+    from grmc_plugin.config import FinetuneConfig, apply_overrides
 
-    raw: dict[str, Any] = load_yaml(args.config) if args.config else {}
-    raw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in raw.items()}
-    model = raw.setdefault("model", {}) or {}
-    data = raw.setdefault("data", {}) or {}
-    trainer = raw.setdefault("trainer", {}) or {}
-    raw["model"], raw["data"], raw["trainer"] = model, data, trainer
+    raw, model, data, trainer = _config_sections(args)
     for flag in ("encoder", "arch", "head", "lr"):
         if getattr(args, flag) is not None:
             model[flag] = getattr(args, flag)

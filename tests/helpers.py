@@ -51,3 +51,12 @@ def small_images(photos, n=8, size=48):
     from PIL import Image
 
     return [np.asarray(Image.fromarray(photos[i % len(photos)]).resize((size + i, size))) for i in range(n)]
+
+
+def tiny_model(**kw):
+    """A GradMoCo small enough for a CPU test step."""
+    from grmc_plugin import GradMoCo
+
+    args = dict(arch="resnet18", input_size=(32, 32), batch_size=4, queue_size=16, proj_hidden_dim=64, proj_out_dim=16)
+    args.update(kw)
+    return GradMoCo(**args)

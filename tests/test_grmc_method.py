@@ -7,13 +7,7 @@ import torch.nn.functional as F
 
 from grmc_plugin import GradMoCo
 from grmc_plugin.errors import CheckpointError, ConfigError
-from helpers import cpu_trainer, loader_for, params, small_images
-
-
-def tiny_model(**kw):
-    args = dict(arch="resnet18", input_size=(32, 32), batch_size=4, queue_size=16, proj_hidden_dim=64, proj_out_dim=16)
-    args.update(kw)
-    return GradMoCo(**args)
+from helpers import cpu_trainer, loader_for, params, small_images, tiny_model
 
 
 class KeyRecorder:
