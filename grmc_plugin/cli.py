@@ -294,17 +294,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+def run_command(args: argparse.Namespace, name: str, resume_hint: str = "resume with --resume") -> int:
+    """Run a parsed subcommand: user errors become one line on stderr (exit 2), Ctrl-C exits 130."""
     try:
         return int(args.func(args) or 0)
     except GrmcError as exc:
-        print(f"grmc {args.command}: error: {exc}", file=sys.stderr)
+        print(f"grmc {name}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"grmc {args.command}: interrupted; resume with --resume", file=sys.stderr)
+        print(f"grmc {name}: interrupted; {resume_hint}", file=sys.stderr)
         return 130
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    return run_command(args, args.command)
 
 
 if __name__ == "__main__":  # pragma: no cover

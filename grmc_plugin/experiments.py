@@ -1648,14 +1648,9 @@ def _standalone(add: Callable[[argparse._SubParsersAction], argparse.ArgumentPar
     sub = parser.add_subparsers(dest="command")
     add(sub)
     args = parser.parse_args([name, *(sys.argv[1:] if argv is None else argv)])
-    try:
-        return int(args.func(args) or 0)
-    except GrmcError as exc:
-        print(f"grmc {name}: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"grmc {name}: interrupted; run the same command again to resume", file=sys.stderr)
-        return 130
+    from grmc_plugin.cli import run_command
+
+    return run_command(args, name, resume_hint="run the same command again to resume")
 
 
 def benchmark_main(argv: Sequence[str] | None = None) -> int:
