@@ -10,7 +10,7 @@ initialisation with few labels over three seeds, evaluates, prints the table and
 
 import sys
 
-from grmc_plugin.experiments import demo_main
+from grmc_plugin.cli import demo_main
 
 if __name__ == "__main__":
     sys.exit(demo_main())

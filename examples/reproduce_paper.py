@@ -14,7 +14,7 @@ Results: OUT/results.md (the paper's layout) and OUT/results.csv (every metric, 
 
 import sys
 
-from grmc_plugin.experiments import benchmark_main
+from grmc_plugin.cli import benchmark_main
 
 if __name__ == "__main__":
     sys.exit(benchmark_main())

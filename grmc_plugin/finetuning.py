@@ -66,8 +66,17 @@ def _describe(dataset: Any) -> str:
     return describe() if callable(describe) else repr(dataset)
 
 
-def finetune(cfg: FinetuneConfig, resume: str | None = None) -> dict[str, Any]:
-    """Fine-tune a depth network; returns paths and the number of labeled samples used."""
+def finetune(cfg: FinetuneConfig, resume: str | None = None, *, dataset: Any = None) -> dict[str, Any]:
+    """Fine-tune a depth network; returns paths and the number of labeled samples used.
+
+    ``dataset``: a labeled training set to use as it is instead of opening
+    ``cfg.data.path`` (or rendering ``cfg.data.synthetic_images`` synthetic
+    scenes), e.g. one the caller keeps cached across runs. Its samples are
+    dicts like those of :func:`open_labeled`'s datasets (``rgb``, ``depth``,
+    ``mask``, ``name``); a ``names`` attribute lets a labeled subset be chosen
+    without reading every sample. ``label_fraction`` / ``num_labels`` and a
+    resumed run's ``labeled_subset.txt`` select from it as from an opened one.
+    """
     from grmc_plugin.data.labels import labeled_subset, read_subset_file, subset_from_names
     from grmc_plugin.data.transforms_depth import DepthTrainTransform
     from grmc_plugin.depth import DepthModel
@@ -84,7 +93,10 @@ def finetune(cfg: FinetuneConfig, resume: str | None = None) -> dict[str, Any]:
     run_dir = Path(cfg.trainer.run_dir)
     ckpt_path = resolve_resume(resume, run_dir)
     pl.seed_everything(cfg.trainer.seed, workers=True, verbose=False)
-    base = open_labeled(d.path, "train", synthetic_images=d.synthetic_images, synthetic_size=d.synthetic_size)
+    if dataset is None:
+        base = open_labeled(d.path, "train", synthetic_images=d.synthetic_images, synthetic_size=d.synthetic_size)
+    else:
+        base = dataset
     subset_file = run_dir / "labeled_subset.txt"
     if ckpt_path and subset_file.is_file():
         # A resumed run must train on exactly the samples it started with.

@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from grmc_plugin import experiments as ex
+from grmc_plugin.experiments import cells, paper
 from grmc_plugin.errors import ConfigError
 from grmc_plugin.experiments import (
     BenchmarkSettings,
@@ -70,13 +71,13 @@ def test_label_efficiency_lower_is_better_and_errors():
 
 
 def test_steps_multiple_lands_the_last_step_on_a_checkpoint():
-    assert ex._steps_multiple(750, 500) == (1000, 500)
-    assert ex._steps_multiple(3, 500) == (3, 3)
-    assert ex._steps_multiple(1000, 500) == (1000, 500)
+    assert cells._steps_multiple(750, 500) == (1000, 500)
+    assert cells._steps_multiple(3, 500) == (3, 3)
+    assert cells._steps_multiple(1000, 500) == (1000, 500)
 
 
 def test_cached_synthetic_lists_the_names_its_items_carry():
-    ds = ex._synthetic(4, (32, 32), split="train")
+    ds = cells._synthetic(4, (32, 32), split="train")
     assert ds.names == [ds[i]["name"] for i in range(4)]
 
 
@@ -131,9 +132,9 @@ def test_quick_benchmark_fills_every_cell_of_all_three_tables(quick_run):
     t1 = [r for r in rows if r["table"] == 1]
     t2 = [r for r in rows if r["table"] == 2]
     t3 = [r for r in rows if r["table"] == 3]
-    assert {(r["head"], r["method"]) for r in t1} == {(h, m) for h in ex.HEADS for m in ex.TABLE1_METHODS}
+    assert {(r["head"], r["method"]) for r in t1} == {(h, m) for h in paper.HEADS for m in ex.TABLE1_METHODS}
     assert {(r["method"], r["label_fraction"]) for r in t2} == {
-        (m, f) for m in ex.TABLE2_METHODS for f in ex.LABEL_FRACTIONS}
+        (m, f) for m in ex.TABLE2_METHODS for f in paper.LABEL_FRACTIONS}
     assert {r["num_labeled"] for r in t2} == {2, 6, 10, 20}  # 1/3/5/10 % of the 200 quick training scenes
     assert {r["method"] for r in t3} == set(ex.TABLE3_METHODS) and {r["eval_set"] for r in t3} == {"shift"}
     for r in rows:
@@ -212,7 +213,7 @@ def test_benchmark_cli_without_imagenet_weights_says_why(tmp_path, monkeypatch, 
         # cli.build_parser adds the two subcommands; register them here only where it does not (yet)
         parser = original()
         sub = next(a for a in parser._actions if a.dest == "command")
-        for name, add in (("benchmark", ex.add_benchmark_parser), ("demo", ex.add_demo_parser)):
+        for name, add in (("benchmark", cli.add_benchmark_parser), ("demo", cli.add_demo_parser)):
             if name not in sub.choices:
                 add(sub)
         return parser

@@ -1,0 +1,201 @@
+"""``results.md`` of ``grmc benchmark``: the paper's Tables I-III laid out with a run's numbers.
+
+Each table cell is the mean ± sample std over seeds; the paper's own numbers
+are shown next to them only when the data is NYU Depth v2 (and the encoder is
+the paper's).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any, Mapping, Sequence
+
+import numpy as np
+
+from grmc_plugin.experiments.efficiency import _fmt, _fraction_key, _pct, label_efficiency
+from grmc_plugin.experiments.paper import (
+    _HEAD_TITLES,
+    PAPER_TABLE1,
+    PAPER_TABLE2,
+    PAPER_TABLE3,
+    ROW_METRICS,
+    TABLE2_METHODS,
+    TABLE3_METHODS,
+    ZERO_SHOT_METRICS,
+    _arch_for,
+)
+
+if TYPE_CHECKING:
+    from grmc_plugin.experiments.benchmark import BenchmarkSettings
+
+__all__ = ["benchmark_markdown"]
+
+Rows = Sequence[Mapping[str, Any]]
+
+
+def benchmark_markdown(rows: Rows, s: BenchmarkSettings, eval_desc: Mapping[str, str], zero_shot: str) -> str:
+    """``results.md``: the paper's three tables filled with this run's numbers."""
+    lines = _header_lines(s, eval_desc)
+    if 1 in s.tables:
+        lines += _table1_lines(rows, s)
+    if 2 in s.tables and "densedepth" in s.heads:
+        lines += _table2_lines(rows, s)
+    if 3 in s.tables and "densedepth" in s.heads:
+        lines += _table3_lines(rows, s, eval_desc, zero_shot)
+    if any(r["status"].startswith("failed") for r in rows):
+        lines += ["## Failed cells", ""]
+        lines += [f"- {r['head']} / {r['method']} / {_fraction_key(r['label_fraction'])} / seed {r['seed']}: "
+                  f"{r['status']}" for r in rows if r["status"].startswith("failed")]
+        lines.append("")
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def _header_lines(s: BenchmarkSettings, eval_desc: Mapping[str, str]) -> list[str]:
+    seeds = list(s.seeds)
+    lines = ["# GRMC benchmark: the paper's Tables I-III", ""]
+    if s.on_nyu:
+        lines += [f"Data: NYU Depth v2 ({s.nyu}); the paper's own numbers are shown in the rows marked *paper*."]
+    else:
+        lines += ["Data: the embedded **synthetic** indoor scenes (`grmc_plugin.data.synthetic`). These numbers are "
+                  "**not comparable** with the paper's NYU Depth v2 results, which are therefore not shown."]
+    pre = "shared across seeds (seed %d)" % seeds[0] if s.share_pretraining else "one run per seed"
+    lines += [
+        "",
+        f"Preset `{s.preset}`; seeds {' '.join(map(str, seeds))} (mean ± sample std over seeds where there are "
+        f"several); pretraining {pre}.",
+        f"Pretraining: input {_size_text(s.input_size)}, batch {s.pretrain_batch_size}, queue {s.queue_size}, key "
+        f"momentum {s.key_momentum}, " + (f"{s.pretrain_steps} steps" if s.pretrain_steps else
+                                          f"{s.pretrain_epochs} epochs") + ".",
+        f"Fine-tuning: Adam lr {s.finetune_lr:g}, batch {s.finetune_batch_size}, " +
+        (f"{s.finetune_steps} steps" if s.finetune_steps else f"{s.finetune_epochs} epochs") + ".",
+        f"Test set: {eval_desc.get('test', '-')}.",
+        "",
+    ]
+    return lines
+
+
+def _table1_lines(rows: Rows, s: BenchmarkSettings) -> list[str]:
+    from grmc_plugin.depth import DEFAULT_ARCH
+
+    lines = ["## Table 1: depth estimation by encoder initialisation", "",
+             "| model | init | | d1 ↑ | d2 ↑ | d3 ↑ | rel ↓ | rms ↓ | log10 ↓ |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for head in s.heads:
+        arch = _arch_for(head, s.arch)
+        first = True
+        for method in s.methods:
+            group = _group(rows, table=1, head=head, method=method)
+            if not group:
+                continue
+            model = f"{_HEAD_TITLES.get(head, head)} / {arch}" if first else ""
+            first = False
+            n = sum(r["status"] == "ok" for r in group)
+            status = _status_text(group)
+            if n == 0:
+                lines.append(f"| {model} | {method} | | {status} | | | | | |")
+            else:
+                cells = " | ".join(_cell_text(group, m) for m in ROW_METRICS)
+                tag = f"{n} seed{'s' if n > 1 else ''}" + (f"; {status}" if status else "")
+                lines.append(f"| {model} | {method} | {tag} | {cells} |")
+            paper = PAPER_TABLE1.get((head, method))
+            if s.on_nyu and paper and arch == DEFAULT_ARCH.get(head):
+                lines.append("| | | *paper* | " + " | ".join(f"*{paper[m]:.3f}*" for m in ROW_METRICS) + " |")
+    lines.append("")
+    return lines
+
+
+def _table2_lines(rows: Rows, s: BenchmarkSettings) -> list[str]:
+    from grmc_plugin.depth import DEFAULT_ARCH
+
+    fractions = sorted(f for f in s.label_fractions if f < 1.0)
+    arch = _arch_for("densedepth", s.arch)
+    lines = [f"## Table 2: label efficiency (DenseDepth / {arch})", ""]
+    t2 = [r for r in rows if r["table"] == 2]
+    counts = {f: next((r["num_labeled"] for r in t2 if r["label_fraction"] == f), None) for f in fractions}
+    lines += ["| init | metric | " + " | ".join(f"{_pct(f)} ({counts[f]} labels)" for f in fractions) + " |",
+              "|---|---|" + "---|" * len(fractions)]
+    for metric in ("d1", "d2", "d3"):
+        for method in TABLE2_METHODS:
+            if method not in s.methods:
+                continue
+            cells = [_cell_text(_group(t2, method=method, label_fraction=f), metric) for f in fractions]
+            lines.append(f"| {method} | {metric} | " + " | ".join(cells) + " |")
+            paper = PAPER_TABLE2.get(method)
+            if s.on_nyu and paper and arch == DEFAULT_ARCH["densedepth"]:
+                lines.append(f"| *paper* {method} | {metric} | " + " | ".join(
+                    f"*{paper[f][metric]:.3f}*" if f in paper else "" for f in fractions) + " |")
+    eff = _table2_efficiency(t2, fractions)
+    lines += ["", f"Label efficiency (d1, mean over seeds): {eff}."]
+    if s.on_nyu:
+        lines += ["The paper reports about x3 at 1 % and x2 at 5 % (random needs 3 % / 10 % of the labels "
+                  "to match grmc at 1 % / 5 %)."]
+    lines.append("")
+    return lines
+
+
+def _table3_lines(rows: Rows, s: BenchmarkSettings, eval_desc: Mapping[str, str], zero_shot: str) -> list[str]:
+    from grmc_plugin.depth import DEFAULT_ARCH
+
+    arch = _arch_for("densedepth", s.arch)
+    title = "Make3D, zero-shot" if zero_shot == "make3d" else "shifted synthetic split, zero-shot (NOT Make3D)"
+    lines = [f"## Table 3: {title} (DenseDepth / {arch}, fine-tuned on the training data only)", "",
+             f"Evaluation set: {eval_desc[zero_shot]}.", ""]
+    if zero_shot != "make3d":
+        lines += ["No `--make3d` folder was given, so the Make3D column is replaced by this synthetic split; "
+                  "the paper's Make3D numbers are not comparable and not shown.", ""]
+    lines += ["| init | | rel ↓ | rms ↓ | log10 ↓ |", "|---|---|---|---|---|"]
+    for method in TABLE3_METHODS:
+        group = _group(rows, table=3, method=method)
+        if not group:
+            continue
+        n = sum(r["status"] == "ok" for r in group)
+        status = _status_text(group)
+        if n == 0:
+            lines.append(f"| {method} | {status} | | | |")
+        else:
+            lines.append(f"| {method} | {n} seed{'s' if n > 1 else ''} | " +
+                         " | ".join(_cell_text(group, m) for m in ZERO_SHOT_METRICS) + " |")
+        paper = PAPER_TABLE3.get(method)
+        if s.on_nyu and zero_shot == "make3d" and paper and arch == DEFAULT_ARCH["densedepth"]:
+            lines.append("| | *paper* | " + " | ".join(
+                f"*{paper[m]:.3f}*" if m != "rms" else f"*{paper[m]:.2f}*" for m in ZERO_SHOT_METRICS) + " |")
+    lines.append("")
+    return lines
+
+
+def _group(rows: Rows, **match: Any) -> list[Mapping[str, Any]]:
+    return [r for r in rows if all(r.get(k) == v for k, v in match.items())]
+
+
+def _cell_text(rows: Rows, metric: str) -> str:
+    ok = [r for r in rows if r["status"] == "ok" and r.get(metric) is not None]
+    return _fmt([r[metric] for r in ok])
+
+
+def _status_text(rows: Rows) -> str | None:
+    bad = sorted({r["status"] for r in rows if r["status"] != "ok"})
+    return "; ".join(bad) if bad else None
+
+
+def _size_text(size: Sequence[int] | None) -> str:
+    return "480x640 (native)" if size is None else f"{size[0]}x{size[1]}"
+
+
+def _curve(rows: Rows, method: str, fractions: Sequence[float], metric: str = "d1") -> dict[float, float]:
+    out = {}
+    for f in fractions:
+        values = [r[metric] for r in _group(rows, method=method, label_fraction=f)
+                  if r["status"] == "ok" and r.get(metric) is not None]
+        if values:
+            out[f] = float(np.mean(values))
+    return out
+
+
+def _table2_efficiency(t2: Rows, fractions: Sequence[float]) -> str:
+    if not fractions:
+        return "no label fractions"
+    base, ours = _curve(t2, "random", fractions), _curve(t2, "grmc", fractions)
+    at = min(fractions)
+    if at not in base or at not in ours:
+        return "not computed (random and grmc both need a result at the smallest fraction)"
+    eff = label_efficiency(base, ours[at], at)
+    return f"**{eff.text}**: {eff.describe()}"
