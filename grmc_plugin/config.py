@@ -26,7 +26,7 @@ import yaml
 
 from grmc_plugin.errors import ConfigError
 
-__all__ = ["DataConfig", "TrainerConfig", "PretrainConfig", "load_yaml", "parse_override"]
+__all__ = ["DataConfig", "TrainerConfig", "ProbeConfig", "PretrainConfig", "load_yaml", "parse_override"]
 
 
 @dataclass
@@ -78,6 +78,40 @@ class TrainerConfig:
         _nonneg_int("trainer.seed", self.seed)
         _pos_int("trainer.checkpoint_every_n_steps", self.checkpoint_every_n_steps)
         _pos_int("trainer.log_every_n_steps", self.log_every_n_steps)
+
+
+@dataclass
+class ProbeConfig:
+    """The online depth probe (:class:`grmc_plugin.probe.DepthProbe`) of a pretraining run.
+
+    data: ``None`` (no probe), ``"synthetic"`` (held-out synthetic validation
+        scenes, never the demo's training or test scenes) or any labeled
+        dataset the project reads (an NYU Depth v2 file, a Make3D folder).
+    split: the split of ``data`` to read (e.g. ``test`` for ``nyu_test.zip``).
+    every_n_steps, num_train, num_val, input_size: see ``DepthProbe``
+        (``input_size`` ``None``: the method's training crop).
+    """
+
+    data: str | None = None
+    split: str = "test"
+    every_n_steps: int = 50
+    num_train: int = 64
+    num_val: int = 32
+    input_size: list[int] | None = None
+
+    def validate(self) -> None:
+        if self.data is not None and not isinstance(self.data, str):
+            raise ConfigError(f"probe.data must be null, 'synthetic' or a dataset path, got {self.data!r}")
+        if self.split not in ("train", "test"):
+            raise ConfigError(f"probe.split must be 'train' or 'test', got {self.split!r}")
+        _pos_int("probe.every_n_steps", self.every_n_steps)
+        _pos_int("probe.num_val", self.num_val)
+        if not isinstance(self.num_train, int) or isinstance(self.num_train, bool) or self.num_train < 4:
+            raise ConfigError(f"probe.num_train must be an integer >= 4, got {self.num_train!r}")
+        size = self.input_size
+        if size is not None and (not isinstance(size, (list, tuple)) or len(size) != 2
+                                 or not all(isinstance(v, int) and v >= 16 for v in size)):
+            raise ConfigError(f"probe.input_size must be null or [H, W] with H, W >= 16, got {size!r}")
 
 
 def _pos_int(name: str, value: Any) -> None:
@@ -135,8 +169,9 @@ class PretrainConfig:
     model: dict[str, Any] = field(default_factory=dict)
     data: DataConfig = field(default_factory=DataConfig)
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
+    probe: ProbeConfig = field(default_factory=ProbeConfig)
 
-    SECTIONS = ("method", "model", "data", "trainer")
+    SECTIONS = ("method", "model", "data", "trainer", "probe")
 
     @classmethod
     def from_dict(cls, raw: Mapping[str, Any], source: str = "config") -> "PretrainConfig":
@@ -169,6 +204,7 @@ class PretrainConfig:
             model=model,
             data=_build_dataclass(DataConfig, raw.get("data"), "data", source),
             trainer=_build_dataclass(TrainerConfig, raw.get("trainer"), "trainer", source),
+            probe=_build_dataclass(ProbeConfig, raw.get("probe"), "probe", source),
         )
 
     @classmethod
@@ -182,6 +218,7 @@ class PretrainConfig:
             "model": {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.model.items()},
             "data": dataclasses.asdict(self.data),
             "trainer": dataclasses.asdict(self.trainer),
+            "probe": dataclasses.asdict(self.probe),
         }
 
 

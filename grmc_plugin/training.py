@@ -16,7 +16,7 @@ import os
 import platform
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import pytorch_lightning as pl
 import torch
@@ -24,11 +24,11 @@ import yaml
 from lightning_fabric.plugins.io.torch_io import TorchCheckpointIO
 from torch.utils.data import DataLoader, Dataset
 
-from grmc_plugin.config import PretrainConfig, TrainerConfig
+from grmc_plugin.config import PretrainConfig, ProbeConfig, TrainerConfig
 from grmc_plugin.errors import CheckpointError, ConfigError, DataFormatError, GrmcError
 from grmc_plugin.io import atomic_write, atomic_write_bytes, atomic_write_json
 
-__all__ = ["AtomicCheckpointIO", "open_unlabeled", "build_trainer", "pretrain", "load_checkpoint", "accelerator_for"]
+__all__ = ["AtomicCheckpointIO", "open_unlabeled", "build_trainer", "build_probe", "pretrain", "load_checkpoint", "accelerator_for"]
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
@@ -298,6 +298,26 @@ def fit_resuming(trainer: pl.Trainer, model: pl.LightningModule, loader: DataLoa
         trainer.save_checkpoint(last)
 
 
+def build_probe(p: ProbeConfig, method_input_size: Sequence[int]) -> pl.Callback:
+    """The ``DepthProbe`` a ``probe:`` config section asks for."""
+    from grmc_plugin.probe import DepthProbe
+
+    size = tuple(p.input_size or method_input_size)
+    n = p.num_train + p.num_val
+    if p.data == "synthetic":
+        from grmc_plugin.data.synthetic import SyntheticRGBD
+
+        # base seed 1 of the train distribution: the scenes grmc demo / benchmark
+        # validate on, disjoint from their training (seed 0) and test splits
+        dataset = SyntheticRGBD(num_images=n, size=size, split="train", seed=1)
+    else:
+        from grmc_plugin.data.depth_datasets import open_depth_dataset
+
+        dataset = open_depth_dataset(p.data, split=p.split)
+    return DepthProbe(dataset, every_n_steps=p.every_n_steps, num_train=p.num_train, num_val=p.num_val,
+                      input_size=size)
+
+
 def pretrain(cfg: PretrainConfig, resume: str | None = None) -> dict[str, Any]:
     """Pretrain ``cfg.method`` and export its query encoder. Returns paths and final metrics."""
     from grmc_plugin.registry import get_method
@@ -330,7 +350,10 @@ def pretrain(cfg: PretrainConfig, resume: str | None = None) -> dict[str, Any]:
         collate_fn=method.collate_fn(),
         drop_last=True,  # every step enqueues a full batch, so the queue stays aligned
     )
-    trainer = build_trainer(cfg.trainer, run_dir, [RunStateCallback(sampler)])
+    callbacks: list[pl.Callback] = [RunStateCallback(sampler)]
+    if cfg.probe.data is not None and method.requires_training:
+        callbacks.append(build_probe(cfg.probe, method.input_size))
+    trainer = build_trainer(cfg.trainer, run_dir, callbacks)
     if trainer.is_global_zero:
         atomic_write_bytes(run_dir / "config.yaml", yaml.safe_dump(cfg.to_dict(), sort_keys=False).encode())
         atomic_write_json(run_dir / "environment.json", environment(cfg.trainer.seed))

@@ -109,3 +109,28 @@ def test_pretrain_on_the_rgb_of_every_nyu_file(kind, tmp_path):
                    "--run-dir", str(run), *FAST])
     assert rc == 0
     assert str(path) in read_export_metadata(run / "encoder.safetensors")["dataset"]
+
+
+def test_pretrain_with_the_online_depth_probe_logs_probe_metrics(image_folder, tmp_path):
+    import csv
+
+    run = tmp_path / "run"
+    rc = main(["pretrain", "--data", str(image_folder), "--arch", "resnet18", "--max-steps", "2", "--device", "cpu",
+               "--run-dir", str(run), *FAST, "--set", "probe.data=synthetic", "--set", "probe.num_train=4",
+               "--set", "probe.num_val=2", "--set", "probe.every_n_steps=1"])
+    assert rc == 0
+    rows = list(csv.DictReader(open(next(run.glob("logs/*/metrics.csv")))))
+    probed = sorted(int(r["step"]) for r in rows if r.get("probe/d1"))
+    assert probed == [0, 1, 2]
+    assert all(0 <= float(r["probe/d1"]) <= 1 and float(r["probe/rel"]) > 0 for r in rows if r.get("probe/d1"))
+    assert yaml.safe_load((run / "config.yaml").read_text())["probe"]["data"] == "synthetic"
+
+
+@pytest.mark.parametrize("override, key", [("probe.num_train=2", "probe.num_train"),
+                                           ("probe.every_n_steps=abc", "probe.every_n_steps"),
+                                           ("probe.split=val", "probe.split"),
+                                           ("probe.colour=1", "probe")])
+def test_bad_probe_values_are_one_line_errors(override, key, capsys):
+    assert main(["pretrain", "--set", override, "--print-config"]) == 2
+    err = capsys.readouterr().err
+    assert key in err and "Traceback" not in err
