@@ -153,3 +153,29 @@ def test_other_timm_families_train(arch, photos):
     model = tiny_model(arch=arch)
     cpu_trainer(max_steps=1).fit(model, loader_for(model, small_images(photos, n=4)))
     assert model.queue_ptr == 4
+
+
+def test_bn_splits_give_each_group_its_own_batch_statistics():
+    torch.manual_seed(0)
+    model = tiny_model(batch_size=8, bn_splits=2).train()
+    x = torch.randn(8, 3, 32, 32)
+    grouped = model._grouped(model.backbone, x)
+    halves = torch.cat([model.backbone(x[:4]), model.backbone(x[4:])])
+    torch.testing.assert_close(grouped, halves)
+    assert not torch.allclose(grouped, model.backbone(x), atol=1e-4)  # whole-batch statistics differ
+    # keys: shuffled before the split and unshuffled after, so row i is still image i's key
+    torch.manual_seed(1)
+    perm = torch.randperm(8)
+    torch.manual_seed(1)
+    k = model.encode_key(x)
+    shuffled = x[perm]
+    expected = model.projection_head_momentum(torch.cat([model.backbone_momentum(shuffled[:4]),
+                                                          model.backbone_momentum(shuffled[4:])]))
+    torch.testing.assert_close(k, expected[torch.argsort(perm)])
+
+
+def test_bn_splits_must_divide_the_batch():
+    with pytest.raises(ConfigError, match="bn_splits"):
+        tiny_model(batch_size=6, bn_splits=4)
+    with pytest.raises(ConfigError, match="bn_splits"):
+        tiny_model(bn_splits=0)

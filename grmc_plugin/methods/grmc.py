@@ -51,6 +51,14 @@ class MoCoBase(PretrainMethod):
         proj_hidden_dim, proj_out_dim: MoCo v2 projection head (2048 -> 128;
             the authors' code used 256 outputs).
         shuffle_bn: shuffle the key batch through BatchNorm (distributed under DDP).
+        bn_splits: on one device, emulate shuffle-BN as MoCo's single-GPU code
+            does: the query batch (in order) and the shuffled key batch are cut
+            into ``bn_splits`` groups that each get their own BatchNorm
+            statistics, so a query and its positive key are (mostly) normalized
+            with statistics of different images. Without it one device has one
+            group and the permutation changes nothing: the batch statistics
+            leak which keys belong to the current batch. Under DDP each device
+            is already a group and this is ignored.
     """
 
     def __init__(
@@ -62,9 +70,14 @@ class MoCoBase(PretrainMethod):
         proj_hidden_dim: int = 2048,
         proj_out_dim: int = 128,
         shuffle_bn: bool = True,
+        bn_splits: int = 1,
         **base: Any,
     ) -> None:
         super().__init__(**base)
+        if isinstance(bn_splits, bool) or not isinstance(bn_splits, int) or bn_splits < 1:
+            raise ConfigError(f"bn_splits must be a positive integer, got {bn_splits!r}")
+        if self.batch_size % bn_splits:
+            raise ConfigError(f"bn_splits ({bn_splits}) must divide batch_size ({self.batch_size})")
         if not isinstance(queue_size, int) or queue_size < 1:
             raise ConfigError(f"queue_size must be a positive integer, got {queue_size!r}")
         if queue_size % self.batch_size != 0:
@@ -115,12 +128,25 @@ class MoCoBase(PretrainMethod):
         """Turn the key input of a batch into the key encoder's input (hook for subclasses)."""
         return key
 
+    def _splits(self) -> int:
+        return 1 if self._distributed() else int(self.hparams.bn_splits)
+
+    def _grouped(self, encoder: nn.Module, x: torch.Tensor) -> torch.Tensor:
+        """``encoder`` over ``bn_splits`` groups of the batch, each with its own BatchNorm statistics."""
+        splits = self._splits()
+        if splits == 1 or x.shape[0] % splits:
+            return encoder(x)
+        return torch.cat([encoder(chunk) for chunk in x.chunk(splits)])
+
+    def encode_query(self, query: torch.Tensor) -> torch.Tensor:
+        return self.projection_head(self._grouped(self.backbone, query))
+
     @torch.no_grad()
     def encode_key(self, key: torch.Tensor) -> torch.Tensor:
         distributed = self._distributed()
         if self.hparams.shuffle_bn:
             key, shuffle = batch_shuffle(key, distributed=distributed)
-        out = self.projection_head_momentum(self.backbone_momentum(key))
+        out = self.projection_head_momentum(self._grouped(self.backbone_momentum, key))
         if self.hparams.shuffle_bn:
             out = batch_unshuffle(out, shuffle, distributed=distributed)
         return out
@@ -138,12 +164,16 @@ class MoCoBase(PretrainMethod):
         if self.hparams.channels_last:
             key = key.contiguous(memory_format=torch.channels_last)
         k = self.encode_key(key)
-        q = self.projection_head(self.backbone(query))
+        q = self.encode_query(query)
         with torch.no_grad():
             qn = nn.functional.normalize(q.detach(), dim=1)
             kn = nn.functional.normalize(k, dim=1)
             pos = (qn * kn).sum(dim=1).mean()
             neg = (qn @ self.queue.T).mean()  # the queue *before* this batch enters it
+            # Queries against each other: a collapse shows here even while the
+            # queue's stale keys (from older key encoders) still look far away.
+            b = qn.shape[0]
+            batch_sim = ((qn @ qn.T).sum() - b) / max(b * (b - 1), 1)
         # InfoNCE over 16K negatives at tau = 0.07 is sensitive to rounding:
         # compute it in float32 even under bf16/fp16 autocast.
         with torch.autocast(device_type=q.device.type, enabled=False):
@@ -155,6 +185,7 @@ class MoCoBase(PretrainMethod):
             self.log("train/momentum", m)
             self.log("train/pos_sim", pos)
             self.log("train/neg_sim", neg)
+            self.log("train/batch_sim", batch_sim)
             self.log("train/queue_filled", self.queue_filled.float() / self.queue_size)
             self.log_lr()
         return loss
