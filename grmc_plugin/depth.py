@@ -572,6 +572,10 @@ class DepthModel(pl.LightningModule):
     * ``lr`` (Adam), ``min_depth``/``max_depth`` (metres; predictions are clipped
       to this range for validation metrics, and ground truth outside it is not
       scored), ``decoder_width``;
+    * ``freeze_encoder``: train only the head (the frozen-encoder protocol, which
+      isolates representation quality). The encoder's weights stay fixed; its
+      BatchNorm statistics are still estimated from the labeled images, the same
+      way for every initialization (a random encoder has no statistics of its own);
     * ``encoder_source``: provenance only (filled in when a checkpoint is saved).
 
     Batches are dicts ``{"image": (B,3,H,W) in [0,1], "depth": (B,1,H,W) m,
@@ -599,9 +603,12 @@ class DepthModel(pl.LightningModule):
         min_depth: float = 1e-3,
         loss: str | None = None,
         decoder_width: float = 0.5,
+        freeze_encoder: bool = False,
         encoder_source: str | None = None,
     ) -> None:
         super().__init__()
+        if not isinstance(freeze_encoder, bool):
+            raise ConfigError(f"freeze_encoder must be true or false, got {freeze_encoder!r}")
         get_head(head)  # fail on an unknown head before building a large encoder
         if not (0 < min_depth < max_depth):
             raise ConfigError(f"need 0 < min_depth < max_depth, got min_depth={min_depth}, max_depth={max_depth}")
@@ -622,6 +629,8 @@ class DepthModel(pl.LightningModule):
         self.arch = resolved_arch
         self.encoder_info = info
         self.net = DepthNet(enc, head=head, decoder_width=decoder_width)
+        if freeze_encoder:
+            self.net.encoder.requires_grad_(False)
 
     # -- checkpoint: rebuild from the checkpoint's weights, not the encoder file --
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
@@ -680,4 +689,4 @@ class DepthModel(pl.LightningModule):
             self.log(f"val/{key}", metrics[key], prog_bar=key in ("d1", "rel"), batch_size=bs, sync_dist=True)
 
     def configure_optimizers(self) -> torch.optim.Optimizer:
-        return torch.optim.Adam(self.parameters(), lr=self.hparams.lr)
+        return torch.optim.Adam([p for p in self.parameters() if p.requires_grad], lr=self.hparams.lr)

@@ -245,3 +245,27 @@ def test_checkpoint_round_trip(tmp_path):
     x = torch.rand(1, 3, 64, 64)
     with torch.no_grad():
         assert torch.equal(model(x), loaded(x))
+
+
+def test_frozen_encoder_protocol_trains_only_the_head_and_adapts_bn_statistics():
+    torch.manual_seed(0)
+    model = DepthModel(encoder="random", arch="resnet18", head="densedepth", lr=1e-3, freeze_encoder=True)
+    enc_params = {k: v.clone() for k, v in model.net.encoder.named_parameters()}
+    head_params = {k: v.clone() for k, v in model.net.head.named_parameters()}
+    bn_stats = {k: v.clone() for k, v in model.net.encoder.state_dict().items() if "running_mean" in k}
+    opt = model.configure_optimizers()
+    assert {id(p) for g in opt.param_groups for p in g["params"]} == {id(p) for p in model.net.head.parameters()}
+    batch = {"image": torch.rand(2, 3, 64, 64), "depth": torch.rand(2, 1, 64, 64) * 4 + 0.5}
+    batch["mask"] = batch["depth"] > 0
+    model.train()
+    for _ in range(2):
+        loss, _ = model._loss(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert all(torch.equal(v, dict(model.net.encoder.named_parameters())[k]) for k, v in enc_params.items())
+    assert any(not torch.equal(v, dict(model.net.head.named_parameters())[k]) for k, v in head_params.items())
+    now = model.net.encoder.state_dict()
+    assert any(not torch.equal(v, now[k]) for k, v in bn_stats.items())
+    with pytest.raises(ConfigError, match="freeze_encoder"):
+        DepthModel(encoder="random", arch="resnet18", freeze_encoder="yes")
