@@ -64,6 +64,7 @@ class TrainerConfig:
     log_every_n_steps: int = 10
     progress_bar: bool = True
     deterministic: bool = False
+    val_every_n_steps: int | None = None  # fine-tuning: validate every N steps (needs data.val_data)
 
     def validate(self) -> None:
         if self.device not in ("auto", "cpu", "cuda", "gpu"):
@@ -78,6 +79,8 @@ class TrainerConfig:
         _nonneg_int("trainer.seed", self.seed)
         _pos_int("trainer.checkpoint_every_n_steps", self.checkpoint_every_n_steps)
         _pos_int("trainer.log_every_n_steps", self.log_every_n_steps)
+        if self.val_every_n_steps is not None:
+            _pos_int("trainer.val_every_n_steps", self.val_every_n_steps)
 
 
 @dataclass
@@ -245,6 +248,10 @@ class FinetuneDataConfig:
     label_fraction / num_labels: a seeded, nested subset of the training set
         (at most one of them; ``None`` for all labels).
     input_size: resize every sample to [H, W]; ``None`` keeps the native size.
+    val_data: a labeled set to validate on while training (``"synthetic"``:
+        the synthetic validation scenes; or a depth file / folder, read at
+        ``val_split``), first ``val_images`` samples, every
+        ``trainer.val_every_n_steps`` steps; ``None``: no validation.
     """
 
     path: str | None = None
@@ -258,8 +265,16 @@ class FinetuneDataConfig:
     channel_swap_p: float = 0.5
     synthetic_images: int = 1000
     synthetic_size: list[int] = field(default_factory=lambda: [96, 128])
+    val_data: str | None = None
+    val_split: str = "test"
+    val_images: int = 64
 
     def validate(self) -> None:
+        if self.val_data is not None and not isinstance(self.val_data, str):
+            raise ConfigError(f"data.val_data must be null, 'synthetic' or a dataset path, got {self.val_data!r}")
+        if self.val_split not in ("train", "test"):
+            raise ConfigError(f"data.val_split must be 'train' or 'test', got {self.val_split!r}")
+        _pos_int("data.val_images", self.val_images)
         if self.label_fraction is not None and self.num_labels is not None:
             raise ConfigError("give either data.label_fraction or data.num_labels, not both")
         if self.label_fraction is not None:

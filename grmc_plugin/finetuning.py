@@ -19,10 +19,10 @@ import numpy as np
 import pytorch_lightning as pl
 import torch
 import yaml
-from torch.utils.data import Dataset
+from torch.utils.data import DataLoader, Dataset
 
 from grmc_plugin.config import FinetuneConfig
-from grmc_plugin.errors import CheckpointError, DataFormatError
+from grmc_plugin.errors import CheckpointError, ConfigError, DataFormatError
 from grmc_plugin.io import atomic_write, atomic_write_bytes, atomic_write_json
 
 __all__ = [
@@ -66,7 +66,8 @@ def _describe(dataset: Any) -> str:
     return describe() if callable(describe) else repr(dataset)
 
 
-def finetune(cfg: FinetuneConfig, resume: str | None = None, *, dataset: Any = None) -> dict[str, Any]:
+def finetune(cfg: FinetuneConfig, resume: str | None = None, *, dataset: Any = None,
+             val_dataset: Any = None) -> dict[str, Any]:
     """Fine-tune a depth network; returns paths and the number of labeled samples used.
 
     ``dataset``: a labeled training set to use as it is instead of opening
@@ -76,6 +77,7 @@ def finetune(cfg: FinetuneConfig, resume: str | None = None, *, dataset: Any = N
     ``mask``, ``name``); a ``names`` attribute lets a labeled subset be chosen
     without reading every sample. ``label_fraction`` / ``num_labels`` and a
     resumed run's ``labeled_subset.txt`` select from it as from an opened one.
+    ``val_dataset``: likewise, the validation set instead of ``cfg.data.val_data``.
     """
     from grmc_plugin.data.labels import labeled_subset, read_subset_file, subset_from_names
     from grmc_plugin.data.transforms_depth import DepthTrainTransform
@@ -113,6 +115,7 @@ def finetune(cfg: FinetuneConfig, resume: str | None = None, *, dataset: Any = N
         num_workers=d.num_workers,
         drop_last=False,
     )
+    val_loader = _validation_loader(cfg, val_dataset)
     model = DepthModel(**cfg.model)
     trainer = build_trainer(cfg.trainer, run_dir, [RunStateCallback(sampler)])
     if trainer.is_global_zero:
@@ -121,7 +124,7 @@ def finetune(cfg: FinetuneConfig, resume: str | None = None, *, dataset: Any = N
         atomic_write_json(run_dir / "environment.json", environment(cfg.trainer.seed))
         if labeled is not base:
             labeled.write(subset_file)
-    fit_resuming(trainer, model, loader, ckpt_path, run_dir)
+    fit_resuming(trainer, model, loader, ckpt_path, run_dir, val_loader=val_loader)
     result = {
         "run_dir": str(run_dir),
         "checkpoint": str(run_dir / "checkpoints" / "last.ckpt"),
@@ -135,6 +138,26 @@ def finetune(cfg: FinetuneConfig, resume: str | None = None, *, dataset: Any = N
     if trainer.is_global_zero:
         atomic_write_json(run_dir / "result.json", result)
     return result
+
+
+def _validation_loader(cfg: FinetuneConfig, dataset: Any = None) -> DataLoader | None:
+    """The validation DataLoader of a run with ``trainer.val_every_n_steps`` (``None`` without)."""
+    from grmc_plugin.data.depth_datasets import open_validation_set
+    from grmc_plugin.data.transforms_depth import DepthEvalTransform
+
+    d, every = cfg.data, cfg.trainer.val_every_n_steps
+    if dataset is None and d.val_data is None:
+        if every is not None:
+            raise ConfigError("trainer.val_every_n_steps needs data.val_data (e.g. 'synthetic' or a depth file)")
+        return None
+    if every is None:
+        raise ConfigError("data.val_data is set but trainer.val_every_n_steps is not: say how often to validate")
+    if dataset is None:
+        size = tuple(d.input_size or d.synthetic_size)
+        dataset = open_validation_set(d.val_data, split=d.val_split, num_images=d.val_images, size=size)
+    # the eval transform resizes to the training input size, so validation sees what training sees
+    return DataLoader(TransformedDataset(dataset, DepthEvalTransform(size=d.input_size)),
+                      batch_size=min(16, len(dataset)), shuffle=False, num_workers=0)
 
 
 def load_depth_model(path: str | os.PathLike, map_location: str = "cpu"):
@@ -159,7 +182,6 @@ def _device(name: str) -> str:
     if name == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
     if name == "cuda" and not torch.cuda.is_available():
-        from grmc_plugin.errors import ConfigError
 
         raise ConfigError("--device cuda was requested but torch sees no CUDA device")
     return name

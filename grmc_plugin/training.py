@@ -231,6 +231,11 @@ def build_trainer(t: TrainerConfig, run_dir: Path, extra_callbacks: list[pl.Call
         enable_progress_bar=t.progress_bar,
         enable_model_summary=False,
         deterministic=t.deterministic,
+        # validation (fine-tuning curves) every N optimizer steps across epochs;
+        # a few labels make an epoch one or two steps long
+        val_check_interval=t.val_every_n_steps,
+        check_val_every_n_epoch=None if t.val_every_n_steps else 1,
+        num_sanity_val_steps=0,
         callbacks=[checkpoint, FiniteLossGuard(run_dir), *(extra_callbacks or [])],
         # Our ResumableSampler shards across ranks itself (and must stay resumable).
         use_distributed_sampler=False,
@@ -279,7 +284,7 @@ def resolve_resume(resume: str | None, run_dir: Path) -> str | None:
 
 
 def fit_resuming(trainer: pl.Trainer, model: pl.LightningModule, loader: DataLoader, ckpt_path: str | None,
-                 run_dir: Path) -> None:
+                 run_dir: Path, val_loader: DataLoader | None = None) -> None:
     """``trainer.fit``, then make ``last.ckpt`` the final state.
 
     A checkpoint the model refuses is reported with its path. ModelCheckpoint
@@ -288,7 +293,7 @@ def fit_resuming(trainer: pl.Trainer, model: pl.LightningModule, loader: DataLoa
     ``grmc evaluate`` and ``--resume`` read) behind the finished model.
     """
     try:
-        trainer.fit(model, train_dataloaders=loader, ckpt_path=ckpt_path)
+        trainer.fit(model, train_dataloaders=loader, val_dataloaders=val_loader, ckpt_path=ckpt_path)
     except CheckpointError as exc:
         if ckpt_path and ckpt_path not in str(exc):
             raise CheckpointError(f"{ckpt_path}: {exc}") from None
@@ -300,20 +305,11 @@ def fit_resuming(trainer: pl.Trainer, model: pl.LightningModule, loader: DataLoa
 
 def build_probe(p: ProbeConfig, method_input_size: Sequence[int]) -> pl.Callback:
     """The ``DepthProbe`` a ``probe:`` config section asks for."""
+    from grmc_plugin.data.depth_datasets import open_validation_set
     from grmc_plugin.probe import DepthProbe
 
     size = tuple(p.input_size or method_input_size)
-    n = p.num_train + p.num_val
-    if p.data == "synthetic":
-        from grmc_plugin.data.synthetic import SyntheticRGBD
-
-        # base seed 1 of the train distribution: the scenes grmc demo / benchmark
-        # validate on, disjoint from their training (seed 0) and test splits
-        dataset = SyntheticRGBD(num_images=n, size=size, split="train", seed=1)
-    else:
-        from grmc_plugin.data.depth_datasets import open_depth_dataset
-
-        dataset = open_depth_dataset(p.data, split=p.split)
+    dataset = open_validation_set(p.data, split=p.split, num_images=p.num_train + p.num_val, size=size)
     return DepthProbe(dataset, every_n_steps=p.every_n_steps, num_train=p.num_train, num_val=p.num_val,
                       input_size=size)
 

@@ -91,6 +91,22 @@ def test_evaluate_make3d_and_synthetic_defaults(tmp_path, capsys):
     assert "3 of 3 images scored" in capsys.readouterr().out
 
 
+def test_finetune_validation_curve_and_frozen_encoder(nyu, tmp_path):
+    import csv
+
+    data_zip, test_zip, _ = nyu
+    run = tmp_path / "frozen"
+    assert main(["finetune", "--data", str(data_zip), "--arch", "resnet18", "--num-labels", "4", "--max-steps", "4",
+                 "--batch-size", "2", "--run-dir", str(run), "--set", "model.freeze_encoder=true",
+                 "--set", f"data.val_data={test_zip}", "--set", "data.val_images=2",
+                 "--set", "trainer.val_every_n_steps=2", *FAST]) == 0
+    rows = list(csv.DictReader(open(next(run.glob("logs/*/metrics.csv")))))
+    val_steps = [int(r["step"]) for r in rows if r.get("val/d1")]
+    assert len(val_steps) == 2 and all(0 <= float(r["val/d1"]) <= 1 for r in rows if r.get("val/d1"))
+    ckpt = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)
+    assert ckpt["hyper_parameters"]["freeze_encoder"] is True
+
+
 @pytest.mark.parametrize(
     "argv, message",
     [
@@ -102,6 +118,9 @@ def test_evaluate_make3d_and_synthetic_defaults(tmp_path, capsys):
         (["finetune", "--encoder", "/no/such/encoder.safetensors", "--max-steps", "1"], "/no/such/encoder.safetensors"),
         (["finetune", "--data", "/no/such/nyu_data.zip", "--max-steps", "1"], "/no/such/nyu_data.zip"),
         (["evaluate", "--model", "/no/such.ckpt"], "/no/such.ckpt: checkpoint not found"),
+        (["finetune", "--set", "trainer.val_every_n_steps=5", "--max-steps", "1"], "needs data.val_data"),
+        (["finetune", "--set", "data.val_data=synthetic", "--max-steps", "1"], "trainer.val_every_n_steps is not"),
+        (["finetune", "--set", "data.val_split=dev"], "data.val_split must be"),
     ],
 )
 def test_bad_depth_arguments(argv, message, capsys, tmp_path):

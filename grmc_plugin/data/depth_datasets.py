@@ -28,7 +28,8 @@ from grmc_plugin.data.make3d import Make3DDataset, is_make3d_root
 from grmc_plugin.data.nyu import NYUDataZip, NYULabeledMat, NYUTestZip
 from grmc_plugin.errors import DataFormatError
 
-__all__ = ["DEPTH_FORMATS", "register_depth_format", "detect_depth_format", "open_depth_dataset"]
+__all__ = ["DEPTH_FORMATS", "register_depth_format", "detect_depth_format", "open_depth_dataset", "open_validation_set",
+           "SYNTHETIC_VALIDATION_SEED"]
 
 #: format name -> dataset class; each class takes ``(path, split=..., load_depth=..., **kwargs)``.
 DEPTH_FORMATS: dict[str, Callable[..., Dataset]] = {}
@@ -136,3 +137,31 @@ def open_depth_dataset(
     if unknown:  # e.g. splits= given for a zip: say so instead of a TypeError from deep inside
         raise DataFormatError(f"{path}: the {name} format does not take option(s) {unknown}; it takes {sorted(accepted)}")
     return cls(path, split=split, load_depth=load_depth, **kwargs)
+
+
+#: Base seed of the synthetic *validation* scenes: the training distribution
+#: (``split="train"``), disjoint from the demo's and benchmark's training
+#: scenes (base seed 0) and from the test split. Settings are chosen on these.
+SYNTHETIC_VALIDATION_SEED = 1
+
+
+def open_validation_set(data: str, *, split: str = "test", num_images: int | None = None,
+                        size: tuple[int, int] = (96, 128)) -> Dataset:
+    """A labeled set to validate or probe on: ``"synthetic"`` (validation scenes) or any depth file/folder.
+
+    ``num_images`` keeps the first N samples (all when ``None``; the synthetic
+    scenes need it). ``split`` applies to files (e.g. ``test`` for ``nyu_test.zip``).
+    """
+    if data == "synthetic":
+        from grmc_plugin.data.synthetic import SyntheticRGBD
+
+        if num_images is None:
+            raise DataFormatError("the synthetic validation scenes need a number of images")
+        return SyntheticRGBD(num_images=num_images, size=tuple(size), split="train", seed=SYNTHETIC_VALIDATION_SEED,
+                             cache=True)
+    dataset = open_depth_dataset(data, split=split)
+    if num_images is not None and num_images < len(dataset):
+        from grmc_plugin.data.labels import LabeledSubset
+
+        dataset = LabeledSubset(dataset, list(range(num_images)))
+    return dataset
