@@ -368,6 +368,8 @@ def _demo_arguments(p: argparse.ArgumentParser) -> None:
     d = DemoSettings()
     p.add_argument("--out", default=d.out, help=f"run directory; the report goes to OUT/report (default {d.out})")
     p.add_argument("--seeds", nargs="+", type=int, default=list(d.seeds), help="fine-tuning seeds")
+    p.add_argument("--pretrain-seeds", nargs="+", type=int, default=list(d.pretrain_seeds),
+                   help="pretraining seeds (fine-tuning seed i starts from pretraining seed i mod their number)")
     p.add_argument("--arch", default=d.arch)
     p.add_argument("--input-size", nargs=2, type=int, default=list(d.input_size), metavar=("H", "W"))
     p.add_argument("--pretrain-steps", type=int, default=d.pretrain_steps)
@@ -375,6 +377,8 @@ def _demo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--labels", nargs="+", type=int, default=list(d.labels), help="label budgets (counts)")
     p.add_argument("--validation", action="store_true",
                    help="score on a validation split of training-distribution scenes instead of the test split")
+    p.add_argument("--frozen-readout", action="store_true",
+                   help="also train the head alone on every frozen encoder (the frozen-encoder protocol)")
     p.add_argument("--num-workers", type=int, default=d.num_workers, help="pretraining DataLoader workers")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default=d.device)
     p.add_argument("--tiny", action="store_true", help="seconds-long smoke run (tests); the numbers mean nothing")
@@ -382,7 +386,8 @@ def _demo_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def demo_settings_from_args(args: argparse.Namespace) -> DemoSettings:
-    return DemoSettings(out=args.out, seeds=tuple(args.seeds), arch=args.arch, input_size=tuple(args.input_size),
+    return DemoSettings(out=args.out, seeds=tuple(args.seeds), pretrain_seeds=tuple(args.pretrain_seeds),
+                        frozen_readout=args.frozen_readout, arch=args.arch, input_size=tuple(args.input_size),
                         pretrain_steps=args.pretrain_steps, finetune_steps=args.finetune_steps,
                         labels=tuple(args.labels), eval_split="validation" if args.validation else "test",
                         num_workers=args.num_workers, device=args.device, tiny=args.tiny,
@@ -393,7 +398,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     result = run_demo(demo_settings_from_args(args))
     print(result["table"])
     print()
-    print(result["verdict"]["text"].replace("**", ""))
+    print(result["verdict"]["text"])
     t = result["timing"]
     print(f"\nwall time {t['wall_s']:.0f} s, load average {t['load_avg_start']} -> {t['load_avg_end']}; "
           f"report: {result['index']} (+ index.html)")

@@ -250,43 +250,65 @@ def test_benchmark_markdown_shows_the_paper_only_on_nyu():
 # the demo
 # --------------------------------------------------------------------------------------
 def test_demo_runs_end_to_end_and_writes_every_figure(tmp_path):
-    result = run_demo(DemoSettings(out=str(tmp_path / "demo"), tiny=True, progress=False))
+    result = run_demo(DemoSettings(out=str(tmp_path / "demo"), tiny=True, progress=False, frozen_readout=True))
     report = Path(result["report_dir"])
     assert report == tmp_path / "demo" / "report"
     names = {p.name for p in map(Path, result["figures"].values())}
-    assert {"fig3_gradient_field.png", "fig5_kernels.png", "fig4_predictions.png",
-            "label_efficiency_d1.png"} <= names
+    assert {"fig3_gradient_field.png", "fig5_kernels.png", "fig4_predictions.png", "label_efficiency_d1.png",
+            "pretraining_curves.png", "finetune_curves.png", "frozen_curves.png"} <= names
     for path in result["figures"].values():
         assert Path(path).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     md = (report / "index.md").read_text()
     html = (report / "index.html").read_text()
     for name in names:
         assert name in md and name in html
-    # one row per (init, budget): random and grmc at both budgets, moco at the smallest only
-    rows = [line for line in result["table"].splitlines()[2:]]
-    assert [line.split("|")[1].strip() for line in rows] == ["random", "grmc", "moco", "random", "grmc"]
-    assert len(result["results"]) == 5 * 2  # x 2 seeds
+    # one row per (protocol, init, budget): random and grmc at both budgets, moco at the smallest only;
+    # the frozen readout at the smallest budget only
+    rows = [[c.strip() for c in line.split("|")[1:3]] for line in result["table"].splitlines()[2:]]
+    assert rows == [["finetune", "random"], ["finetune", "grmc"], ["finetune", "moco"], ["finetune", "random"],
+                    ["finetune", "grmc"], ["frozen", "random"], ["frozen", "grmc"], ["frozen", "moco"]]
+    assert len(result["results"]) == 8 * 2  # x 2 seeds
     assert all(math.isfinite(r["d1"]) for r in result["results"])
+    # the probe ran in pretraining, the validation loop in fine-tuning
+    pre = (tmp_path / "demo" / "pretrain" / "grmc" / "seed0" / "logs").glob("*/metrics.csv")
+    assert "probe/d1" in next(pre).read_text()
+    ft = (tmp_path / "demo" / "frozen" / "grmc" / "labels2" / "seed0" / "logs").glob("*/metrics.csv")
+    assert "val/d1" in next(ft).read_text()
+    # a smoke run says so and decides nothing
     verdict = result["verdict"]
-    assert verdict["seeds"] == [0, 1] and verdict["text"] in md
-    assert ("beats random" in verdict["text"]) == verdict["beats"]
+    assert verdict["smoke"] and verdict["label_efficiency"] is None
+    assert verdict["text"].startswith("Smoke run") and verdict["text"] in md and "significant" not in verdict["text"]
     assert result["timing"]["wall_s"] > 0 and "load average" in md
     # a rerun reuses every finished run
-    again = run_demo(DemoSettings(out=str(tmp_path / "demo"), tiny=True, progress=False))
-    assert again["trained"] == 0 and again["skipped"] == 2 + 10
+    again = run_demo(DemoSettings(out=str(tmp_path / "demo"), tiny=True, progress=False, frozen_readout=True))
+    assert again["trained"] == 0 and again["skipped"] == 2 + 16
     assert [r["d1"] for r in again["results"]] == [r["d1"] for r in result["results"]]
 
 
-def test_demo_verdict_is_paired_by_seed_and_says_no_plainly():
+def test_demo_pairs_fine_tuning_seeds_with_pretraining_seeds_in_turn():
+    s = DemoSettings(seeds=(0, 1, 2, 3, 4), pretrain_seeds=(0, 1)).resolved()
+    assert [s.pretrain_seed_for(k) for k in s.seeds] == [0, 1, 0, 1, 0]
+
+
+def test_demo_verdict_uses_intervals_and_says_no_significant_difference():
     s = DemoSettings(labels=(10, 30), seeds=(0, 1, 2)).resolved()
-    rows = [dict(method=m, labels=10, seed=k, d1=v) for m, vals in
-            (("grmc", (0.60, 0.62, 0.58)), ("random", (0.55, 0.63, 0.50))) for k, v in enumerate(vals)]
-    v = ex.demo_verdict(rows, s)
-    assert v["beats"] and v["wins"] == 2 and v["diff_mean"] == pytest.approx((0.05 - 0.01 + 0.08) / 3)
-    assert "grmc beats random" in v["text"]
-    worse = [dict(r, d1=r["d1"] - 0.2) if r["method"] == "grmc" else r for r in rows]
-    w = ex.demo_verdict(worse, s)
-    assert not w["beats"] and "does NOT beat" in w["text"]
+
+    def rows(method, vals, labels=10):
+        return [dict(method=method, labels=labels, seed=k, d1=v, protocol="finetune") for k, v in enumerate(vals)]
+
+    # grmc is ahead on the mean, but one seed contradicts: no significant difference, no bold, no factor
+    mixed = rows("grmc", (0.60, 0.62, 0.58)) + rows("random", (0.55, 0.63, 0.50)) + rows("random", (0.7,) * 3, 30)
+    v = ex.demo_verdict(mixed, s)
+    (c,) = v["comparisons"]
+    assert c["method"] == "grmc" and c["baseline"] == "random" and c["wins"] == 2 and not c["significant"]
+    assert c["mean"] == pytest.approx((0.05 - 0.01 + 0.08) / 3)
+    assert "no significant difference between grmc and random" in v["text"] and "**" not in v["text"]
+    assert v["label_efficiency"] is None
+    # consistently ahead on every seed: significant, and random's curve gives the efficiency sentence
+    clear = rows("grmc", (0.60, 0.62, 0.58)) + rows("random", (0.50, 0.51, 0.49)) + rows("random", (0.65,) * 3, 30)
+    w = ex.demo_verdict(clear, s)
+    assert w["comparisons"][0]["favours_method"] and "grmc is significantly better than random" in w["text"]
+    assert "random needs" in w["label_efficiency"]
 
 
 def test_demo_settings_are_validated():

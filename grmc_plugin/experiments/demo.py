@@ -39,7 +39,8 @@ from grmc_plugin.experiments.cells import (
     _write_csv,
     materialize_unlabeled,
 )
-from grmc_plugin.experiments.efficiency import _fmt, _mean_std, _pct, label_efficiency
+from grmc_plugin.experiments.efficiency import _fmt, _pct, label_efficiency
+from grmc_plugin.experiments.stats import paired_difference
 from grmc_plugin.experiments.paper import ROW_METRICS, VALIDATION_SPLIT
 from grmc_plugin.io import atomic_write_json
 
@@ -50,16 +51,20 @@ __all__ = ["DemoSettings", "run_demo", "demo_table", "demo_verdict"]
 class DemoSettings:
     """``grmc demo``: GRMC vs MoCo vs random initialisation on the embedded synthetic scenes.
 
-    Defaults are sized for <= 15 minutes on 2 CPU cores (see the README's Demo
-    section for what they measured). The same budgets apply to every method:
+    Defaults are sized for about 15 minutes on 2 CPU cores (the README's Demo
+    section says what they measured). The same budgets apply to every method:
     grmc and moco pretrain with identical MoCo settings and steps, and every
     initialisation is fine-tuned with the same labels (per seed), steps, batch
-    and learning rate. Pretraining is run once (``pretrain_seed``) and shared
-    by the fine-tuning seeds.
+    and learning rate. Fine-tuning seed ``seeds[i]`` starts from the encoder
+    pretrained with ``pretrain_seeds[i % len(pretrain_seeds)]``, so the spread
+    over seeds includes pretraining's. Every pretraining run logs the online
+    depth probe; every fine-tuning run logs a validation curve; both use the
+    synthetic validation scenes, never the test split.
 
     ``eval_split="validation"`` scores on held-out *training-distribution*
-    scenes instead of the test split; the defaults were checked there, never
-    on the test split.
+    scenes instead of the test split; the defaults were chosen there.
+    ``frozen_readout`` also trains the head alone on every frozen encoder
+    (the frozen-encoder protocol, which isolates representation quality).
 
     Example::
 
@@ -73,24 +78,38 @@ class DemoSettings:
     # NYU's 3:4 aspect at 3/20 of its size: 3x3 deepest features, ~0.6 s per
     # pretraining step of 32 on 2 cores.
     input_size: Sequence[int] = (72, 96)
-    unlabeled_images: int = 800  # rendered once (~15 s); 150 steps of 32 are 6 epochs
+    # rendered once (~25 s); more distinct images than queue slots x 4, so the
+    # queue rarely holds an older key of the query's own image (a false negative)
+    unlabeled_images: int = 2400
     pretrain_steps: int = 150
     pretrain_batch_size: int = 32
-    queue_size: int = 1024  # 32 batches of negatives: refreshed ~5 times in 150 steps
+    queue_size: int = 512  # 16 batches of keys: recent enough to come from a similar key encoder
     # The paper's 0.999 suits 10^5 steps; after 150 steps it would leave the key
     # encoder 86 % at its random init. 0.99 keeps ~20 %.
     key_momentum: float = 0.99
-    pretrain_lr: float = 0.015  # the paper's SGD lr (cosine to 0 here)
-    pretrain_seed: int = 0
+    pretrain_lr: float = 0.015  # the paper's SGD lr
+    # A cosine decay to 0 within 150 steps lets the key encoder catch up with a
+    # query encoder whose embeddings have not spread out: positives' and
+    # negatives' similarities converge at the end (measured, see the README).
+    pretrain_lr_schedule: str = "constant"
+    bn_splits: int = 4  # single-device shuffle-BN: 4 groups of 8 with their own BN statistics
+    pretrain_seeds: Sequence[int] = (0, 1)
     pretrain_methods: Sequence[str] = ("grmc", "moco")
+    probe_every: int = 50
     train_images: int = 1000
-    labels: Sequence[int] = (10, 100)  # 1 % and 10 % of the training scenes, the ends of the paper's Table 2
+    labels: Sequence[int] = (10,)  # 1 % of the training scenes, the paper's smallest budget
     curve_methods: Sequence[str] = ("random", "grmc")
     smallest_only_methods: Sequence[str] = ("moco",)
-    finetune_steps: int = 150  # ~25 s per run; 15 runs
+    # chosen on the validation scenes: at Adam 1e-3 random init's validation d1
+    # stops rising after ~150 steps with 10 labels; at the paper's 1e-4 it was
+    # still rising at 150 (the old default) and far from converged
+    finetune_steps: int = 150
     finetune_batch_size: int = 8
-    finetune_lr: float = 1e-4  # the paper's Adam lr
-    seeds: Sequence[int] = (0, 1, 2)
+    finetune_lr: float = 1e-3
+    val_every: int = 25
+    val_images: int = 32
+    frozen_readout: bool = False
+    seeds: Sequence[int] = (0, 1, 2, 3, 4)
     test_images: int = 100
     eval_split: str = "test"
     num_workers: int = 0
@@ -103,12 +122,14 @@ class DemoSettings:
         values = dataclasses.asdict(self)
         if self.tiny:
             values.update(input_size=(32, 32), unlabeled_images=8, pretrain_steps=2, pretrain_batch_size=4,
-                          queue_size=8, train_images=20, labels=(2, 4), finetune_steps=2, finetune_batch_size=2,
+                          queue_size=8, bn_splits=2, probe_every=1, train_images=20, labels=(2, 4),
+                          finetune_steps=2, finetune_batch_size=2, val_every=1, val_images=4,
                           seeds=tuple(self.seeds[:2]) if len(self.seeds) >= 2 else tuple(self.seeds),
-                          test_images=4)
+                          pretrain_seeds=tuple(self.pretrain_seeds[:1]), test_images=4)
         values["input_size"] = tuple(int(v) for v in values["input_size"])
         values["labels"] = tuple(sorted(int(v) for v in values["labels"]))
         values["seeds"] = tuple(int(v) for v in values["seeds"])
+        values["pretrain_seeds"] = tuple(int(v) for v in values["pretrain_seeds"])
         out = DemoSettings(**values)
         out.validate()
         return out
@@ -119,8 +140,10 @@ class DemoSettings:
         if not self.labels or self.labels[0] < 1 or self.labels[-1] > self.train_images:
             raise ConfigError(f"labels must be counts in [1, train_images={self.train_images}], "
                               f"got {list(self.labels)}")
-        if not self.seeds or len(set(self.seeds)) != len(self.seeds):
-            raise ConfigError(f"seeds must be distinct, got {list(self.seeds)}")
+        for name in ("seeds", "pretrain_seeds"):
+            seeds = getattr(self, name)
+            if not seeds or len(set(seeds)) != len(seeds):
+                raise ConfigError(f"{name} must be distinct, got {list(seeds)}")
         if self.keep_checkpoints not in ("all", "figures"):
             raise ConfigError(f"keep_checkpoints must be 'all' or 'figures', got {self.keep_checkpoints!r}")
         if self.queue_size % self.pretrain_batch_size:
@@ -129,17 +152,31 @@ class DemoSettings:
         if self.unlabeled_images < self.pretrain_batch_size:
             raise ConfigError(f"unlabeled_images ({self.unlabeled_images}) must be >= the pretraining batch "
                               f"({self.pretrain_batch_size})")
+        if self.pretrain_batch_size % self.bn_splits:
+            raise ConfigError(f"bn_splits ({self.bn_splits}) must divide the pretraining batch "
+                              f"({self.pretrain_batch_size})")
+
+    @property
+    def protocols(self) -> tuple[str, ...]:
+        """``finetune`` (everything trains) and, with ``frozen_readout``, ``frozen`` (the head alone)."""
+        return ("finetune", "frozen") if self.frozen_readout else ("finetune",)
+
+    def pretrain_seed_for(self, seed: int) -> int:
+        """The pretraining seed whose encoders fine-tuning seed ``seed`` starts from."""
+        return self.pretrain_seeds[self.seeds.index(seed) % len(self.pretrain_seeds)]
 
 
-def _demo_runs(s: DemoSettings) -> list[tuple[str, int, int]]:
-    """``(method, labels, seed)`` of every fine-tuning run of the demo."""
+def _demo_runs(s: DemoSettings) -> list[tuple[str, str, int, int]]:
+    """``(protocol, method, labels, seed)`` of every fine-tuning run of the demo."""
     runs = []
-    for labels in s.labels:
-        for method in (*s.curve_methods, *s.smallest_only_methods):
-            if method in s.smallest_only_methods and method not in s.curve_methods and labels != s.labels[0]:
-                continue
-            for seed in s.seeds:
-                runs.append((method, labels, seed))
+    for protocol in s.protocols:
+        for labels in s.labels:
+            for method in dict.fromkeys((*s.curve_methods, *s.smallest_only_methods)):
+                if method not in s.curve_methods and labels != s.labels[0]:
+                    continue
+                if protocol == "frozen" and labels != s.labels[0]:
+                    continue
+                runs.extend((protocol, method, labels, seed) for seed in s.seeds)
     return runs
 
 
@@ -157,7 +194,8 @@ def run_demo(settings: DemoSettings | None = None) -> dict[str, Any]:
     report = out / "report"
     report.mkdir(parents=True, exist_ok=True)
     runs = _demo_runs(s)
-    progress = _progress_bar(1 + len(s.pretrain_methods) + len(runs) + 1, "demo", s.progress)
+    progress = _progress_bar(1 + len(s.pretrain_methods) * len(s.pretrain_seeds) + len(runs) + 1, "demo",
+                             s.progress)
     cells = _Cells(out, progress)
     try:
         cells.note("rendering synthetic scenes")
@@ -181,7 +219,7 @@ def run_demo(settings: DemoSettings | None = None) -> dict[str, Any]:
     notes = _demo_notes(s, timing, verdict, eval_name)
     index = _write_demo_index(report, s, table, figures, notes)
     _write_csv(report / "results.csv", results,
-               ("method", "labels", "fraction", "seed", *_all_metrics(), "run_dir"))
+               ("protocol", "method", "labels", "fraction", "seed", "pretrain_seed", *_all_metrics(), "run_dir"))
     _shared(atomic_write_json(report / "results.json", {"settings": _jsonable(dataclasses.asdict(s)),
                                                         "results": results, "verdict": verdict, "timing": timing}))
     return {"table": table, "verdict": verdict, "timing": timing, "results": results, "figures": figures,
@@ -199,56 +237,73 @@ def _demo_eval_set(s: DemoSettings) -> tuple[Any, str]:
     return eval_set, eval_name
 
 
-def _demo_pretrain(s: DemoSettings, cells: _Cells, out: Path, folder: Path) -> tuple[dict[str, str], dict[str, Path]]:
-    """Pretrain every method once (shared by every fine-tuning seed); returns its encoders and run directories."""
-    encoders: dict[str, str] = {}
-    pretrain_dirs: dict[str, Path] = {}
-    for method in s.pretrain_methods:
-        cells.note(f"pretrain {method}")
-        run_dir = out / "pretrain" / method
-        steps, every = _steps_multiple(s.pretrain_steps, s.pretrain_steps)
-        cfg = {
-            "method": method,
-            "model": {"arch": s.arch, "input_size": list(s.input_size), "batch_size": s.pretrain_batch_size,
-                      "queue_size": s.queue_size, "key_momentum": s.key_momentum, "lr": s.pretrain_lr},
-            "data": {"path": str(folder), "num_workers": s.num_workers},
-            "trainer": {"run_dir": str(run_dir), "max_steps": steps, "max_epochs": 10**6, "seed": s.pretrain_seed,
-                        "device": s.device, "progress_bar": False, "checkpoint_every_n_steps": every,
-                        "log_every_n_steps": max(1, min(5, steps // 10))},
-        }
-        encoders[method] = _pretrain_cell(cells, run_dir, cfg, keep_checkpoint=s.keep_checkpoints == "all")[
-            "encoder"]
-        pretrain_dirs[method] = run_dir
-        _advance(cells.progress)
+def _pretrain_config(s: DemoSettings, method: str, seed: int, run_dir: Path, folder: Path) -> dict[str, Any]:
+    steps, every = _steps_multiple(s.pretrain_steps, s.pretrain_steps)
+    return {
+        "method": method,
+        "model": {"arch": s.arch, "input_size": list(s.input_size), "batch_size": s.pretrain_batch_size,
+                  "queue_size": s.queue_size, "key_momentum": s.key_momentum, "lr": s.pretrain_lr,
+                  "lr_schedule": s.pretrain_lr_schedule, "bn_splits": s.bn_splits},
+        "data": {"path": str(folder), "num_workers": s.num_workers},
+        "trainer": {"run_dir": str(run_dir), "max_steps": steps, "max_epochs": 10**6, "seed": seed,
+                    "device": s.device, "progress_bar": False, "checkpoint_every_n_steps": every,
+                    "log_every_n_steps": max(1, min(5, steps // 10))},
+        "probe": {"data": "synthetic", "every_n_steps": s.probe_every,
+                  **({"num_train": 4, "num_val": 2} if s.tiny else {})},
+    }
+
+
+def _demo_pretrain(s: DemoSettings, cells: _Cells, out: Path,
+                   folder: Path) -> tuple[dict[tuple[str, int], str], dict[tuple[str, int], Path]]:
+    """Pretrain every method with every pretraining seed; returns encoders and run directories by (method, seed)."""
+    encoders: dict[tuple[str, int], str] = {}
+    pretrain_dirs: dict[tuple[str, int], Path] = {}
+    for seed in s.pretrain_seeds:
+        for method in s.pretrain_methods:
+            cells.note(f"pretrain {method}, seed {seed}")
+            run_dir = out / "pretrain" / method / f"seed{seed}"
+            cfg = _pretrain_config(s, method, seed, run_dir, folder)
+            state = _pretrain_cell(cells, run_dir, cfg, keep_checkpoint=s.keep_checkpoints == "all")
+            encoders[method, seed] = state["encoder"]
+            pretrain_dirs[method, seed] = run_dir
+            _advance(cells.progress)
     return encoders, pretrain_dirs
 
 
-def _demo_finetune(s: DemoSettings, cells: _Cells, out: Path, runs: Sequence[tuple[str, int, int]],
-                   encoders: Mapping[str, str], eval_set: Any) -> list[dict[str, Any]]:
-    """Fine-tune and evaluate every ``(method, labels, seed)`` run; one result row each."""
+def _finetune_config(s: DemoSettings, protocol: str, encoder: str, labels: int, seed: int,
+                     run_dir: Path) -> dict[str, Any]:
+    steps, every = _steps_multiple(s.finetune_steps, s.finetune_steps)
+    return {
+        "model": {"encoder": encoder, "arch": s.arch, "head": s.head, "lr": s.finetune_lr,
+                  "freeze_encoder": protocol == "frozen"},
+        "data": {"num_labels": labels, "subset_seed": seed, "batch_size": s.finetune_batch_size,
+                 "num_workers": 0, "synthetic_images": s.train_images, "synthetic_size": list(s.input_size),
+                 "val_data": "synthetic", "val_images": s.val_images},
+        "trainer": {"run_dir": str(run_dir), "max_steps": steps, "max_epochs": 10**6, "seed": seed,
+                    "device": s.device, "progress_bar": False, "checkpoint_every_n_steps": every,
+                    "log_every_n_steps": max(1, min(10, steps // 5)), "val_every_n_steps": s.val_every},
+    }
+
+
+def _demo_finetune(s: DemoSettings, cells: _Cells, out: Path, runs: Sequence[tuple[str, str, int, int]],
+                   encoders: Mapping[tuple[str, int], str], eval_set: Any) -> list[dict[str, Any]]:
+    """Fine-tune and evaluate every ``(protocol, method, labels, seed)`` run; one result row each."""
     evaluate_fn = _synthetic_evaluator(eval_set, s.device)
     train_sets = _TrainSets()
     results: list[dict[str, Any]] = []
-    for method, labels, seed in runs:
-        cells.note(f"fine-tune {method}, {labels} labels, seed {seed}")
-        run_dir = out / "finetune" / method / f"labels{labels}" / f"seed{seed}"
-        steps, every = _steps_multiple(s.finetune_steps, s.finetune_steps)
-        encoder = "random" if method == "random" else encoders[method]
-        cfg = {
-            "model": {"encoder": encoder, "arch": s.arch, "head": s.head, "lr": s.finetune_lr},
-            "data": {"num_labels": labels, "subset_seed": seed, "batch_size": s.finetune_batch_size,
-                     "num_workers": 0, "synthetic_images": s.train_images,
-                     "synthetic_size": list(s.input_size)},
-            "trainer": {"run_dir": str(run_dir), "max_steps": steps, "max_epochs": 10**6, "seed": seed,
-                        "device": s.device, "progress_bar": False, "checkpoint_every_n_steps": every,
-                        "log_every_n_steps": max(1, min(10, steps // 5))},
-        }
+    for protocol, method, labels, seed in runs:
+        cells.note(f"{protocol} {method}, {labels} labels, seed {seed}")
+        run_dir = out / protocol / method / f"labels{labels}" / f"seed{seed}"
+        pretrain_seed = s.pretrain_seed_for(seed)
+        encoder = "random" if method == "random" else encoders[method, pretrain_seed]
+        cfg = _finetune_config(s, protocol, encoder, labels, seed, run_dir)
         # the report's figures use the first seed at the smallest budget
         keep = s.keep_checkpoints == "all" or (seed == s.seeds[0] and labels == s.labels[0])
         state = _finetune_cell(cells, run_dir, cfg, {"eval": evaluate_fn}, keep_checkpoint=keep,
                                train_sets=train_sets)
         metrics = state["evals"]["eval"]
-        results.append(dict(method=method, labels=labels, fraction=labels / s.train_images, seed=seed,
+        results.append(dict(protocol=protocol, method=method, labels=labels, fraction=labels / s.train_images,
+                            seed=seed, pretrain_seed=None if method == "random" else pretrain_seed,
                             run_dir=str(run_dir), **{k: metrics.get(k) for k in _all_metrics()}))
         _advance(cells.progress)
     return results
@@ -307,69 +362,84 @@ def _demo_compute_seconds(out: Path) -> float:
 # the report
 # ======================================================================================
 def demo_table(results: Sequence[Mapping[str, Any]], s: DemoSettings) -> str:
-    """The demo's Markdown table: one row per (init, label budget), mean ± std over seeds."""
-    lines = ["| init | labels | seeds | d1 ↑ | d2 ↑ | d3 ↑ | rel ↓ | rms ↓ | log10 ↓ |",
-             "|---|---|---|---|---|---|---|---|---|"]
-    for labels in s.labels:
-        for method in (*s.curve_methods, *(m for m in s.smallest_only_methods if m not in s.curve_methods)):
-            group = [r for r in results if r["method"] == method and r["labels"] == labels]
-            if not group:
-                continue
-            lines.append(f"| {method} | {labels} ({_pct(labels / s.train_images)}) | {len(group)} | " +
-                         " | ".join(_fmt([r[m] for r in group]) for m in ROW_METRICS) + " |")
+    """The demo's Markdown table: one row per (protocol, init, label budget), mean ± std over seeds."""
+    lines = ["| protocol | init | labels | seeds | d1 ↑ | d2 ↑ | d3 ↑ | rel ↓ | rms ↓ | log10 ↓ |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for protocol in s.protocols:
+        for labels in s.labels:
+            for method in dict.fromkeys((*s.curve_methods, *s.smallest_only_methods)):
+                group = [r for r in results if r["method"] == method and r["labels"] == labels
+                         and r.get("protocol", "finetune") == protocol]
+                if not group:
+                    continue
+                lines.append(f"| {protocol} | {method} | {labels} ({_pct(labels / s.train_images)}) | {len(group)} | "
+                             + " | ".join(_fmt([r[m] for r in group]) for m in ROW_METRICS) + " |")
     return "\n".join(lines)
 
 
-def demo_verdict(results: Sequence[Mapping[str, Any]], s: DemoSettings, method: str = "grmc",
-                 baseline: str = "random") -> dict[str, Any]:
-    """Did ``method`` beat ``baseline`` in d1 at the smallest label budget? Paired by seed."""
+#: the comparisons the demo decides, method first
+COMPARISONS = (("grmc", "random"), ("grmc", "moco"), ("moco", "random"))
+
+
+def demo_verdict(results: Sequence[Mapping[str, Any]], s: DemoSettings) -> dict[str, Any]:
+    """Paired comparisons (by fine-tuning seed) in d1 at the smallest budget, each with its 95 % interval.
+
+    A smoke run (``tiny``) gets no verdict and no label-efficiency factor.
+    """
     labels = s.labels[0]
-    ours = {r["seed"]: r["d1"] for r in results if r["method"] == method and r["labels"] == labels}
-    base = {r["seed"]: r["d1"] for r in results if r["method"] == baseline and r["labels"] == labels}
-    seeds = sorted(set(ours) & set(base))
-    diffs = [ours[k] - base[k] for k in seeds]
-    m_mean, m_std = _mean_std([ours[k] for k in seeds])
-    b_mean, b_std = _mean_std([base[k] for k in seeds])
-    d_mean, d_std = _mean_std(diffs)
-    wins = sum(d > 0 for d in diffs)
-    beats = bool(seeds) and d_mean > 0
-    text = (
-        f"At the smallest budget ({labels} labels), {method} d1 = {_fmt([ours[k] for k in seeds])} and "
-        f"{baseline} d1 = {_fmt([base[k] for k in seeds])} over {len(seeds)} fine-tuning seeds; paired difference "
-        f"{method} - {baseline} = {_fmt(diffs)} ({wins} of {len(seeds)} seeds in favour of {method}). "
-    )
-    if not seeds:
-        text = f"No paired {method}/{baseline} results at {labels} labels."
-    elif beats:
-        text += f"**{method} beats {baseline} in d1 at the smallest budget** (by the mean over seeds)."
-        if d_std is not None and d_mean <= d_std:
-            text += " The difference is within one standard deviation of the per-seed differences."
-    else:
-        text += f"**{method} does NOT beat {baseline} in d1 at the smallest budget** on this run."
+    comparisons: list[dict[str, Any]] = []
+    lines: list[str] = []
+    for protocol in s.protocols:
+        def d1(method: str) -> dict[int, float]:
+            return {r["seed"]: r["d1"] for r in results if r["method"] == method and r["labels"] == labels
+                    and r.get("protocol", "finetune") == protocol}
+
+        for method, baseline in COMPARISONS:
+            ours, base = d1(method), d1(baseline)
+            if not (set(ours) & set(base)):
+                continue
+            diff = paired_difference(ours, base, metric="d1")
+            comparisons.append({"protocol": protocol, "method": method, "baseline": baseline,
+                                **dataclasses.asdict(diff), "significant": diff.significant,
+                                "favours_method": diff.favours_method, "text": diff.verdict(method, baseline)})
+            lines.append(f"- {protocol}, {labels} labels: {diff.verdict(method, baseline)}")
     efficiency = None
-    curve = {}
+    if s.tiny:
+        text = ("Smoke run (--tiny): a few steps on a handful of tiny images; the numbers mean nothing, "
+                "so no verdict and no label-efficiency factor are given.")
+    else:
+        text = (f"Paired over {len(s.seeds)} fine-tuning seeds (pretraining seeds {', '.join(map(str, s.pretrain_seeds))})"
+                f", d1 at the smallest budget, mean difference with its 95 % t interval:\n\n" + "\n".join(lines))
+        efficiency = _demo_efficiency(results, s, comparisons)
+        if efficiency:
+            text += f"\n\nLabel efficiency (d1, means over seeds): {efficiency}."
+    return {"labels": labels, "seeds": list(s.seeds), "comparisons": comparisons, "label_efficiency": efficiency,
+            "smoke": s.tiny, "text": text}
+
+
+def _demo_efficiency(results: Sequence[Mapping[str, Any]], s: DemoSettings,
+                     comparisons: Sequence[Mapping[str, Any]]) -> str | None:
+    """random's label-efficiency sentence, only where grmc is significantly better and random has a curve."""
+    win = any(c["protocol"] == "finetune" and c["method"] == "grmc" and c["baseline"] == "random"
+              and c["favours_method"] for c in comparisons)
+    curve: dict[int, list[float]] = {}
     for r in results:
-        if r["method"] == baseline:
+        if r["method"] == "random" and r.get("protocol", "finetune") == "finetune":
             curve.setdefault(r["labels"], []).append(r["d1"])
-    if seeds and labels in curve:
-        eff = label_efficiency({k: float(np.mean(v)) for k, v in curve.items()}, m_mean, labels)
-        efficiency = eff.text
-        text += (" Label efficiency (d1, means over seeds): "
-                 f"{eff.describe(baseline, method, unit=lambda n: f'{n:.0f} labels')}.")
-    return {"labels": labels, "seeds": seeds, "method_d1": [ours[k] for k in seeds],
-            "baseline_d1": [base[k] for k in seeds], "method_mean": m_mean, "method_std": m_std,
-            "baseline_mean": b_mean, "baseline_std": b_std, "diff_mean": d_mean, "diff_std": d_std,
-            "wins": wins, "beats": beats, "label_efficiency": efficiency, "text": text}
+    ours = [r["d1"] for r in results if r["method"] == "grmc" and r["labels"] == s.labels[0]
+            and r.get("protocol", "finetune") == "finetune"]
+    if not win or len(curve) < 2 or not ours:
+        return None
+    eff = label_efficiency({k: float(np.mean(v)) for k, v in curve.items()}, float(np.mean(ours)), s.labels[0])
+    return eff.describe("random", "grmc", unit=lambda n: f"{n:.0f} labels")
 
 
 def _demo_notes(s: DemoSettings, timing: Mapping[str, Any], verdict: Mapping[str, Any], eval_name: str) -> str:
-    load = timing.get("load_avg_start"), timing.get("load_avg_end")
-    resumed = timing["skipped_runs"] > 0
     lines = [
         "Synthetic indoor scenes (`grmc_plugin.data.synthetic`), not NYU Depth v2: the numbers are not comparable "
         "with the paper's.",
         "",
-        "## Claim",
+        "## Verdict",
         "",
         verdict["text"],
         "",
@@ -378,13 +448,28 @@ def _demo_notes(s: DemoSettings, timing: Mapping[str, Any], verdict: Mapping[str
         f"- encoder `{s.arch}`, head `{s.head}`, input {s.input_size[0]}x{s.input_size[1]}",
         f"- pretraining ({', '.join(s.pretrain_methods)}; identical MoCo settings): {s.unlabeled_images} unlabeled "
         f"images, {s.pretrain_steps} steps, batch {s.pretrain_batch_size}, queue {s.queue_size}, key momentum "
-        f"{s.key_momentum}, SGD lr {s.pretrain_lr} (cosine); run once with seed {s.pretrain_seed} and shared by "
-        "the fine-tuning seeds",
+        f"{s.key_momentum}, SGD lr {s.pretrain_lr} ({s.pretrain_lr_schedule}), shuffle-BN as {s.bn_splits} groups; "
+        f"pretraining seeds {', '.join(map(str, s.pretrain_seeds))}; online depth probe every {s.probe_every} steps "
+        "on the synthetic validation scenes",
         f"- fine-tuning (every init alike): labels {', '.join(map(str, s.labels))} of {s.train_images} training "
         f"scenes (the same labeled subset for every init of a seed), {s.finetune_steps} steps, batch "
-        f"{s.finetune_batch_size}, Adam lr {s.finetune_lr:g}; seeds {', '.join(map(str, s.seeds))}",
+        f"{s.finetune_batch_size}, Adam lr {s.finetune_lr:g}; seeds {', '.join(map(str, s.seeds))}; "
+        f"validation d1 every {s.val_every} steps on {s.val_images} validation scenes"
+        + ("; the frozen readout trains the head alone with the same settings" if s.frozen_readout else ""),
         f"- evaluation: {eval_name}, {s.test_images} images, Eigen crop (scaled), flip TTA, per-image mean",
         "",
+        *_timing_lines(timing),
+        "",
+        "The defaults were chosen on the synthetic validation scenes (`grmc demo --validation`, the probe and "
+        "the fine-tuning validation curves), never on the test split.",
+    ]
+    return "\n".join(lines)
+
+
+def _timing_lines(timing: Mapping[str, Any]) -> list[str]:
+    load = timing.get("load_avg_start"), timing.get("load_avg_end")
+    resumed = timing["skipped_runs"] > 0
+    lines = [
         "## Timing",
         "",
         f"- wall time of this invocation: {timing['wall_s']:.0f} s ({timing['wall_s'] / 60:.1f} min)"
@@ -399,9 +484,7 @@ def _demo_notes(s: DemoSettings, timing: Mapping[str, Any], verdict: Mapping[str
         lines.append(f"- the invocation that ran every cell took {full['wall_s']:.0f} s "
                      f"({full['wall_s'] / 60:.1f} min), load average {full['load_avg_start']} -> "
                      f"{full['load_avg_end']}")
-    lines += ["", "The defaults were checked on a validation split of training-distribution scenes "
-              "(`grmc demo --validation`), never on the test split."]
-    return "\n".join(lines)
+    return lines
 
 
 def _write_demo_index(report: Path, s: DemoSettings, table: str, figures: Mapping[str, Path], notes: str) -> Path:
@@ -412,13 +495,18 @@ def _write_demo_index(report: Path, s: DemoSettings, table: str, figures: Mappin
                               tables_markdown=tables, figures=figures, notes=notes)
 
 
-def _demo_figures(s: DemoSettings, report: Path, encoders: Mapping[str, str], pretrain_dirs: Mapping[str, Path],
-                  results: Sequence[Mapping[str, Any]], eval_set: Any, out: Path) -> dict[str, Path]:
+def _latest_metrics(run_dir: Path) -> Path | None:
+    versions = sorted((run_dir / "logs").glob("version_*/metrics.csv"), key=lambda p: int(p.parent.name[8:]))
+    return versions[-1] if versions else None
+
+
+def _demo_figures(s: DemoSettings, report: Path, encoders: Mapping[tuple[str, int], str],
+                  pretrain_dirs: Mapping[tuple[str, int], Path], results: Sequence[Mapping[str, Any]], eval_set: Any,
+                  out: Path) -> dict[str, Path]:
     from grmc_plugin.depth import predict_depth
     from grmc_plugin.export import create_encoder
     from grmc_plugin.finetuning import load_depth_model
-    from grmc_plugin.report import (plot_first_layer_kernels, plot_gradient_field, plot_label_efficiency,
-                                    plot_predictions, plot_training_curves)
+    from grmc_plugin.report import plot_first_layer_kernels, plot_gradient_field, plot_predictions
 
     figures: dict[str, Path] = {}
     # Fig. 3 on a larger render of the first pretraining scene, so the edges are visible.
@@ -426,14 +514,14 @@ def _demo_figures(s: DemoSettings, report: Path, encoders: Mapping[str, str], pr
     figures["Fig. 3: image, Sobel magnitude, Canny mask and gradient field (the GRMC key)"] = plot_gradient_field(
         scene, report / "fig3_gradient_field.png")
 
-    seed0, smallest = s.seeds[0], s.labels[0]
+    seed0, smallest, pseed0 = s.seeds[0], s.labels[0], s.pretrain_seed_for(s.seeds[0])
     ckpts = {m: out / "finetune" / m / f"labels{smallest}" / f"seed{seed0}" / "checkpoints" / "last.ckpt"
              for m in dict.fromkeys((*s.curve_methods, *s.smallest_only_methods))}
     models = {m: load_depth_model(p) for m, p in ckpts.items() if p.is_file()}
 
     kernels: dict[str, Any] = {}
     for method in s.pretrain_methods:
-        kernels[f"{method}: after pretraining"] = create_encoder(encoders[method])
+        kernels[f"{method}: after pretraining"] = create_encoder(encoders[method, pseed0])
         if method in models:
             kernels[f"{method}: after fine-tuning ({smallest} labels)"] = models[method].net
     if "random" in models:
@@ -447,20 +535,38 @@ def _demo_figures(s: DemoSettings, report: Path, encoders: Mapping[str, str], pr
     figures[f"Fig. 4: RGB, ground truth and predictions ({smallest} labels, seed {seed0})"] = plot_predictions(
         [smp["rgb"] for smp in samples], [np.where(smp["mask"], smp["depth"], 0.0) for smp in samples], preds,
         report / "fig4_predictions.png", names=[smp["name"].rsplit("/", 1)[-1] for smp in samples])
+    figures.update(_demo_curves(s, report, pretrain_dirs, results, out))
+    return figures
 
+
+def _demo_curves(s: DemoSettings, report: Path, pretrain_dirs: Mapping[tuple[str, int], Path],
+                 results: Sequence[Mapping[str, Any]], out: Path) -> dict[str, Path]:
+    """Label efficiency, pretraining (loss, similarities, probe) and fine-tuning validation curves."""
+    from grmc_plugin.report import plot_label_efficiency, plot_training_curves
+
+    figures: dict[str, Path] = {}
     curves: dict[str, dict[float, list[float]]] = {}
     for r in results:
-        curves.setdefault(r["method"], {}).setdefault(r["fraction"], []).append(r["d1"])
+        if r.get("protocol", "finetune") == "finetune":
+            curves.setdefault(r["method"], {}).setdefault(r["fraction"], []).append(r["d1"])
     figures["Label efficiency: d1 against the fraction of labelled training scenes"] = plot_label_efficiency(
         curves, report / "label_efficiency_d1.png", metric="d1")
 
-    logs = {}
-    for method, run_dir in pretrain_dirs.items():
-        versions = sorted((run_dir / "logs").glob("version_*/metrics.csv"), key=lambda p: int(p.parent.name[8:]))
-        if versions:
-            logs[method] = versions[-1]
-    if logs:
-        with contextlib.suppress(ValueError):  # too few logged steps (tiny runs): no curve to draw
-            figures["Pretraining curves: contrastive loss and positive / negative similarity"] = plot_training_curves(
-                logs, report / "pretraining_curves.png", keys=("train/loss",))
+    pseed0 = s.pretrain_seeds[0]
+    logs = {m: p for m in s.pretrain_methods if (p := _latest_metrics(pretrain_dirs[m, pseed0])) is not None}
+    title = (f"Pretraining (seed {pseed0}): contrastive loss, online depth probe d1 (frozen encoder, validation "
+             "scenes) and positive / negative similarity")
+    with contextlib.suppress(ValueError):  # too few logged steps (tiny runs): no curve to draw
+        if logs:
+            figures[title] = plot_training_curves(logs, report / "pretraining_curves.png",
+                                                  keys=("train/loss", "probe/d1"))
+    for protocol in s.protocols:
+        runs = {m: out / protocol / m / f"labels{s.labels[0]}" / f"seed{s.seeds[0]}"
+                for m in dict.fromkeys((*s.curve_methods, *s.smallest_only_methods))}
+        logs = {m: p for m, d in runs.items() if (p := _latest_metrics(d)) is not None}
+        with contextlib.suppress(ValueError):
+            if logs:
+                figures[f"Fine-tuning ({protocol}, {s.labels[0]} labels, seed {s.seeds[0]}): validation d1 and "
+                        "training loss"] = plot_training_curves(logs, report / f"{protocol}_curves.png",
+                                                                keys=("val/d1", "train/loss"), similarity=False)
     return figures
