@@ -302,12 +302,18 @@ def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
                    "synthetic split, labelled as such")
     p.add_argument("--imagenet-weights", nargs="+", metavar="[ARCH=]FILE",
                    help="local timm ImageNet weights for the imagenet row (one file, or ARCH=FILE per architecture)")
-    p.add_argument("--quick", action="store_true", help="tiny settings on synthetic data: every cell in minutes")
+    p.add_argument("--quick", action="store_true",
+                   help="smoke run: tiny settings on synthetic data, every cell in minutes, no verdict")
+    p.add_argument("--profile", choices=["cpu"], default=None,
+                   help="cpu: Table 2 on the embedded scenes (1/3/5/10 %% labels; random, rotation, moco, grmc; "
+                        "5 fine-tuning seeds on 2 pretraining seeds), ~90 min on 2 cores, resumable")
     p.add_argument("--tables", nargs="+", type=int, default=[1, 2, 3], choices=[1, 2, 3])
     p.add_argument("--methods", nargs="+", default=list(TABLE1_METHODS))
     p.add_argument("--heads", nargs="+", default=list(HEADS))
     p.add_argument("--arch", help="one timm encoder for every head (default: densenet161 / resnet50)")
     p.add_argument("--seeds", nargs="+", type=int, default=[0])
+    p.add_argument("--pretrain-seeds", nargs="+", type=int,
+                   help="pretraining seeds; fine-tuning seed i starts from pretraining seed i mod their number")
     p.add_argument("--label-fractions", nargs="+", type=float, default=list(LABEL_FRACTIONS))
     p.add_argument("--share-pretraining", action="store_true", default=None,
                    help="pretrain once (first seed) and fine-tune every seed from it")
@@ -331,7 +337,8 @@ def benchmark_settings_from_args(args: argparse.Namespace) -> BenchmarkSettings:
         raise ConfigError("give --finetune-steps or --finetune-epochs, not both")
     return BenchmarkSettings(
         out=args.out, nyu=args.nyu, nyu_test=args.nyu_test, make3d=args.make3d,
-        imagenet_weights=_imagenet_arg(args.imagenet_weights), quick=args.quick, tables=tuple(args.tables),
+        imagenet_weights=_imagenet_arg(args.imagenet_weights), quick=args.quick, profile=args.profile,
+        tables=tuple(args.tables), pretrain_seeds=tuple(args.pretrain_seeds) if args.pretrain_seeds else None,
         methods=tuple(args.methods), heads=tuple(args.heads), arch=args.arch, seeds=tuple(args.seeds),
         label_fractions=tuple(args.label_fractions), share_pretraining=args.share_pretraining,
         input_size=tuple(args.input_size) if args.input_size else None,

@@ -153,8 +153,10 @@ def test_quick_benchmark_fills_every_cell_of_all_three_tables(quick_run):
 def test_quick_benchmark_writes_results_md_and_csv(quick_run):
     out, _, result = quick_run
     md = (out / "results.md").read_text()
-    for text in ("## Table 1", "## Table 2", "## Table 3", "not comparable", "NOT Make3D", "Label efficiency (d1"):
+    for text in ("## Table 1", "## Table 2", "## Table 3", "not comparable", "NOT Make3D", "Smoke run"):
         assert text in md
+    # a smoke run decides nothing: no comparison, verdict or efficiency factor, nothing bold but the banner
+    assert "Label efficiency" not in md and "Verdict" not in md and "x**" not in md
     assert "*paper*" not in md  # the paper's NYU numbers are never shown next to synthetic results
     assert md.count("| imagenet |") == 2  # one row per head
     with open(out / "results.csv", newline="") as fh:
@@ -169,6 +171,49 @@ def test_quick_benchmark_writes_results_md_and_csv(quick_run):
     assert json.loads((cell / "cell.json").read_text())["evals"]["test"]["d1"] == pytest.approx(row["d1"])
     assert (cell / "eval_test" / "per_image.csv").is_file()
     assert not (cell / "checkpoints" / "last.ckpt").exists()  # --quick prunes checkpoints once evaluated
+
+
+def test_cpu_profile_plans_table2_with_five_seeds_on_two_pretraining_seeds():
+    from grmc_plugin.experiments.benchmark import _plan, _pretrain_seed_for
+
+    s = BenchmarkSettings(profile="cpu").resolved()
+    assert s.preset == "cpu" and not s.smoke and s.tables == (2,) and s.finetune_lr == 1e-3
+    plan = _plan(s)
+    assert len(plan.finetunes) == 4 * 4 * 5  # random/rotation/moco/grmc x 1/3/5/10 % x 5 seeds
+    assert {c["method"] for c in plan.finetunes} == {"random", "rotation", "moco", "grmc"}
+    assert plan.pre_methods == ["grmc", "moco", "rotation"] and plan.pre_seeds == [0, 1]
+    assert [_pretrain_seed_for(s, plan, k) for k in s.seeds] == [0, 1, 0, 1, 0]
+    from grmc_plugin.experiments.benchmark import _pretrain_config
+
+    cfg = _pretrain_config(s, "grmc", "resnet18", 0, Path("r"), "data", 2400)
+    assert cfg["model"]["bn_splits"] == 4 and cfg["model"]["lr_schedule"] == "constant"
+    assert cfg["probe"]["data"] == "synthetic"
+    # explicit choices still win over the profile's
+    assert BenchmarkSettings(profile="cpu", seeds=(3, 4)).resolved().seeds == (3, 4)
+    with pytest.raises(ConfigError, match="profile"):
+        BenchmarkSettings(profile="cpu", quick=True).resolved()
+
+
+def test_table2_markdown_gives_paired_intervals_and_the_factor_only_for_a_significant_win():
+    from grmc_plugin.experiments.tables import benchmark_markdown
+
+    s = BenchmarkSettings(profile="cpu").resolved()
+
+    def rows(method, base, step=0.0):
+        return [dict(table=2, method=method, label_fraction=f, seed=k, num_labeled=int(f * 1000), status="ok",
+                     d1=base + 0.5 * f + 0.01 * k + (step if k % 2 else 0), d2=0.8, d3=0.9)
+                for f in s.label_fractions for k in s.seeds]
+
+    desc = {"test": "synthetic test"}
+    clear = rows("random", 0.40) + rows("rotation", 0.39) + rows("moco", 0.41) + rows("grmc", 0.45)
+    md = benchmark_markdown(clear, s, desc, "shift")
+    assert "| grmc - random | +0.050 [95 % CI +0.050, +0.050] ✓" in md
+    assert "grmc is significantly better than random" in md and "Label efficiency (d1, mean over seeds): " in md
+    assert "not given" not in md and "**" not in md.split("## Table 2")[1]
+    noisy = rows("random", 0.40) + rows("rotation", 0.39) + rows("moco", 0.41) + rows("grmc", 0.38, step=0.06)
+    md = benchmark_markdown(noisy, s, desc, "shift")
+    assert "no significant difference between grmc and random" in md
+    assert "not given: grmc is not significantly better than random" in md
 
 
 def test_rerun_skips_finished_cells_and_redoes_only_unfinished_ones(quick_run, monkeypatch):

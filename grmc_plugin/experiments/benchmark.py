@@ -6,7 +6,8 @@ on the test set (and, for Table 3, zero-shot on Make3D or its synthetic
 stand-in) and writes ``results.md`` (:func:`~grmc_plugin.experiments.tables.benchmark_markdown`),
 ``results.csv`` and ``results.json`` under ``out``. The settings come in three
 presets (``nyu``: the paper's; ``synthetic``: CPU-sized; ``quick``: every cell
-in minutes).
+in minutes, a smoke run) and one profile (``cpu``: Table 2 on the embedded
+scenes with enough seeds to decide, about 90 minutes on 2 cores).
 """
 
 from __future__ import annotations
@@ -59,18 +60,29 @@ _PRESETS: dict[str, dict[str, Any]] = {
     # fine-tuning Adam 1e-4, batch 4 at the native resolution (epochs: DenseDepth's 20).
     "nyu": dict(input_size=None, pretrain_batch_size=64, queue_size=16384, key_momentum=0.999,
                 pretrain_steps=None, pretrain_epochs=200, finetune_batch_size=4, finetune_steps=None,
-                finetune_epochs=20, num_workers=8, checkpoint_every=2000),
+                finetune_epochs=20, finetune_lr=1e-4, num_workers=8, checkpoint_every=2000),
     # CPU-sized, on the embedded synthetic scenes: hours on a laptop for the full grid.
     "synthetic": dict(input_size=(96, 128), pretrain_batch_size=32, queue_size=1024, key_momentum=0.99,
                       pretrain_steps=1000, pretrain_epochs=None, finetune_batch_size=8, finetune_steps=500,
-                      finetune_epochs=None, synthetic_unlabeled=2000, synthetic_train=1000, synthetic_test=200,
-                      num_workers=2, checkpoint_every=500),
+                      finetune_epochs=None, finetune_lr=1e-4, synthetic_unlabeled=2000, synthetic_train=1000,
+                      synthetic_test=200, num_workers=2, checkpoint_every=500),
+    # --profile cpu: Table 2 (1 / 3 / 5 / 10 % labels; random, rotation, moco, grmc) on the
+    # embedded scenes, 5 fine-tuning seeds on 2 pretraining seeds, within ~90 min on 2 cores.
+    # The demo's settings, chosen on the validation scenes (see DemoSettings), with twice
+    # the pretraining steps.
+    "cpu": dict(arch="resnet18", tables=(2,), table2_methods=("random", "rotation", "moco", "grmc"),
+                methods=("random", "rotation", "moco", "grmc"), seeds=(0, 1, 2, 3, 4), pretrain_seeds=(0, 1),
+                input_size=(72, 96), pretrain_batch_size=32, queue_size=512, key_momentum=0.99,
+                pretrain_lr_schedule="constant", bn_splits=4, probe_every=50, pretrain_steps=300,
+                pretrain_epochs=None, finetune_batch_size=8, finetune_steps=150, finetune_epochs=None,
+                finetune_lr=1e-3, synthetic_unlabeled=2400, synthetic_train=1000, synthetic_test=100,
+                num_workers=0, checkpoint_every=500),
     # Every cell of every table in a few CPU minutes; the numbers mean nothing. 200
     # training scenes make 1 % two labels: at 32x32 the deepest features are 1x1, and
     # BatchNorm cannot train on a batch of one such map.
     "quick": dict(arch="resnet18", input_size=(32, 32), pretrain_batch_size=8, queue_size=16, key_momentum=0.99,
                   pretrain_steps=3, pretrain_epochs=None, finetune_batch_size=4, finetune_steps=3,
-                  finetune_epochs=None, synthetic_unlabeled=16, synthetic_train=200, synthetic_test=8,
+                  finetune_epochs=None, finetune_lr=1e-4, synthetic_unlabeled=16, synthetic_train=200, synthetic_test=8,
                   num_workers=0, checkpoint_every=500, share_pretraining=True, keep_checkpoints=False),
 }
 
@@ -84,7 +96,13 @@ class BenchmarkSettings:
 
     The preset is ``"nyu"`` when ``nyu`` is given (the paper's settings),
     ``"quick"`` with ``quick=True`` (tiny settings on synthetic data, every
-    cell filled in minutes) and ``"synthetic"`` otherwise (CPU-sized).
+    cell filled in minutes: a smoke run that decides nothing),
+    ``"cpu"`` with ``profile="cpu"`` (the label-efficiency study on the
+    embedded scenes; its preset also sets the tables, methods and seeds a
+    caller left at their defaults) and ``"synthetic"`` otherwise (CPU-sized).
+    ``pretrain_seeds``: fine-tuning seed ``seeds[i]`` starts from the encoder
+    of ``pretrain_seeds[i % n]`` (``None``: one pretraining per fine-tuning
+    seed, or the first seed's with ``share_pretraining``).
 
     Example::
 
@@ -99,11 +117,14 @@ class BenchmarkSettings:
     make3d: str | None = None
     imagenet_weights: Mapping[str, str] | str | None = None
     quick: bool = False
+    profile: str | None = None
     tables: Sequence[int] = (1, 2, 3)
     methods: Sequence[str] = TABLE1_METHODS
     heads: Sequence[str] = HEADS
     arch: str | None = None
     seeds: Sequence[int] = (0,)
+    pretrain_seeds: Sequence[int] | None = None
+    table2_methods: Sequence[str] | None = None
     label_fractions: Sequence[float] = LABEL_FRACTIONS
     share_pretraining: bool | None = None
     keep_checkpoints: bool | None = None
@@ -111,12 +132,15 @@ class BenchmarkSettings:
     pretrain_batch_size: int | None = None
     queue_size: int | None = None
     key_momentum: float | None = None
+    pretrain_lr_schedule: str | None = None
+    bn_splits: int | None = None
+    probe_every: int | None = None
     pretrain_steps: int | None = None
     pretrain_epochs: int | None = None
     finetune_batch_size: int | None = None
     finetune_steps: int | None = None
     finetune_epochs: int | None = None
-    finetune_lr: float = 1e-4
+    finetune_lr: float | None = None
     synthetic_unlabeled: int | None = None
     synthetic_train: int | None = None
     synthetic_test: int | None = None
@@ -127,16 +151,31 @@ class BenchmarkSettings:
 
     @property
     def preset(self) -> str:
-        return "nyu" if self.nyu else ("quick" if self.quick else "synthetic")
+        if self.nyu:
+            return "nyu"
+        return "quick" if self.quick else (self.profile or "synthetic")
+
+    @property
+    def smoke(self) -> bool:
+        """A run whose numbers mean nothing (``--quick``): no verdict, no label-efficiency factor."""
+        return self.preset == "quick"
 
     def resolved(self) -> "BenchmarkSettings":
+        if self.profile not in (None, "cpu"):
+            raise ConfigError(f"--profile must be 'cpu', got {self.profile!r}")
+        if self.profile and (self.nyu or self.quick):
+            raise ConfigError("--profile cpu runs on the embedded scenes; it cannot be combined with --nyu or --quick")
         values = dataclasses.asdict(self)
         values["imagenet_weights"] = self.imagenet_weights  # asdict would copy a Mapping into a dict anyway
+        defaults = {f.name: f.default for f in dataclasses.fields(BenchmarkSettings)}
         for key, value in _PRESETS[self.preset].items():
-            if values.get(key) is None:
+            if values.get(key) is None or (self.profile and values[key] == defaults[key]):
                 values[key] = value
         if self.nyu and self.quick:
             raise ConfigError("--quick runs on synthetic data; it cannot be combined with --nyu")
+        for key in ("tables", "methods", "seeds", "pretrain_seeds", "table2_methods"):
+            if values[key] is not None:
+                values[key] = tuple(values[key])
         values["share_pretraining"] = bool(values["share_pretraining"])
         values["keep_checkpoints"] = True if values["keep_checkpoints"] is None else bool(values["keep_checkpoints"])
         values["input_size"] = tuple(values["input_size"]) if values["input_size"] is not None else None
@@ -159,8 +198,12 @@ class BenchmarkSettings:
         bad = [t for t in self.tables if t not in (1, 2, 3)]
         if bad:
             raise ConfigError(f"--tables: the paper has tables 1, 2 and 3, got {bad}")
-        if not self.seeds or len(set(self.seeds)) != len(self.seeds) or any(s < 0 for s in self.seeds):
-            raise ConfigError(f"--seeds must be distinct integers >= 0, got {list(self.seeds)}")
+        for name, seeds in (("--seeds", self.seeds), ("--pretrain-seeds", self.pretrain_seeds)):
+            if seeds is not None and (not seeds or len(set(seeds)) != len(seeds) or any(s < 0 for s in seeds)):
+                raise ConfigError(f"{name} must be distinct integers >= 0, got {list(seeds)}")
+        bad = [m for m in (self.table2_methods or ()) if m not in known]
+        if bad:
+            raise ConfigError(f"table2_methods: unknown method(s) {bad}; registered: {', '.join(known)}")
         bad = [f for f in self.label_fractions if not 0 < f <= 1]
         if bad:
             hint = " (give fractions: 0.01 for 1 %)" if any(1 < f <= 100 for f in bad) else ""
@@ -210,6 +253,10 @@ def _pretrain_config(s: BenchmarkSettings, method: str, arch: str, seed: int, ru
     model["input_size"] = list(s.input_size) if s.input_size is not None else [480, 640]
     if method in ("grmc", "moco"):
         model.update(queue_size=s.queue_size, key_momentum=s.key_momentum)
+        if s.bn_splits:
+            model["bn_splits"] = int(s.bn_splits)
+    if s.pretrain_lr_schedule:
+        model["lr_schedule"] = s.pretrain_lr_schedule
     if method == "exemplar" and num_unlabeled is not None:
         model["num_exemplars"] = int(min(8000, num_unlabeled))
     trainer: dict[str, Any] = {"run_dir": str(run_dir), "seed": int(seed), "device": s.device, "progress_bar": False}
@@ -219,8 +266,13 @@ def _pretrain_config(s: BenchmarkSettings, method: str, arch: str, seed: int, ru
                        log_every_n_steps=max(1, min(10, steps // 5)))
     else:
         trainer.update(max_epochs=int(s.pretrain_epochs), checkpoint_every_n_steps=s.checkpoint_every)
-    return {"method": method, "model": model,
-            "data": {"path": data_path, "num_workers": int(s.num_workers)}, "trainer": trainer}
+    cfg = {"method": method, "model": model,
+           "data": {"path": data_path, "num_workers": int(s.num_workers)}, "trainer": trainer}
+    if s.probe_every:
+        # the probe reads the synthetic validation scenes, or the NYU test file when there is one
+        probe = {"data": "synthetic"} if not s.nyu else {"data": s.nyu_test or s.nyu, "split": "test"}
+        cfg["probe"] = {**probe, "every_n_steps": int(s.probe_every)}
+    return cfg
 
 
 def _finetune_config(s: BenchmarkSettings, encoder: str, arch: str, head: str, seed: int, run_dir: Path,
@@ -280,7 +332,7 @@ def _plan(s: BenchmarkSettings) -> _Plan:
                 if tables:
                     ft_cells.append(dict(head=head, method=method, fraction=None, seed=seed, tables=tables))
     if 2 in s.tables and "densedepth" in s.heads:
-        for method in (m for m in TABLE2_METHODS if m in s.methods):
+        for method in (m for m in s.table2_methods or TABLE2_METHODS if m in s.methods):
             for fraction in sorted(s.label_fractions):
                 for seed in s.seeds:
                     if fraction >= 1.0:
@@ -288,7 +340,10 @@ def _plan(s: BenchmarkSettings) -> _Plan:
                     ft_cells.append(dict(head="densedepth", method=method, fraction=fraction, seed=seed, tables=[2]))
     archs = {head: _arch_for(head, s.arch) for head in s.heads}
     pre_methods = sorted({c["method"] for c in ft_cells if c["method"] not in _NO_TRAINING})
-    pre_seeds = [s.seeds[0]] if s.share_pretraining else list(s.seeds)
+    if s.pretrain_seeds:
+        pre_seeds = list(s.pretrain_seeds)
+    else:
+        pre_seeds = [s.seeds[0]] if s.share_pretraining else list(s.seeds)
     return _Plan(ft_cells, archs, pre_methods, pre_seeds)
 
 
@@ -403,6 +458,12 @@ def _finetune_rows(run: _Run, encoders: Mapping[tuple[str, str, int], str]) -> l
     return rows
 
 
+def _pretrain_seed_for(s: BenchmarkSettings, plan: _Plan, seed: int) -> int:
+    if s.pretrain_seeds:
+        return plan.pre_seeds[list(s.seeds).index(seed) % len(plan.pre_seeds)]
+    return plan.pre_seeds[0] if s.share_pretraining else seed
+
+
 def _cell_encoder(run: _Run, encoders: Mapping[tuple[str, str, int], str], method: str, arch: str,
                   seed: int) -> tuple[str | None, str]:
     """``(encoder, status)`` of a fine-tuning cell; ``encoder`` is ``None`` when the cell cannot run."""
@@ -412,7 +473,7 @@ def _cell_encoder(run: _Run, encoders: Mapping[tuple[str, str, int], str], metho
     if method == "imagenet":
         file = s.imagenet_file(arch)
         return (f"imagenet:{file}", "ok") if file else (None, "not run (no --imagenet-weights)")
-    encoder = encoders.get((method, arch, run.plan.pre_seeds[0] if s.share_pretraining else seed))
+    encoder = encoders.get((method, arch, _pretrain_seed_for(s, run.plan, seed)))
     return (encoder, "ok") if encoder is not None else (None, "not run (pretraining failed)")
 
 

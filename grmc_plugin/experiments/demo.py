@@ -81,14 +81,16 @@ class DemoSettings:
     # rendered once (~25 s); more distinct images than queue slots x 4, so the
     # queue rarely holds an older key of the query's own image (a false negative)
     unlabeled_images: int = 2400
-    pretrain_steps: int = 150
+    # 100 steps: the probe stays flat from step 0 to 350 at this scale (README), so
+    # longer runs would not change the verdict; two seeds of each method fit instead
+    pretrain_steps: int = 100
     pretrain_batch_size: int = 32
     queue_size: int = 512  # 16 batches of keys: recent enough to come from a similar key encoder
-    # The paper's 0.999 suits 10^5 steps; after 150 steps it would leave the key
-    # encoder 86 % at its random init. 0.99 keeps ~20 %.
+    # The paper's 0.999 suits 10^5 steps; after 100 steps it would leave the key
+    # encoder 90 % at its random init. 0.99 keeps ~37 %.
     key_momentum: float = 0.99
     pretrain_lr: float = 0.015  # the paper's SGD lr
-    # A cosine decay to 0 within 150 steps lets the key encoder catch up with a
+    # A cosine decay to 0 within ~150 steps lets the key encoder catch up with a
     # query encoder whose embeddings have not spread out: positives' and
     # negatives' similarities converge at the end (measured, see the README).
     pretrain_lr_schedule: str = "constant"
@@ -101,12 +103,12 @@ class DemoSettings:
     curve_methods: Sequence[str] = ("random", "grmc")
     smallest_only_methods: Sequence[str] = ("moco",)
     # chosen on the validation scenes: at Adam 1e-3 random init's validation d1
-    # stops rising after ~150 steps with 10 labels; at the paper's 1e-4 it was
-    # still rising at 150 (the old default) and far from converged
-    finetune_steps: int = 150
+    # with 10 labels is within 0.01 of its 400-step value after ~100-150 steps;
+    # at the paper's 1e-4 it was still rising at 150 (the old default)
+    finetune_steps: int = 120
     finetune_batch_size: int = 8
     finetune_lr: float = 1e-3
-    val_every: int = 25
+    val_every: int = 20
     val_images: int = 32
     frozen_readout: bool = False
     seeds: Sequence[int] = (0, 1, 2, 3, 4)

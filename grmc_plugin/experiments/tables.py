@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING, Any, Mapping, Sequence
 import numpy as np
 
 from grmc_plugin.experiments.efficiency import _fmt, _fraction_key, _pct, label_efficiency
+from grmc_plugin.experiments.stats import paired_difference
 from grmc_plugin.experiments.paper import (
     _HEAD_TITLES,
     PAPER_TABLE1,
@@ -52,19 +53,29 @@ def benchmark_markdown(rows: Rows, s: BenchmarkSettings, eval_desc: Mapping[str,
 def _header_lines(s: BenchmarkSettings, eval_desc: Mapping[str, str]) -> list[str]:
     seeds = list(s.seeds)
     lines = ["# GRMC benchmark: the paper's Tables I-III", ""]
+    if s.smoke:
+        lines += ["**Smoke run** (`--quick`): every cell runs a few steps on tiny images to check the pipeline; "
+                  "the numbers mean nothing and nothing is decided from them.", ""]
     if s.on_nyu:
         lines += [f"Data: NYU Depth v2 ({s.nyu}); the paper's own numbers are shown in the rows marked *paper*."]
     else:
         lines += ["Data: the embedded **synthetic** indoor scenes (`grmc_plugin.data.synthetic`). These numbers are "
                   "**not comparable** with the paper's NYU Depth v2 results, which are therefore not shown."]
-    pre = "shared across seeds (seed %d)" % seeds[0] if s.share_pretraining else "one run per seed"
+    if s.pretrain_seeds:
+        pre = (f"seeds {' '.join(map(str, s.pretrain_seeds))} (fine-tuning seed i starts from pretraining seed "
+               f"i mod {len(s.pretrain_seeds)})")
+    else:
+        pre = "shared across seeds (seed %d)" % seeds[0] if s.share_pretraining else "one run per seed"
     lines += [
         "",
         f"Preset `{s.preset}`; seeds {' '.join(map(str, seeds))} (mean ± sample std over seeds where there are "
         f"several); pretraining {pre}.",
         f"Pretraining: input {_size_text(s.input_size)}, batch {s.pretrain_batch_size}, queue {s.queue_size}, key "
         f"momentum {s.key_momentum}, " + (f"{s.pretrain_steps} steps" if s.pretrain_steps else
-                                          f"{s.pretrain_epochs} epochs") + ".",
+                                          f"{s.pretrain_epochs} epochs")
+        + (f", lr schedule {s.pretrain_lr_schedule}" if s.pretrain_lr_schedule else "")
+        + (f", shuffle-BN as {s.bn_splits} groups" if s.bn_splits else "")
+        + (f", online depth probe every {s.probe_every} steps" if s.probe_every else "") + ".",
         f"Fine-tuning: Adam lr {s.finetune_lr:g}, batch {s.finetune_batch_size}, " +
         (f"{s.finetune_steps} steps" if s.finetune_steps else f"{s.finetune_epochs} epochs") + ".",
         f"Test set: {eval_desc.get('test', '-')}.",
@@ -108,28 +119,59 @@ def _table2_lines(rows: Rows, s: BenchmarkSettings) -> list[str]:
 
     fractions = sorted(f for f in s.label_fractions if f < 1.0)
     arch = _arch_for("densedepth", s.arch)
+    methods = [m for m in (s.table2_methods or TABLE2_METHODS) if m in s.methods]
     lines = [f"## Table 2: label efficiency (DenseDepth / {arch})", ""]
     t2 = [r for r in rows if r["table"] == 2]
     counts = {f: next((r["num_labeled"] for r in t2 if r["label_fraction"] == f), None) for f in fractions}
-    lines += ["| init | metric | " + " | ".join(f"{_pct(f)} ({counts[f]} labels)" for f in fractions) + " |",
-              "|---|---|" + "---|" * len(fractions)]
+    header = "| " + " | ".join(f"{_pct(f)} ({counts[f]} labels)" for f in fractions) + " |"
+    lines += ["| init | metric " + header, "|---|---|" + "---|" * len(fractions)]
     for metric in ("d1", "d2", "d3"):
-        for method in TABLE2_METHODS:
-            if method not in s.methods:
-                continue
+        for method in methods:
             cells = [_cell_text(_group(t2, method=method, label_fraction=f), metric) for f in fractions]
             lines.append(f"| {method} | {metric} | " + " | ".join(cells) + " |")
             paper = PAPER_TABLE2.get(method)
             if s.on_nyu and paper and arch == DEFAULT_ARCH["densedepth"]:
                 lines.append(f"| *paper* {method} | {metric} | " + " | ".join(
                     f"*{paper[f][metric]:.3f}*" if f in paper else "" for f in fractions) + " |")
-    eff = _table2_efficiency(t2, fractions)
+    if s.smoke:
+        return lines + ["", "Smoke run (`--quick`): a few steps on tiny images; the numbers mean nothing, so no "
+                        "comparison, verdict or label-efficiency factor is given.", ""]
+    diffs = _table2_differences(t2, methods, fractions)
+    lines += ["", "Paired differences in d1 (same fine-tuning seed, labels and steps), mean and 95 % t interval "
+              "over seeds:", "", "| comparison " + header, "|---|" + "---|" * len(fractions), *diffs["lines"], ""]
+    lines += [f"Verdict at the smallest budget: {diffs['verdict']}"]
+    eff = _table2_efficiency(t2, fractions) if diffs["grmc_better"] else (
+        "not given: grmc is not significantly better than random at the smallest budget")
     lines += ["", f"Label efficiency (d1, mean over seeds): {eff}."]
     if s.on_nyu:
         lines += ["The paper reports about x3 at 1 % and x2 at 5 % (random needs 3 % / 10 % of the labels "
                   "to match grmc at 1 % / 5 %)."]
     lines.append("")
     return lines
+
+
+def _table2_differences(t2: Rows, methods: Sequence[str], fractions: Sequence[float]) -> dict[str, Any]:
+    """Rows of paired d1 differences (every method vs random, grmc vs every other) and the smallest-budget verdict."""
+    pairs = [(m, "random") for m in methods if m != "random"]
+    pairs += [("grmc", m) for m in methods if m not in ("grmc", "random") and "grmc" in methods]
+    lines, verdicts, grmc_better = [], [], False
+    for method, baseline in pairs:
+        cells = []
+        for f in fractions:
+            ours = {r["seed"]: r["d1"] for r in _group(t2, method=method, label_fraction=f) if r.get("d1") is not None}
+            base = {r["seed"]: r["d1"] for r in _group(t2, method=baseline, label_fraction=f)
+                    if r.get("d1") is not None}
+            if not set(ours) & set(base):
+                cells.append("-")
+                continue
+            d = paired_difference(ours, base, metric="d1")
+            cells.append(d.interval_text() + (" ✓" if d.favours_method else (" ✗" if d.significant else "")))
+            if f == min(fractions):
+                verdicts.append(d.verdict(method, baseline))
+                grmc_better |= (method, baseline) == ("grmc", "random") and d.favours_method
+        lines.append(f"| {method} - {baseline} | " + " | ".join(cells) + " |")
+    verdict = "; ".join(verdicts) if verdicts else "no paired results"
+    return {"lines": lines, "verdict": verdict, "grmc_better": grmc_better}
 
 
 def _table3_lines(rows: Rows, s: BenchmarkSettings, eval_desc: Mapping[str, str], zero_shot: str) -> list[str]:
@@ -198,4 +240,4 @@ def _table2_efficiency(t2: Rows, fractions: Sequence[float]) -> str:
     if at not in base or at not in ours:
         return "not computed (random and grmc both need a result at the smallest fraction)"
     eff = label_efficiency(base, ours[at], at)
-    return f"**{eff.text}**: {eff.describe()}"
+    return f"{eff.text}: {eff.describe()}"
