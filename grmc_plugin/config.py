@@ -103,10 +103,7 @@ class ProbeConfig:
     input_size: list[int] | None = None
 
     def validate(self) -> None:
-        if self.data is not None and not isinstance(self.data, str):
-            raise ConfigError(f"probe.data must be null, 'synthetic' or a dataset path, got {self.data!r}")
-        if self.split not in ("train", "test"):
-            raise ConfigError(f"probe.split must be 'train' or 'test', got {self.split!r}")
+        _labeled_source("probe.data", self.data, "probe.split", self.split)
         _pos_int("probe.every_n_steps", self.every_n_steps)
         _pos_int("probe.num_val", self.num_val)
         if not isinstance(self.num_train, int) or isinstance(self.num_train, bool) or self.num_train < 4:
@@ -115,6 +112,14 @@ class ProbeConfig:
         if size is not None and (not isinstance(size, (list, tuple)) or len(size) != 2
                                  or not all(isinstance(v, int) and v >= 16 for v in size)):
             raise ConfigError(f"probe.input_size must be null or [H, W] with H, W >= 16, got {size!r}")
+
+
+def _labeled_source(data_key: str, data: Any, split_key: str, split: Any) -> None:
+    """A labeled set to validate or probe on: null, 'synthetic' or a path, and the split to read."""
+    if data is not None and not isinstance(data, str):
+        raise ConfigError(f"{data_key} must be null, 'synthetic' or a dataset path, got {data!r}")
+    if split not in ("train", "test"):
+        raise ConfigError(f"{split_key} must be 'train' or 'test', got {split!r}")
 
 
 def _pos_int(name: str, value: Any) -> None:
@@ -270,10 +275,7 @@ class FinetuneDataConfig:
     val_images: int = 64
 
     def validate(self) -> None:
-        if self.val_data is not None and not isinstance(self.val_data, str):
-            raise ConfigError(f"data.val_data must be null, 'synthetic' or a dataset path, got {self.val_data!r}")
-        if self.val_split not in ("train", "test"):
-            raise ConfigError(f"data.val_split must be 'train' or 'test', got {self.val_split!r}")
+        _labeled_source("data.val_data", self.val_data, "data.val_split", self.val_split)
         _pos_int("data.val_images", self.val_images)
         if self.label_fraction is not None and self.num_labels is not None:
             raise ConfigError("give either data.label_fraction or data.num_labels, not both")
