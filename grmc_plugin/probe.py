@@ -190,7 +190,9 @@ class DepthProbe(pl.Callback):
         if step == self._last_step:
             return
         self._last_step = step
-        encoder = getattr(pl_module, "query_encoder", None) or pl_module.backbone
+        encoder = getattr(pl_module, "query_encoder", None)
+        if encoder is None:
+            encoder = pl_module.backbone
         scores = self.score(encoder)  # every rank computes it (cheap) so DDP logging stays in step
         self.history.append({"step": step, **scores})
         metrics = {f"probe/{k}": v for k, v in scores.items() if k != "ridge"}
