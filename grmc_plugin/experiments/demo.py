@@ -102,13 +102,13 @@ class DemoSettings:
     labels: Sequence[int] = (10,)  # 1 % of the training scenes, the paper's smallest budget
     curve_methods: Sequence[str] = ("random", "grmc")
     smallest_only_methods: Sequence[str] = ("moco",)
-    # chosen on the validation scenes: at Adam 1e-3 random init's validation d1
-    # with 10 labels is within 0.01 of its 400-step value after ~100-150 steps;
-    # at the paper's 1e-4 it was still rising at 150 (the old default)
-    finetune_steps: int = 120
+    # chosen on the validation scenes: at Adam 1e-3 every init's validation d1
+    # with 10 labels still rose between steps 100 and 120 and levels off by
+    # ~150-250 steps; at the paper's 1e-4 it was still rising at 150 (the old default)
+    finetune_steps: int = 200
     finetune_batch_size: int = 8
     finetune_lr: float = 1e-3
-    val_every: int = 20
+    val_every: int = 25
     val_images: int = 32
     frozen_readout: bool = False
     seeds: Sequence[int] = (0, 1, 2, 3, 4)
