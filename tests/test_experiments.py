@@ -187,6 +187,7 @@ def test_cpu_profile_plans_table2_with_five_seeds_on_two_pretraining_seeds():
 
     cfg = _pretrain_config(s, "grmc", "resnet18", 0, Path("r"), "data", 2400)
     assert cfg["model"]["bn_splits"] == 4 and cfg["model"]["lr_schedule"] == "constant"
+    assert cfg["model"]["proj_batch_norm"] is True
     assert cfg["probe"]["data"] == "synthetic"
     # explicit choices still win over the profile's
     assert BenchmarkSettings(profile="cpu", seeds=(3, 4)).resolved().seeds == (3, 4)

@@ -179,3 +179,21 @@ def test_bn_splits_must_divide_the_batch():
         tiny_model(batch_size=6, bn_splits=4)
     with pytest.raises(ConfigError, match="bn_splits"):
         tiny_model(bn_splits=0)
+
+
+def test_projection_head_batch_norm_centres_the_batch_of_query_embeddings(photos):
+    pl.seed_everything(0)
+    plain, with_bn = tiny_model(batch_size=8), tiny_model(batch_size=8, proj_batch_norm=True, bn_splits=2)
+    assert not any(isinstance(m, torch.nn.BatchNorm1d) for m in plain.projection_head.modules())
+    assert sum(isinstance(m, torch.nn.BatchNorm1d) for m in with_bn.projection_head.modules()) == 2
+    x = torch.randn(8, 3, 32, 32)
+
+    def batch_sim(model):
+        q = F.normalize(model.train().encode_query(x), dim=1)
+        return float(((q @ q.T).sum() - 8) / 56)
+
+    # pooled ReLU features of a random network are alike: without BN the queries nearly coincide
+    assert batch_sim(plain) > 0.25 > 0.2 > abs(batch_sim(with_bn))
+    cpu_trainer(max_steps=2).fit(with_bn, loader_for(with_bn, small_images(photos, n=16)))
+    with pytest.raises(ConfigError, match="proj_batch_norm"):
+        tiny_model(proj_batch_norm="yes")

@@ -73,8 +73,8 @@ _PRESETS: dict[str, dict[str, Any]] = {
     "cpu": dict(arch="resnet18", tables=(2,), table2_methods=("random", "rotation", "moco", "grmc"),
                 methods=("random", "rotation", "moco", "grmc"), seeds=(0, 1, 2, 3, 4), pretrain_seeds=(0, 1),
                 input_size=(72, 96), pretrain_batch_size=32, queue_size=512, key_momentum=0.99,
-                pretrain_lr_schedule="constant", bn_splits=4, probe_every=50, pretrain_steps=300,
-                pretrain_epochs=None, finetune_batch_size=8, finetune_steps=150, finetune_epochs=None,
+                pretrain_lr_schedule="constant", bn_splits=4, proj_batch_norm=True, probe_every=50, pretrain_steps=300,
+                pretrain_epochs=None, finetune_batch_size=8, finetune_steps=200, finetune_epochs=None,
                 finetune_lr=1e-3, synthetic_unlabeled=2400, synthetic_train=1000, synthetic_test=100,
                 num_workers=0, checkpoint_every=500),
     # Every cell of every table in a few CPU minutes; the numbers mean nothing. 200
@@ -134,6 +134,7 @@ class BenchmarkSettings:
     key_momentum: float | None = None
     pretrain_lr_schedule: str | None = None
     bn_splits: int | None = None
+    proj_batch_norm: bool | None = None
     probe_every: int | None = None
     pretrain_steps: int | None = None
     pretrain_epochs: int | None = None
@@ -255,6 +256,8 @@ def _pretrain_config(s: BenchmarkSettings, method: str, arch: str, seed: int, ru
         model.update(queue_size=s.queue_size, key_momentum=s.key_momentum)
         if s.bn_splits:
             model["bn_splits"] = int(s.bn_splits)
+        if s.proj_batch_norm is not None:
+            model["proj_batch_norm"] = bool(s.proj_batch_norm)
     if s.pretrain_lr_schedule:
         model["lr_schedule"] = s.pretrain_lr_schedule
     if method == "exemplar" and num_unlabeled is not None:

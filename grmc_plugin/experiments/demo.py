@@ -81,13 +81,12 @@ class DemoSettings:
     # rendered once (~25 s); more distinct images than queue slots x 4, so the
     # queue rarely holds an older key of the query's own image (a false negative)
     unlabeled_images: int = 2400
-    # 100 steps: the probe stays flat from step 0 to 350 at this scale (README), so
-    # longer runs would not change the verdict; two seeds of each method fit instead
-    pretrain_steps: int = 100
+    # two pretraining seeds of each method within the demo's budget
+    pretrain_steps: int = 125
     pretrain_batch_size: int = 32
     queue_size: int = 512  # 16 batches of keys: recent enough to come from a similar key encoder
-    # The paper's 0.999 suits 10^5 steps; after 100 steps it would leave the key
-    # encoder 90 % at its random init. 0.99 keeps ~37 %.
+    # The paper's 0.999 suits 10^5 steps; after 125 steps it would leave the key
+    # encoder 88 % at its random init. 0.99 keeps ~28 %.
     key_momentum: float = 0.99
     pretrain_lr: float = 0.015  # the paper's SGD lr
     # A cosine decay to 0 within ~150 steps lets the key encoder catch up with a
@@ -95,6 +94,11 @@ class DemoSettings:
     # negatives' similarities converge at the end (measured, see the README).
     pretrain_lr_schedule: str = "constant"
     bn_splits: int = 4  # single-device shuffle-BN: 4 groups of 8 with their own BN statistics
+    # Without BatchNorm in the projection head the queries of a batch had a mean
+    # cosine of 0.93-0.98 throughout pretraining (a shared component dominates
+    # pooled ReLU features), the loss rose and the probe never moved; with it the
+    # loss falls after the queue fills and the probe improves (benchmarks/README.md).
+    proj_batch_norm: bool = True
     pretrain_seeds: Sequence[int] = (0, 1)
     pretrain_methods: Sequence[str] = ("grmc", "moco")
     probe_every: int = 50
@@ -245,7 +249,8 @@ def _pretrain_config(s: DemoSettings, method: str, seed: int, run_dir: Path, fol
         "method": method,
         "model": {"arch": s.arch, "input_size": list(s.input_size), "batch_size": s.pretrain_batch_size,
                   "queue_size": s.queue_size, "key_momentum": s.key_momentum, "lr": s.pretrain_lr,
-                  "lr_schedule": s.pretrain_lr_schedule, "bn_splits": s.bn_splits},
+                  "lr_schedule": s.pretrain_lr_schedule, "bn_splits": s.bn_splits,
+                  "proj_batch_norm": s.proj_batch_norm},
         "data": {"path": str(folder), "num_workers": s.num_workers},
         "trainer": {"run_dir": str(run_dir), "max_steps": steps, "max_epochs": 10**6, "seed": seed,
                     "device": s.device, "progress_bar": False, "checkpoint_every_n_steps": every,
@@ -450,7 +455,8 @@ def _demo_notes(s: DemoSettings, timing: Mapping[str, Any], verdict: Mapping[str
         f"- encoder `{s.arch}`, head `{s.head}`, input {s.input_size[0]}x{s.input_size[1]}",
         f"- pretraining ({', '.join(s.pretrain_methods)}; identical MoCo settings): {s.unlabeled_images} unlabeled "
         f"images, {s.pretrain_steps} steps, batch {s.pretrain_batch_size}, queue {s.queue_size}, key momentum "
-        f"{s.key_momentum}, SGD lr {s.pretrain_lr} ({s.pretrain_lr_schedule}), shuffle-BN as {s.bn_splits} groups; "
+        f"{s.key_momentum}, SGD lr {s.pretrain_lr} ({s.pretrain_lr_schedule}), shuffle-BN as {s.bn_splits} groups, "
+        f"projection head {'with' if s.proj_batch_norm else 'without'} BatchNorm; "
         f"pretraining seeds {', '.join(map(str, s.pretrain_seeds))}; online depth probe every {s.probe_every} steps "
         "on the synthetic validation scenes",
         f"- fine-tuning (every init alike): labels {', '.join(map(str, s.labels))} of {s.train_images} training "

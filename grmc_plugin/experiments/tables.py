@@ -75,6 +75,7 @@ def _header_lines(s: BenchmarkSettings, eval_desc: Mapping[str, str]) -> list[st
                                           f"{s.pretrain_epochs} epochs")
         + (f", lr schedule {s.pretrain_lr_schedule}" if s.pretrain_lr_schedule else "")
         + (f", shuffle-BN as {s.bn_splits} groups" if s.bn_splits else "")
+        + (", BatchNorm in the projection head" if s.proj_batch_norm else "")
         + (f", online depth probe every {s.probe_every} steps" if s.probe_every else "") + ".",
         f"Fine-tuning: Adam lr {s.finetune_lr:g}, batch {s.finetune_batch_size}, " +
         (f"{s.finetune_steps} steps" if s.finetune_steps else f"{s.finetune_epochs} epochs") + ".",

@@ -19,7 +19,7 @@ Example::
 from __future__ import annotations
 
 import copy
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import torch
 from lightly.loss import NTXentLoss
@@ -50,6 +50,11 @@ class MoCoBase(PretrainMethod):
         momentum_schedule: ``"constant"`` (MoCo) or ``"cosine"`` (m -> 1 over training).
         proj_hidden_dim, proj_out_dim: MoCo v2 projection head (2048 -> 128;
             the authors' code used 256 outputs).
+        proj_batch_norm: BatchNorm after each layer of the projection head
+            (as in SimCLR, whose head the paper adopts, and MoCo v3; lightly's
+            ``MoCoProjectionHead(batch_norm=True)``). It removes the component
+            all embeddings of a batch share, which at a random initialization
+            dominates them (pooled ReLU features of any two images are alike).
         shuffle_bn: shuffle the key batch through BatchNorm (distributed under DDP).
         bn_splits: on one device, emulate shuffle-BN as MoCo's single-GPU code
             does: the query batch (in order) and the shuffled key batch are cut
@@ -69,6 +74,7 @@ class MoCoBase(PretrainMethod):
         momentum_schedule: str = "constant",
         proj_hidden_dim: int = 2048,
         proj_out_dim: int = 128,
+        proj_batch_norm: bool = False,
         shuffle_bn: bool = True,
         bn_splits: int = 1,
         **base: Any,
@@ -92,7 +98,10 @@ class MoCoBase(PretrainMethod):
         if momentum_schedule not in ("constant", "cosine"):
             raise ConfigError(f"momentum_schedule must be 'constant' or 'cosine', got {momentum_schedule!r}")
         self.queue_size = queue_size
-        self.projection_head = MoCoProjectionHead(self.feature_dim, proj_hidden_dim, proj_out_dim)
+        if not isinstance(proj_batch_norm, bool):
+            raise ConfigError(f"proj_batch_norm must be true or false, got {proj_batch_norm!r}")
+        self.projection_head = MoCoProjectionHead(self.feature_dim, proj_hidden_dim, proj_out_dim,
+                                                  batch_norm=proj_batch_norm)
         self.backbone_momentum = copy.deepcopy(self.backbone)
         self.projection_head_momentum = copy.deepcopy(self.projection_head)
         deactivate_requires_grad(self.backbone_momentum)
@@ -131,7 +140,7 @@ class MoCoBase(PretrainMethod):
     def _splits(self) -> int:
         return 1 if self._distributed() else int(self.hparams.bn_splits)
 
-    def _grouped(self, encoder: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    def _grouped(self, encoder: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor) -> torch.Tensor:
         """``encoder`` over ``bn_splits`` groups of the batch, each with its own BatchNorm statistics."""
         splits = self._splits()
         if splits == 1 or x.shape[0] % splits:
@@ -139,14 +148,14 @@ class MoCoBase(PretrainMethod):
         return torch.cat([encoder(chunk) for chunk in x.chunk(splits)])
 
     def encode_query(self, query: torch.Tensor) -> torch.Tensor:
-        return self.projection_head(self._grouped(self.backbone, query))
+        return self._grouped(lambda x: self.projection_head(self.backbone(x)), query)
 
     @torch.no_grad()
     def encode_key(self, key: torch.Tensor) -> torch.Tensor:
         distributed = self._distributed()
         if self.hparams.shuffle_bn:
             key, shuffle = batch_shuffle(key, distributed=distributed)
-        out = self.projection_head_momentum(self._grouped(self.backbone_momentum, key))
+        out = self._grouped(lambda x: self.projection_head_momentum(self.backbone_momentum(x)), key)
         if self.hparams.shuffle_bn:
             out = batch_unshuffle(out, shuffle, distributed=distributed)
         return out
