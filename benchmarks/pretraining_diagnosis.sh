@@ -38,6 +38,9 @@ run queue_256 4800 256
 # single-device shuffle-BN, with the cosine and with a constant lr
 run bn_splits_4 4800 1024 --set model.bn_splits=4
 run bn_splits_4_constant 4800 1024 --set model.bn_splits=4 --set model.lr_schedule=constant
-# what grmc demo now uses (also for --method moco)
+# the demo's data and queue, without and with BatchNorm in the projection head (grmc demo uses the latter)
 run demo_grmc 2400 512 --set model.bn_splits=4 --set model.lr_schedule=constant
 run demo_moco 2400 512 --method moco --set model.bn_splits=4 --set model.lr_schedule=constant
+run demo_grmc_head_bn 2400 512 --set model.bn_splits=4 --set model.lr_schedule=constant --set model.proj_batch_norm=true
+run demo_moco_head_bn 2400 512 --method moco --set model.bn_splits=4 --set model.lr_schedule=constant \
+  --set model.proj_batch_norm=true
