@@ -141,7 +141,7 @@ class BenchmarkSettings:
     finetune_batch_size: int | None = None
     finetune_steps: int | None = None
     finetune_epochs: int | None = None
-    finetune_lr: float | None = None
+    finetune_lr: float = 1e-4
     synthetic_unlabeled: int | None = None
     synthetic_train: int | None = None
     synthetic_test: int | None = None
