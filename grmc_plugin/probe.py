@@ -142,20 +142,16 @@ class DepthProbe(pl.Callback):
 
     # ---------------------------------------------------------------- readout
     @staticmethod
-    def _fit(x: torch.Tensor, y: torch.Tensor, ridge: float, stats: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+    def _design(x: torch.Tensor, stats: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+        """Standardized features with a bias column (the last)."""
         mu, sd = stats
-        z = torch.cat([(x - mu) / sd, torch.ones(len(x), 1, dtype=x.dtype)], dim=1)
-        gram = z.T @ z
-        reg = ridge * len(z) * torch.eye(gram.shape[0], dtype=x.dtype)
-        reg[-1, -1] = 0  # the bias is not shrunk
-        return torch.linalg.solve(gram + reg, z.T @ y)
+        return torch.cat([(x - mu) / sd, torch.ones(*x.shape[:-1], 1, dtype=x.dtype)], dim=-1)
 
     @staticmethod
-    def _apply(feats: torch.Tensor, w: torch.Tensor, stats: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
-        mu, sd = stats
-        x = feats.permute(0, 2, 3, 1).double()
-        log_depth = ((x - mu) / sd) @ w[:-1] + w[-1]
-        return log_depth.permute(0, 3, 1, 2).float() if log_depth.ndim == 4 else log_depth[:, None].float()
+    def _solve(gram: torch.Tensor, zty: torch.Tensor, n: int, ridge: float) -> torch.Tensor:
+        reg = ridge * n * torch.eye(gram.shape[0], dtype=gram.dtype)
+        reg[-1, -1] = 0  # the bias is not shrunk
+        return torch.linalg.solve(gram + reg, zty)
 
     def score(self, encoder: nn.Module) -> dict[str, float]:
         """Fit the readout on the probe's training images and score it on its held-out images."""
@@ -168,17 +164,20 @@ class DepthProbe(pl.Callback):
             val_f = self.features(encoder, self.val_images)
         finally:
             encoder.train(was_training)
-        x, y = self._rows(train_f, self.train_depths)
-        stats = (x.mean(0), x.std(0).clamp_min(1e-6))
-        # choose the ridge on a quarter of the training images, then refit on all
+        # choose the ridge on a quarter of the training images, then refit on all;
+        # the rows of the two parts are disjoint, so the full Gram matrix is their sum
         cut = max(1, len(train_f) * 3 // 4)
         xa, ya = self._rows(train_f[:cut], self.train_depths[:cut])
         xb, yb = self._rows(train_f[cut:], self.train_depths[cut:])
-        z_b = torch.cat([(xb - stats[0]) / stats[1], torch.ones(len(xb), 1, dtype=xb.dtype)], dim=1)
-        errors = {r: float(((z_b @ self._fit(xa, ya, r, stats) - yb) ** 2).mean()) for r in RIDGE_GRID}
+        x = torch.cat([xa, xb])
+        stats = (x.mean(0), x.std(0).clamp_min(1e-6))
+        za, zb = self._design(xa, stats), self._design(xb, stats)
+        gram_a, gram_b = za.T @ za, zb.T @ zb
+        errors = {r: float(((zb @ self._solve(gram_a, za.T @ ya, len(za), r) - yb) ** 2).mean())
+                  for r in RIDGE_GRID}
         ridge = min(errors, key=errors.get)
-        w = self._fit(x, y, ridge, stats)
-        log_depth = self._apply(val_f, w, stats)
+        w = self._solve(gram_a + gram_b, za.T @ ya + zb.T @ yb, len(x), ridge)
+        log_depth = (self._design(val_f.permute(0, 2, 3, 1).double(), stats) @ w)[:, None].float()
         pred = F.interpolate(log_depth, size=self.val_depths.shape[-2:], mode="bilinear", align_corners=False)
         pred = torch.exp(pred).clamp(1e-3, self.max_depth)
         m = compute_depth_metrics(pred, self.val_depths, self.val_depths > 0, max_depth=self.max_depth)
