@@ -108,10 +108,8 @@ class ProbeConfig:
         _pos_int("probe.num_val", self.num_val)
         if not isinstance(self.num_train, int) or isinstance(self.num_train, bool) or self.num_train < 4:
             raise ConfigError(f"probe.num_train must be an integer >= 4, got {self.num_train!r}")
-        size = self.input_size
-        if size is not None and (not isinstance(size, (list, tuple)) or len(size) != 2
-                                 or not all(isinstance(v, int) and v >= 16 for v in size)):
-            raise ConfigError(f"probe.input_size must be null or [H, W] with H, W >= 16, got {size!r}")
+        if self.input_size is not None:
+            _size_hw("probe.input_size", self.input_size)
 
 
 def _labeled_source(data_key: str, data: Any, split_key: str, split: Any) -> None:
@@ -120,6 +118,11 @@ def _labeled_source(data_key: str, data: Any, split_key: str, split: Any) -> Non
         raise ConfigError(f"{data_key} must be null, 'synthetic' or a dataset path, got {data!r}")
     if split not in ("train", "test"):
         raise ConfigError(f"{split_key} must be 'train' or 'test', got {split!r}")
+
+
+def _size_hw(name: str, value: Any) -> None:
+    if not isinstance(value, (list, tuple)) or len(value) != 2 or not all(isinstance(v, int) and v >= 16 for v in value):
+        raise ConfigError(f"{name} must be [H, W] with H, W >= 16, got {value!r}")
 
 
 def _pos_int(name: str, value: Any) -> None:
@@ -294,8 +297,7 @@ class FinetuneDataConfig:
             value = getattr(self, name)
             if value is None and name == "input_size":
                 continue
-            if not isinstance(value, (list, tuple)) or len(value) != 2 or not all(isinstance(v, int) and v >= 16 for v in value):
-                raise ConfigError(f"data.{name} must be [H, W] with H, W >= 16, got {value!r}")
+            _size_hw(f"data.{name}", value)
         for name in ("hflip_p", "channel_swap_p"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ConfigError(f"data.{name} must be in [0, 1], got {getattr(self, name)!r}")

@@ -182,7 +182,6 @@ def _device(name: str) -> str:
     if name == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
     if name == "cuda" and not torch.cuda.is_available():
-
         raise ConfigError("--device cuda was requested but torch sees no CUDA device")
     return name
 

@@ -37,6 +37,7 @@ from grmc_plugin.experiments.cells import (
     _TrainSets,
     _write_csv,
     materialize_unlabeled,
+    paired_pretrain_seed,
 )
 from grmc_plugin.experiments.efficiency import _fraction_key
 from grmc_plugin.experiments.paper import (
@@ -463,7 +464,7 @@ def _finetune_rows(run: _Run, encoders: Mapping[tuple[str, str, int], str]) -> l
 
 def _pretrain_seed_for(s: BenchmarkSettings, plan: _Plan, seed: int) -> int:
     if s.pretrain_seeds:
-        return plan.pre_seeds[list(s.seeds).index(seed) % len(plan.pre_seeds)]
+        return paired_pretrain_seed(s.seeds, plan.pre_seeds, seed)
     return plan.pre_seeds[0] if s.share_pretraining else seed
 
 

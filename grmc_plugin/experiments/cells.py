@@ -49,6 +49,15 @@ def _steps_multiple(steps: int, every: int) -> tuple[int, int]:
     return int(math.ceil(steps / every) * every), every
 
 
+def paired_pretrain_seed(seeds: Sequence[int], pretrain_seeds: Sequence[int], seed: int) -> int:
+    """The pretraining seed fine-tuning seed ``seed`` starts from: ``pretrain_seeds[i % n]`` for ``seeds[i]``.
+
+    Pairing seeds in turn lets five fine-tuning seeds spread over two
+    pretraining runs, so the spread over seeds includes pretraining's.
+    """
+    return pretrain_seeds[list(seeds).index(seed) % len(pretrain_seeds)]
+
+
 def _import_baselines() -> None:
     # The baselines register themselves when their module is imported.
     with contextlib.suppress(ImportError):

@@ -38,6 +38,7 @@ from grmc_plugin.experiments.cells import (
     _TrainSets,
     _write_csv,
     materialize_unlabeled,
+    paired_pretrain_seed,
 )
 from grmc_plugin.experiments.efficiency import _fmt, _pct, label_efficiency
 from grmc_plugin.experiments.stats import paired_difference
@@ -169,7 +170,7 @@ class DemoSettings:
 
     def pretrain_seed_for(self, seed: int) -> int:
         """The pretraining seed whose encoders fine-tuning seed ``seed`` starts from."""
-        return self.pretrain_seeds[self.seeds.index(seed) % len(self.pretrain_seeds)]
+        return paired_pretrain_seed(self.seeds, self.pretrain_seeds, seed)
 
 
 def _demo_runs(s: DemoSettings) -> list[tuple[str, str, int, int]]:
