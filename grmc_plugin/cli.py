@@ -8,7 +8,8 @@
     grmc predict --model runs/finetune/checkpoints/last.ckpt photo.jpg
     grmc demo                  # the main job: pretrain, fine-tune, evaluate, report (synthetic data, CPU)
     grmc benchmark --quick     # the paper's three tables (NYU / Make3D when given)
-    grmc methods
+    grmc methods 'moco*'
+    grmc --import my_package.my_method pretrain --method my_method   # third-party methods and heads
 """
 
 from __future__ import annotations
@@ -260,6 +261,7 @@ def cmd_predict(args: argparse.Namespace) -> int:
 
 def _add_methods(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("methods", help="list registered pretraining methods")
+    p.add_argument("pattern", nargs="?", default="*", help="shell pattern, e.g. 'moco*' (default: all)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_methods)
 
@@ -267,7 +269,7 @@ def _add_methods(sub: argparse._SubParsersAction) -> None:
 def cmd_methods(args: argparse.Namespace) -> int:
     from grmc_plugin.registry import get_method, list_methods
 
-    names = list_methods()
+    names = list_methods(args.pattern)
     if args.json:
         print(json.dumps(names))
     else:
@@ -437,7 +439,34 @@ def build_parser() -> argparse.ArgumentParser:
     add_benchmark_parser(sub)
     add_demo_parser(sub)
     _add_methods(sub)
+    for command in sub.choices.values():
+        _add_import_option(command)
     return parser
+
+
+_IMPORT_HELP = ("import MODULE first (repeatable), so that its @register_method / @register_head decorators run; "
+                "the current directory is searched too")
+
+
+def _add_import_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--import", dest="plugins", action="append", default=[], metavar="MODULE", help=_IMPORT_HELP)
+
+
+def _import_plugins(argv: Sequence[str]) -> None:
+    """Import every ``--import MODULE`` before parsing: the parsers and configs look names up."""
+    from grmc_plugin.registry import import_plugins
+
+    modules: list[str] = []
+    it = iter(argv)
+    for arg in it:
+        if arg == "--import":
+            modules.append(next(it, ""))
+        elif arg.startswith("--import="):
+            modules.append(arg.split("=", 1)[1])
+    if modules:
+        if any(not m for m in modules):
+            raise ConfigError("--import needs a module name")
+        import_plugins(modules)
 
 
 def run_command(args: argparse.Namespace, name: str, resume_hint: str = "resume with --resume") -> int:
@@ -453,17 +482,30 @@ def run_command(args: argparse.Namespace, name: str, resume_hint: str = "resume 
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        _import_plugins(argv)
+    except GrmcError as exc:
+        print(f"grmc: error: {exc}", file=sys.stderr)
+        return 2
     parser = build_parser()
+    _add_import_option(parser)
     args = parser.parse_args(argv)
     return run_command(args, args.command)
 
 
 def _standalone(add: Callable[[argparse._SubParsersAction], argparse.ArgumentParser], name: str,
                 argv: Sequence[str] | None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        _import_plugins(argv)
+    except GrmcError as exc:
+        print(f"grmc {name}: error: {exc}", file=sys.stderr)
+        return 2
     parser = argparse.ArgumentParser(prog=f"grmc {name}")
     sub = parser.add_subparsers(dest="command")
-    add(sub)
-    args = parser.parse_args([name, *(sys.argv[1:] if argv is None else argv)])
+    _add_import_option(add(sub))
+    args = parser.parse_args([name, *argv])
     return run_command(args, name, resume_hint="run the same command again to resume")
 
 
