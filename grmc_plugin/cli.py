@@ -1,7 +1,7 @@
 """The ``grmc`` command line.
 
     grmc pretrain --data DIR --arch resnet50 --max-steps 1000
-    grmc pretrain --config examples/configs/grmc_resnet50_nyu.yaml --resume auto
+    grmc pretrain --config grmc_resnet50_nyu --resume auto   # a bundled config (or any YAML path)
     grmc export --checkpoint runs/grmc/checkpoints/last.ckpt --out encoder.safetensors
     grmc finetune --encoder runs/grmc/encoder.safetensors --head densedepth --data nyu_data.zip --label-fraction 0.01
     grmc evaluate --model runs/finetune/checkpoints/last.ckpt --data nyu_test.zip
@@ -34,7 +34,8 @@ def _add_pretrain(sub: argparse._SubParsersAction) -> None:
         description="Pretrain a timm encoder with a registered method and export its query encoder. "
         "Precedence: defaults < --config YAML < explicit flags < --set overrides.",
     )
-    p.add_argument("--config", help="YAML config (sections: method, model, data, trainer)")
+    p.add_argument("--config", help="YAML config file, or the name of a bundled one (grmc_resnet50_nyu, "
+                   "grmc_densenet161_nyu); sections: method, model, data, trainer, probe")
     p.add_argument("--method", help="registered method name (see `grmc methods`)")
     p.add_argument("--data", help="image folder (recursive) or NYU Depth v2 file; default: embedded synthetic scenes")
     p.add_argument("--arch", help="timm model name, e.g. resnet50, densenet161")
@@ -135,7 +136,7 @@ def _add_finetune(sub: argparse._SubParsersAction) -> None:
         help="fine-tune a depth network (DenseDepth or FCRN head) from an encoder initialization",
         description="Precedence: defaults < --config YAML < explicit flags < --set overrides.",
     )
-    p.add_argument("--config", help="YAML config (sections: model, data, trainer)")
+    p.add_argument("--config", help="YAML config file, or the name of a bundled one; sections: model, data, trainer")
     p.add_argument("--encoder", help="random | imagenet:FILE | exported encoder file or directory")
     p.add_argument("--arch", help="timm encoder for random / imagenet: (an export carries its own)")
     p.add_argument("--head", help="depth head: densedepth | fcrn (or a registered head)")

@@ -18,6 +18,7 @@ falls back to a default.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
@@ -26,7 +27,8 @@ import yaml
 
 from grmc_plugin.errors import ConfigError
 
-__all__ = ["DataConfig", "TrainerConfig", "ProbeConfig", "PretrainConfig", "load_yaml", "parse_override"]
+__all__ = ["DataConfig", "TrainerConfig", "ProbeConfig", "PretrainConfig", "load_yaml", "parse_override",
+           "bundled_configs", "resolve_config_path"]
 
 
 @dataclass
@@ -49,6 +51,11 @@ class DataConfig:
         _pos_int("data.synthetic_images", self.synthetic_images)
 
 
+#: trainer.logger names -> (Lightning logger class, the package it needs beyond ours)
+LOGGERS = {"csv": ("CSVLogger", None), "tensorboard": ("TensorBoardLogger", "tensorboard"),
+           "wandb": ("WandbLogger", "wandb"), "mlflow": ("MLFlowLogger", "mlflow"), "none": (None, None)}
+
+
 @dataclass
 class TrainerConfig:
     """Arguments of the Lightning run (see :func:`grmc_plugin.training.pretrain`)."""
@@ -65,8 +72,14 @@ class TrainerConfig:
     progress_bar: bool = True
     deterministic: bool = False
     val_every_n_steps: int | None = None  # fine-tuning: validate every N steps (needs data.val_data)
+    # Lightning loggers: csv (what the report reads), tensorboard, wandb, mlflow, or none; a name or a list
+    logger: str | list[str] = "csv"
 
     def validate(self) -> None:
+        names = [self.logger] if isinstance(self.logger, str) else self.logger
+        if not isinstance(names, list) or not names or any(n not in LOGGERS for n in names) or \
+                ("none" in names and len(names) > 1):
+            raise ConfigError(f"trainer.logger must be one of {', '.join(LOGGERS)} or a list of them, got {self.logger!r}")
         if self.device not in ("auto", "cpu", "cuda", "gpu"):
             raise ConfigError(f"trainer.device must be auto, cpu or cuda, got {self.device!r}")
         _pos_int("trainer.devices", self.devices)
@@ -146,10 +159,36 @@ def _build_dataclass(cls: type, values: Mapping[str, Any] | None, section: str, 
     return obj
 
 
+def bundled_configs() -> list[str]:
+    """Names of the configs shipped inside the package (``--config NAME``).
+
+        >>> "grmc_resnet50_nyu" in bundled_configs()
+        True
+    """
+    return sorted(p.name[: -len(".yaml")] for p in _CONFIG_DIR.glob("*.yaml"))
+
+
+_CONFIG_DIR = Path(__file__).resolve().parent / "configs"
+
+
+def resolve_config_path(name_or_path: str | Path) -> Path:
+    """A config file path, or the bundled config of that name (``grmc_resnet50_nyu``).
+
+    A file that exists wins over a bundled name, so a user's own
+    ``grmc_resnet50_nyu.yaml`` in the working directory is never shadowed.
+    """
+    path = Path(name_or_path)
+    if path.is_file():
+        return path
+    bundled = _CONFIG_DIR / f"{path.name[:-5] if path.name.endswith('.yaml') else path.name}.yaml"
+    if path.parent == Path(".") and bundled.is_file():
+        return bundled
+    raise ConfigError(f"{path}: config file not found (bundled configs: {', '.join(bundled_configs())})")
+
+
 def load_yaml(path: str | Path) -> dict[str, Any]:
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"{path}: config file not found")
+    """A YAML mapping from a file path or a bundled config name."""
+    path = resolve_config_path(path)
     try:
         data = yaml.safe_load(path.read_text())
     except yaml.YAMLError as exc:
@@ -224,13 +263,37 @@ class PretrainConfig:
         return cls.from_dict(apply_overrides(raw, overrides or []), source=str(path))
 
     def to_dict(self) -> dict[str, Any]:
+        """The full config: every key, the method's own constructor defaults included.
+
+        This is what ``config.yaml`` in a run directory and ``--print-config``
+        hold, so a run directory describes its run completely and can be fed
+        back with ``--config``.
+        """
+        from grmc_plugin.methods.base import method_arguments
+        from grmc_plugin.registry import get_method
+
         return {
             "method": self.method,
-            "model": {k: (list(v) if isinstance(v, tuple) else v) for k, v in self.model.items()},
+            "model": _with_defaults(method_arguments(get_method(self.method)), self.model),
             "data": dataclasses.asdict(self.data),
             "trainer": dataclasses.asdict(self.trainer),
             "probe": dataclasses.asdict(self.probe),
         }
+
+
+def _with_defaults(defaults: Mapping[str, Any], given: Mapping[str, Any]) -> dict[str, Any]:
+    """Constructor defaults overlaid with the given values, as plain YAML types (tuples become lists)."""
+    out = {k: v for k, v in defaults.items() if v is not inspect.Parameter.empty}
+    out.update(given)
+    return {k: _plain(v) for k, v in out.items()}
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, (tuple, list)):
+        return [_plain(v) for v in value]
+    if isinstance(value, Mapping):
+        return {k: _plain(v) for k, v in value.items()}
+    return value
 
 
 def apply_overrides(raw: Mapping[str, Any], overrides: list[str]) -> dict[str, Any]:
@@ -339,4 +402,11 @@ class FinetuneConfig:
         )
 
     def to_dict(self) -> dict[str, Any]:
-        return {"model": dict(self.model), "data": dataclasses.asdict(self.data), "trainer": dataclasses.asdict(self.trainer)}
+        """The full config, ``DepthModel``'s own defaults included (see :meth:`PretrainConfig.to_dict`)."""
+        import inspect
+
+        from grmc_plugin.depth import DepthModel
+
+        defaults = {n: p.default for n, p in inspect.signature(DepthModel.__init__).parameters.items() if n != "self"}
+        return {"model": _with_defaults(defaults, self.model), "data": dataclasses.asdict(self.data),
+                "trainer": dataclasses.asdict(self.trainer)}

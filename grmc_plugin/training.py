@@ -205,7 +205,6 @@ def accelerator_for(device: str) -> str:
 def build_trainer(t: TrainerConfig, run_dir: Path, extra_callbacks: list[pl.Callback] | None = None) -> pl.Trainer:
     """The Lightning Trainer shared by pretraining and fine-tuning runs."""
     from pytorch_lightning.callbacks import ModelCheckpoint
-    from pytorch_lightning.loggers import CSVLogger
 
     checkpoint = ModelCheckpoint(
         dirpath=run_dir / "checkpoints",
@@ -239,10 +238,41 @@ def build_trainer(t: TrainerConfig, run_dir: Path, extra_callbacks: list[pl.Call
         callbacks=[checkpoint, FiniteLossGuard(run_dir), *(extra_callbacks or [])],
         # Our ResumableSampler shards across ranks itself (and must stay resumable).
         use_distributed_sampler=False,
-        # a new version_N folder per (re)start: a resumed run never overwrites earlier logs
-        logger=CSVLogger(save_dir=run_dir, name="logs"),
+        logger=build_loggers(t.logger, run_dir),
         plugins=[AtomicCheckpointIO()],
     )
+
+
+def build_loggers(names: str | list[str], run_dir: Path) -> list[Any] | bool:
+    """Lightning loggers for ``trainer.logger``, all writing under ``run_dir``.
+
+    Each logger keeps a new version per (re)start where it has versions, so a
+    resumed run never overwrites earlier logs. A logger whose package is not
+    installed is a one-line error saying what to install.
+    """
+    import importlib.util
+
+    from pytorch_lightning import loggers
+
+    from grmc_plugin.config import LOGGERS
+
+    names = [names] if isinstance(names, str) else list(names)
+    if names == ["none"]:
+        return False
+    out = []
+    for name in names:
+        cls_name, package = LOGGERS[name]
+        if package is not None and importlib.util.find_spec(package) is None and \
+                not (name == "tensorboard" and importlib.util.find_spec("tensorboardX") is not None):
+            raise ConfigError(f"trainer.logger {name!r} needs the {package} package: pip install {package}")
+        cls = getattr(loggers, cls_name)
+        if name == "mlflow":
+            out.append(cls(experiment_name=run_dir.name, tracking_uri=(run_dir / "mlruns").resolve().as_uri()))
+        elif name == "wandb":
+            out.append(cls(save_dir=str(run_dir), name=run_dir.name))
+        else:
+            out.append(cls(save_dir=run_dir, name="logs"))
+    return out
 
 
 def environment(seed: int) -> dict[str, Any]:

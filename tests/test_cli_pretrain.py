@@ -9,6 +9,7 @@ import timm
 import torch
 import yaml
 
+from grmc_plugin import GradMoCo
 from grmc_plugin.cli import main
 from grmc_plugin.export import read_export_metadata
 
@@ -55,8 +56,44 @@ def test_yaml_config_and_overrides(tmp_path, capsys):
     cfg.write_text(yaml.safe_dump({"method": "grmc", "model": {"arch": "resnet18", "lr": 0.1}, "trainer": {"seed": 3}}))
     assert main(["pretrain", "--config", str(cfg), "--lr", "0.2", "--set", "model.temperature=0.2", "--print-config"]) == 0
     resolved = yaml.safe_load(capsys.readouterr().out)
-    assert resolved["model"] == {"arch": "resnet18", "lr": 0.2, "temperature": 0.2}
+    assert (resolved["model"]["arch"], resolved["model"]["lr"], resolved["model"]["temperature"]) == ("resnet18", 0.2, 0.2)
     assert resolved["trainer"]["seed"] == 3
+    # The method's own defaults are written out too, so the printed config describes the run fully...
+    from grmc_plugin.methods.base import method_arguments
+
+    assert set(resolved["model"]) == set(method_arguments(GradMoCo))
+    assert resolved["model"]["queue_size"] == 16384 and resolved["model"]["input_size"] == [480, 640]
+    # ...and it round-trips: fed back as --config it resolves to the same thing.
+    again = tmp_path / "again.yaml"
+    again.write_text(yaml.safe_dump(resolved))
+    assert main(["pretrain", "--config", str(again), "--print-config"]) == 0
+    assert yaml.safe_load(capsys.readouterr().out) == resolved
+
+
+def test_bundled_configs_by_name(capsys):
+    from grmc_plugin.config import bundled_configs
+
+    assert bundled_configs() == ["grmc_densenet161_nyu", "grmc_resnet50_nyu"]
+    assert main(["pretrain", "--config", "grmc_densenet161_nyu", "--print-config"]) == 0
+    resolved = yaml.safe_load(capsys.readouterr().out)
+    assert resolved["model"]["arch"] == "densenet161" and resolved["model"]["batch_size"] == 64
+    assert main(["pretrain", "--config", "grmc_nope", "--print-config"]) == 2
+    err = capsys.readouterr().err
+    assert "grmc_nope" in err and "grmc_resnet50_nyu" in err and len(err.strip().splitlines()) == 1
+
+
+def test_bundled_configs_are_package_data():
+    # pyproject's package-data must name the folder the configs live in, or a wheel ships without them.
+    import fnmatch
+    import tomllib
+    from pathlib import Path
+
+    import grmc_plugin
+
+    root = Path(grmc_plugin.__file__).parent
+    patterns = tomllib.loads((root.parent / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]["grmc_plugin"]
+    files = [p.relative_to(root).as_posix() for p in (root / "configs").glob("*.yaml")]
+    assert files and all(any(fnmatch.fnmatch(f, pat) for pat in patterns) for f in files)
 
 
 @pytest.mark.parametrize(
@@ -134,3 +171,20 @@ def test_bad_probe_values_are_one_line_errors(override, key, capsys):
     assert main(["pretrain", "--set", override, "--print-config"]) == 2
     err = capsys.readouterr().err
     assert key in err and "Traceback" not in err
+
+
+def test_trainer_logger_option(image_folder, tmp_path, capsys):
+    import importlib.util
+
+    run = tmp_path / "quiet"
+    rc = main(["pretrain", "--data", str(image_folder), "--arch", "resnet18", "--max-steps", "1", "--device", "cpu",
+               "--run-dir", str(run), "--set", "trainer.logger=none", *FAST])
+    assert rc == 0 and (run / "checkpoints" / "last.ckpt").is_file() and not (run / "logs").exists()
+    assert yaml.safe_load((run / "config.yaml").read_text())["trainer"]["logger"] == "none"
+    assert main(["pretrain", "--run-dir", str(tmp_path / "r"), "--set", "trainer.logger=[csv,foo]", "--print-config"]) == 2
+    assert "trainer.logger must be one of csv, tensorboard" in capsys.readouterr().err
+    if importlib.util.find_spec("tensorboard") is None and importlib.util.find_spec("tensorboardX") is None:
+        rc = main(["pretrain", "--data", str(image_folder), "--arch", "resnet18", "--max-steps", "1", "--device", "cpu",
+                   "--run-dir", str(tmp_path / "tb"), "--set", "trainer.logger=[csv,tensorboard]", *FAST])
+        err = capsys.readouterr().err.strip()
+        assert rc == 2 and err.endswith("pip install tensorboard") and len(err.splitlines()) == 1

@@ -1,11 +1,11 @@
-# GRMC pretraining as in the paper (Implementation Details): densenet161, NYU Depth v2
+# GRMC pretraining as in the paper (Implementation Details): resnet50, NYU Depth v2
 # training images (DenseDepth's nyu_data.zip, depth ignored), 480x640 crops,
 # batch 64, queue K = 16384, tau = 0.07, SGD lr 0.015 / momentum 0.9 / wd 1e-4.
 # Keys map one-to-one onto GradMoCo(...) (model), DataConfig (data) and
-# TrainerConfig (trainer). Run:  grmc pretrain --config examples/configs/grmc_densenet161_nyu.yaml --data /path/to/nyu_data.zip
+# TrainerConfig (trainer). Run:  grmc pretrain --config grmc_resnet50_nyu --data /path/to/nyu_data.zip
 method: grmc
 model:
-  arch: densenet161
+  arch: resnet50
   input_size: [480, 640]
   batch_size: 64
   queue_size: 16384
@@ -27,7 +27,7 @@ data:
   num_workers: 8
   on_bad_image: skip
 trainer:
-  run_dir: runs/grmc_densenet161_nyu
+  run_dir: runs/grmc_resnet50_nyu
   max_epochs: 200
   device: auto
   devices: 1
