@@ -320,6 +320,105 @@ def _progress(iterable: Iterable, total: int, enabled: bool) -> Iterable:
         return iterable
 
 
+# (image, depth, mask, name) of one sample, after the protocol's crop.
+_Item = tuple[torch.Tensor, np.ndarray, np.ndarray, str]
+
+
+def _check_evaluate_args(
+    protocol: str, mode: str, batch_size: int, max_depth: float | None, input_size: Sequence[int] | str | None
+) -> tuple[float, tuple[int, int] | None]:
+    """Validate ``evaluate``'s settings; return ``(max_depth, input_size)`` with the protocol's defaults filled in."""
+    _check_mode(mode)
+    if protocol not in ("nyu", "make3d"):
+        raise ConfigError(f"protocol must be 'nyu' or 'make3d', got {protocol!r}")
+    if batch_size < 1:
+        raise ConfigError(f"batch_size must be >= 1, got {batch_size}")
+    if max_depth is None:
+        max_depth = 10.0 if protocol == "nyu" else MAKE3D_MAX_DEPTH
+    if input_size == "auto":
+        input_size = MAKE3D_INPUT_SIZE if protocol == "make3d" else None
+    elif input_size is not None:
+        input_size = (int(input_size[0]), int(input_size[1]))
+    return max_depth, input_size
+
+
+def _prepare_sample(sample: Mapping[str, Any], index: int, protocol: str) -> _Item:
+    """One sample as tensors; for Make3D, cut to the central rows of image and ground truth."""
+    image, depth, mask, name = _sample_tensors(sample, index)
+    if protocol == "make3d":
+        r0, r1 = make3d_crop_rows(image.shape[-2], kind="image")
+        g0, g1 = make3d_crop_rows(depth.shape[0], kind="gt")
+        image, depth, mask = image[:, r0:r1], depth[g0:g1], mask[g0:g1]
+    return image, depth, mask, name
+
+
+def _same_size_batches(items: Iterable[_Item], batch_size: int) -> Iterable[list[_Item]]:
+    """Consecutive items in batches of up to ``batch_size``; a change of image or depth size starts a new batch.
+
+    Lazy, so each batch is scored before the next samples are loaded.
+    """
+    group: list[_Item] = []
+    for item in items:
+        if group and (item[0].shape != group[0][0].shape or item[1].shape != group[0][1].shape):
+            yield group
+            group = []
+        group.append(item)
+        if len(group) >= batch_size:
+            yield group
+            group = []
+    if group:
+        yield group
+
+
+def _score_batch(
+    group: Sequence[_Item],
+    predict: Any,
+    *,
+    device: str | torch.device,
+    input_size: tuple[int, int] | None,
+    flip_tta: bool,
+    eigen_crop: bool,
+    min_depth: float,
+    max_depth: float,
+) -> dict[str, np.ndarray]:
+    """Predict one batch and return its per-image metric sums (``depth_metric_sums``) at ground-truth resolution."""
+    images = torch.stack([g[0] for g in group]).to(device)
+    if input_size is not None and tuple(images.shape[-2:]) != tuple(input_size):
+        images = F.interpolate(images, size=input_size, mode="bilinear", align_corners=False, antialias=True)
+    with torch.no_grad():
+        pred = predict(images, flip_tta=flip_tta)
+    pred = torch.as_tensor(pred).float().cpu()
+    if pred.ndim == 3:
+        pred = pred[:, None]
+    gt = np.stack([g[1] for g in group])
+    mask = np.stack([g[2] for g in group])
+    pred = upsample_to(pred, gt.shape[-2:])
+    if eigen_crop:
+        mask = mask & eigen_crop_mask(*gt.shape[-2:])[None]
+    return depth_metric_sums(pred, gt, mask, min_depth=min_depth, max_depth=max_depth)
+
+
+def _evaluation_result(
+    metrics: Mapping[str, float],
+    names: Sequence[str],
+    sums: Mapping[str, np.ndarray],
+    per_image: Sequence[dict[str, float] | None],
+    **settings: Any,
+) -> dict[str, Any]:
+    """``evaluate``'s return value: the metrics, counts, ``settings`` and one ``per_image`` row per image."""
+    result: dict[str, Any] = dict(metrics)
+    result.update(
+        num_images=len(per_image),
+        num_scored=int(sum(m is not None for m in per_image)),
+        **settings,
+        per_image=[
+            {"name": nm, "num_pixels": int(sums["n"][i]), **(m if m is not None else {k: None for k in METRIC_NAMES})}
+            for i, (nm, m) in enumerate(zip(names, per_image))
+        ],
+    )
+    return result
+
+
 def evaluate(
     model: Any,
     dataset: Any,
@@ -353,17 +452,7 @@ def evaluate(
     ``{"name", "num_pixels", <metrics>}``; metrics are None for an image
     without valid pixels), and the settings used.
     """
-    _check_mode(mode)
-    if protocol not in ("nyu", "make3d"):
-        raise ConfigError(f"protocol must be 'nyu' or 'make3d', got {protocol!r}")
-    if batch_size < 1:
-        raise ConfigError(f"batch_size must be >= 1, got {batch_size}")
-    if max_depth is None:
-        max_depth = 10.0 if protocol == "nyu" else MAKE3D_MAX_DEPTH
-    if input_size == "auto":
-        input_size = MAKE3D_INPUT_SIZE if protocol == "make3d" else None
-    elif input_size is not None:
-        input_size = (int(input_size[0]), int(input_size[1]))
+    max_depth, input_size = _check_evaluate_args(protocol, mode, batch_size, max_depth, input_size)
     predict = _predict_fn(model)
     n = len(dataset)
     if n == 0:
@@ -375,48 +464,15 @@ def evaluate(
     if hasattr(model, "eval"):
         model.eval()
 
+    crop = protocol == "nyu" and eigen_crop
     names: list[str] = []
     all_sums: list[dict[str, np.ndarray]] = []
-
-    def run(group: list[tuple[torch.Tensor, np.ndarray, np.ndarray, str]]) -> None:
-        images = torch.stack([g[0] for g in group]).to(device)
-        if input_size is not None and tuple(images.shape[-2:]) != tuple(input_size):
-            images = F.interpolate(images, size=input_size, mode="bilinear", align_corners=False, antialias=True)
-        with torch.no_grad():
-            pred = predict(images, flip_tta=flip_tta)
-        pred = torch.as_tensor(pred).float().cpu()
-        if pred.ndim == 3:
-            pred = pred[:, None]
-        gt = np.stack([g[1] for g in group])
-        mask = np.stack([g[2] for g in group])
-        pred = upsample_to(pred, gt.shape[-2:])
-        if protocol == "nyu" and eigen_crop:
-            mask = mask & eigen_crop_mask(*gt.shape[-2:])[None]
-        all_sums.append(depth_metric_sums(pred, gt, mask, min_depth=min_depth, max_depth=max_depth))
-        names.extend(g[3] for g in group)
-
-    def prepare(i: int) -> tuple[torch.Tensor, np.ndarray, np.ndarray, str]:
-        image, depth, mask, name = _sample_tensors(dataset[i], i)
-        if protocol == "make3d":
-            r0, r1 = make3d_crop_rows(image.shape[-2], kind="image")
-            g0, g1 = make3d_crop_rows(depth.shape[0], kind="gt")
-            image, depth, mask = image[:, r0:r1], depth[g0:g1], mask[g0:g1]
-        return image, depth, mask, name
-
     try:
-        group: list = []
-        for i in _progress(range(n), n, progress):
-            item = prepare(i)
-            # Only same-sized samples share a batch; a size change flushes.
-            if group and (item[0].shape != group[0][0].shape or item[1].shape != group[0][1].shape):
-                run(group)
-                group = []
-            group.append(item)
-            if len(group) >= batch_size:
-                run(group)
-                group = []
-        if group:
-            run(group)
+        items = (_prepare_sample(dataset[i], i, protocol) for i in _progress(range(n), n, progress))
+        for group in _same_size_batches(items, batch_size):
+            all_sums.append(_score_batch(group, predict, device=device, input_size=input_size, flip_tta=flip_tta,
+                                         eigen_crop=crop, min_depth=min_depth, max_depth=max_depth))
+            names.extend(g[3] for g in group)
     finally:
         if hasattr(model, "train"):
             model.train(was_training)
@@ -424,25 +480,14 @@ def evaluate(
     sums = {k: np.concatenate([s[k] for s in all_sums]) for k in _SUM_KEYS}
     per_image = _per_image(sums)
     try:
+        # Called here, not in a helper: _combine's warning (stacklevel=3) must point at evaluate's caller.
         metrics = _combine(per_image, sums, mode)
     except ValueError:
         raise DataFormatError(f"evaluate: none of the {n} images has a valid ground-truth pixel under protocol {protocol!r}") from None
-    result: dict[str, Any] = dict(metrics)
-    result.update(
-        num_images=n,
-        num_scored=int(sum(m is not None for m in per_image)),
-        protocol=protocol,
-        mode=mode,
-        flip_tta=flip_tta,
-        eigen_crop=bool(eigen_crop and protocol == "nyu"),
-        min_depth=min_depth,
-        max_depth=max_depth,
-        per_image=[
-            {"name": nm, "num_pixels": int(sums["n"][i]), **(m if m is not None else {k: None for k in METRIC_NAMES})}
-            for i, (nm, m) in enumerate(zip(names, per_image))
-        ],
+    return _evaluation_result(
+        metrics, names, sums, per_image, protocol=protocol, mode=mode, flip_tta=flip_tta, eigen_crop=bool(crop),
+        min_depth=min_depth, max_depth=max_depth,
     )
-    return result
 
 
 def format_table_row(metrics: Mapping[str, Any], columns: Sequence[str] = PAPER_TABLE_ROW, *, digits: int = 3) -> str:
