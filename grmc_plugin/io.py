@@ -3,6 +3,11 @@
 A run that is killed while saving must leave the previous file intact, so
 every write goes to a temporary file in the same directory, is fsync'ed and
 then renamed over the target (rename is atomic on POSIX filesystems).
+
+The temporary file is created 0600 (``mkstemp``) and a temporary directory
+0700 (``mkdtemp``); before the rename they get the modes any other file or
+directory gets under the user's umask (0644 / 0755 under the usual 022), so a
+colleague on a shared cluster can read a checkpoint, an encoder or a report.
 """
 
 from __future__ import annotations
@@ -15,7 +20,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
-__all__ = ["atomic_write", "atomic_write_bytes", "atomic_write_json", "atomic_directory"]
+__all__ = ["atomic_write", "atomic_write_bytes", "atomic_write_json", "atomic_directory", "current_umask"]
 
 
 def _fsync_dir(path: Path) -> None:
@@ -31,8 +36,15 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def current_umask() -> int:
+    """The process umask (reading it means setting it, so it is set straight back)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write(path: str | os.PathLike, writer: Callable[[Path], Any]) -> Path:
-    """Call ``writer(tmp_path)`` and move the result onto ``path`` atomically."""
+    """Call ``writer(tmp_path)`` and move the result onto ``path`` atomically, with umask permissions."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -42,6 +54,7 @@ def atomic_write(path: str | os.PathLike, writer: Callable[[Path], Any]) -> Path
         writer(tmp_path)
         with open(tmp_path, "rb+") as fh:
             os.fsync(fh.fileno())
+        os.chmod(tmp_path, 0o666 & ~current_umask())
         os.replace(tmp_path, path)
         _fsync_dir(path.parent)
     except BaseException:
@@ -75,6 +88,7 @@ def atomic_directory(path: str | os.PathLike) -> Iterator[Path]:
             if child.is_file():
                 with open(child, "rb+") as fh:
                     os.fsync(fh.fileno())
+        os.chmod(tmp, 0o777 & ~current_umask())
         old = None
         if path.exists():
             old = path.with_name(f".{path.name}.old-{os.getpid()}")

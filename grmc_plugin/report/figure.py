@@ -65,30 +65,10 @@ def _check_png_path(path: str | os.PathLike, func: str) -> Path:
     return path
 
 
-def _umask() -> int:
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
-
-
-def _writer(write: Any) -> Any:
-    """Wrap ``write(tmp)`` so the file ends up world-readable like any other file (umask permitting).
-
-    ``atomic_write``'s temporary file is created 0600 (by ``mkstemp``); a report
-    is meant to be opened by others or served, so we restore the usual mode.
-    """
-
-    def run(tmp: Path) -> None:
-        write(tmp)
-        os.chmod(tmp, 0o666 & ~_umask())
-
-    return run
-
-
 def _save(fig: Any, path: Path) -> Path:
     # No "Software" tag: the bytes do not depend on the installed matplotlib version string.
-    return atomic_write(path, _writer(lambda tmp: fig.savefig(tmp, format="png", dpi=DPI, metadata={"Software": None},
-                                               bbox_inches="tight", pad_inches=0.06)))
+    return atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=DPI, metadata={"Software": None},
+                                                      bbox_inches="tight", pad_inches=0.06))
 
 
 def method_color(name: str, index: int = 0) -> str:

@@ -22,7 +22,6 @@ from pathlib import Path
 from typing import Mapping
 
 from grmc_plugin.io import atomic_write
-from grmc_plugin.report.figure import _writer
 
 __all__ = ["write_report_index"]
 
@@ -217,6 +216,6 @@ def write_report_index(
     md_text = _index_markdown(title, notes, tables_markdown, entries)
     html_text = _index_html(title, notes, tables_markdown, entries)
     md_path = report_dir / "index.md"
-    atomic_write(report_dir / "index.html", _writer(lambda p: p.write_text(html_text, encoding="utf-8")))
-    atomic_write(md_path, _writer(lambda p: p.write_text(md_text, encoding="utf-8")))
+    atomic_write(report_dir / "index.html", lambda p: p.write_text(html_text, encoding="utf-8"))
+    atomic_write(md_path, lambda p: p.write_text(md_text, encoding="utf-8"))
     return md_path
