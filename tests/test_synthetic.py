@@ -245,3 +245,25 @@ def test_throughput_is_reasonable():
     for i in range(len(ds)):
         ds[i]
     assert time.perf_counter() - t0 < 30.0
+
+
+def test_texture_and_furniture_registries_are_library_registries():
+    from grmc_plugin.data.synthetic import FURNITURE, TEXTURES, list_furniture, list_textures, register_texture
+    from grmc_plugin.registry import Registry
+
+    assert isinstance(TEXTURES, Registry) and isinstance(FURNITURE, Registry)
+    assert list_furniture() == sorted(list_furniture()) and "table" in FURNITURE
+    assert FURNITURE.get("table").weight == 1.5 and FURNITURE.get("pillar").weight == 0.25
+    assert list_textures("w*") == ["window", "wood"]
+
+    @register_texture("test_registry_plain")
+    def plain(mat, u, v):
+        return np.broadcast_to(mat.color(0), (u.shape[0], 3)).copy()
+
+    out = render(Scene(room=Room(6.0, 4.0, 2.8, walls=[Material("test_registry_plain", ((0.5, 0.5, 0.5),))] * 4),
+                       camera=Camera((3.5, 2.0, 1.4))), (24, 32), rgb_noise=0.0)
+    assert np.all(out["rgb"] == out["rgb"][0, 0])  # one flat colour: the registered texture painted the wall
+    with pytest.raises(ValueError, match="already registered"):
+        register_texture("flat")(plain)
+    with pytest.raises(ConfigError, match="Material.kind: unknown texture 'nope'"):
+        render(Scene(room=Room(6.0, 4.0, 2.8, walls=[Material("nope")] * 4), camera=Camera((3.5, 2.0, 1.4))), (24, 32))
