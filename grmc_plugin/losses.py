@@ -5,8 +5,9 @@ Every loss takes ``(pred, target_depth_m, mask)`` with shapes ``(B, 1, H, W)``:
 pixels that carry a measurement. What ``pred`` means depends on the loss
 (``densedepth_loss``: DenseDepth's inverse target ``y``; ``berhu_loss``:
 metres); ``LOSS_DOMAINS`` says which, so a depth model can hand each loss the
-quantity it expects. A batch without a single valid pixel gives a zero loss that
-is still attached to the graph (so ``backward()`` works and nothing is NaN).
+quantity it expects; ``register_loss`` adds one by name. A batch without a
+single valid pixel gives a zero loss that is still attached to the graph (so
+``backward()`` works and nothing is NaN).
 
 Example::
 
@@ -27,6 +28,8 @@ from typing import Callable
 import torch
 import torch.nn.functional as F
 
+from grmc_plugin.registry import Registry
+
 __all__ = [
     "DENSEDEPTH_MAX_DEPTH_CM",
     "DENSEDEPTH_MIN_DEPTH_CM",
@@ -38,6 +41,7 @@ __all__ = [
     "berhu_loss",
     "LOSSES",
     "LOSS_DOMAINS",
+    "register_loss",
     "get_loss",
 ]
 
@@ -217,15 +221,41 @@ def berhu_loss(
 
 
 LossFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
-LOSSES: dict[str, LossFn] = {"densedepth": densedepth_loss, "berhu": berhu_loss}
+LOSS_DOMAIN_KINDS = ("metric", "inverse")
+
+#: Depth losses by name; ``register_loss`` adds one (built-ins: ``densedepth``, ``berhu``).
+LOSSES: Registry[LossFn] = Registry("depth loss")
 # What each loss expects as ``pred``: "inverse" (DenseDepth's y) or "metric" (metres).
-LOSS_DOMAINS: dict[str, str] = {"densedepth": "inverse", "berhu": "metric"}
+LOSS_DOMAINS: dict[str, str] = {}
+
+
+def register_loss(name: str, *, domain: str = "metric") -> Callable[[LossFn], LossFn]:
+    """Decorator registering a depth loss ``fn(pred, target_depth_m, mask)`` under ``name``.
+
+    ``domain`` says what ``pred`` is: ``"metric"`` (metres) or ``"inverse"``
+    (DenseDepth's ``y``); ``DepthModel`` converts its head's output to it.
+
+        >>> @register_loss("l1_doc")
+        ... def l1_doc(pred, target, mask):
+        ...     return (pred - target).abs()[mask].mean()
+        >>> get_loss("l1_doc") == (l1_doc, "metric")
+        True
+    """
+    if domain not in LOSS_DOMAIN_KINDS:
+        raise ValueError(f"depth loss {name!r}: domain must be one of {LOSS_DOMAIN_KINDS}, got {domain!r}")
+
+    def decorator(fn: LossFn) -> LossFn:
+        LOSSES.register(name, fn)  # raises before the domain is recorded if the name is taken
+        LOSS_DOMAINS[name] = domain
+        return fn
+
+    return decorator
+
+
+register_loss("densedepth", domain="inverse")(densedepth_loss)
+register_loss("berhu", domain="metric")(berhu_loss)
 
 
 def get_loss(name: str) -> tuple[LossFn, str]:
-    """``(loss_fn, domain)`` for a loss name (``densedepth`` or ``berhu``)."""
-    from grmc_plugin.errors import ConfigError
-
-    if name not in LOSSES:
-        raise ConfigError(f"unknown depth loss {name!r}; available: {', '.join(sorted(LOSSES))}")
-    return LOSSES[name], LOSS_DOMAINS[name]
+    """``(loss_fn, domain)`` for a registered loss name (a one-line ``ConfigError`` otherwise)."""
+    return LOSSES.get(name), LOSS_DOMAINS[name]

@@ -1,0 +1,268 @@
+"""Encoders for depth networks: timm ``features_only`` backbones, He init, checked timm weights.
+
+``build_encoder`` turns an encoder *initialization* (``"random"``, an
+exported encoder, ``"imagenet:<file>"``) into a timm ``features_only``
+model. ``load_timm_weights`` is the one place where a local timm weights
+file is read into a model; a file that does not fill the backbone is an
+:class:`~grmc_plugin.errors.EncoderLoadError`, never a half-random encoder.
+
+    >>> import torch
+    >>> from grmc_plugin.depth.encoders import build_encoder
+    >>> encoder, arch, info = build_encoder("random", "resnet18")
+    >>> arch, info["init"], [f.shape[1] for f in encoder(torch.rand(1, 3, 64, 64))]
+    ('resnet18', 'random', [64, 64, 128, 256, 512])
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, Iterator
+
+import timm
+import torch
+from torch import nn
+
+from grmc_plugin.errors import ConfigError, EncoderLoadError
+
+__all__ = ["IMAGENET_PREFIX", "he_init_", "build_encoder", "load_timm_weights", "normalization"]
+
+IMAGENET_PREFIX = "imagenet:"
+
+
+def he_init_(module: nn.Module) -> nn.Module:
+    """He (Kaiming) normal init for every conv/linear, zero biases, unit norms.
+
+    ``fan_out``/ReLU gain as in He et al. 2015 (and timm's own ResNet init);
+    applied explicitly so "random" never depends on a library's default init.
+
+        >>> layer = he_init_(nn.Sequential(nn.Conv2d(3, 8, 3), nn.BatchNorm2d(8)))
+        >>> float(layer[0].bias.abs().max()), float(layer[1].weight.min())
+        (0.0, 1.0)
+    """
+    for m in module.modules():
+        if isinstance(m, (nn.Conv2d, nn.ConvTranspose2d, nn.Linear)):
+            nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+        elif isinstance(m, (nn.BatchNorm2d, nn.GroupNorm, nn.LayerNorm)):
+            if getattr(m, "weight", None) is not None:
+                nn.init.ones_(m.weight)
+            if getattr(m, "bias", None) is not None:
+                nn.init.zeros_(m.bias)
+    return module
+
+
+# --------------------------------------------------------------------------------------
+# timm weights from a local file
+# --------------------------------------------------------------------------------------
+_FEATURE_WRAPPERS = tuple(
+    getattr(timm.models, n) for n in ("FeatureListNet", "FeatureDictNet", "FeatureHookNet", "FeatureGetterNet")
+    if hasattr(timm.models, n)
+)
+
+
+def _classifier_prefixes(model: nn.Module) -> tuple[str, ...]:
+    cfg = getattr(model, "pretrained_cfg", None) or {}
+    names = cfg.get("classifier") if isinstance(cfg, dict) else getattr(cfg, "classifier", None)
+    names = (names,) if isinstance(names, str) else tuple(names or ())
+    return tuple(n + "." for n in names)
+
+
+def _read_timm_state(path: Path, arch: str) -> dict[str, torch.Tensor]:
+    try:
+        # safetensors for .safetensors, torch.load(weights_only=True) for the rest: nothing is unpickled.
+        return timm.models.load_state_dict(str(path), weights_only=True)
+    except Exception as exc:  # safetensors, torch.load and timm raise many different types
+        first = str(exc).strip().splitlines()[0][:300] if str(exc).strip() else ""
+        raise EncoderLoadError(f"{path}: cannot load {arch!r} weights from this file ({type(exc).__name__}: {first})") from None
+
+
+def _load_checked(model: nn.Module, state: dict[str, torch.Tensor], path: Path, arch: str) -> None:
+    """``model.load_state_dict(state, strict=False)``, then judge its missing/unexpected keys.
+
+    Classifier tensors are the one part a backbone may lack or not use (timm
+    drops them for ``num_classes=0`` and for features), so they are dropped
+    from ``state`` when the model has no slot of that shape and never count
+    as missing. Everything else must match exactly.
+    """
+    classifier = _classifier_prefixes(model)
+    own = model.state_dict()
+    state = {k: v for k, v in state.items()
+             if not (k.startswith(classifier) and (k not in own or own[k].shape != v.shape))}
+    try:
+        result = model.load_state_dict(state, strict=False)
+    except Exception as exc:  # size mismatches are raised even with strict=False
+        lines = str(exc).strip().splitlines()
+        detail = next((line.strip() for line in lines if "size mismatch" in line), lines[0] if lines else "")
+        raise EncoderLoadError(f"{path}: cannot load {arch!r} weights from this file ({type(exc).__name__}: {detail[:300]})") from None
+    missing = [k for k in result.missing_keys if not k.startswith(classifier)]
+    unexpected = list(result.unexpected_keys)
+    if missing or unexpected:
+        parts = [f"{len(keys)} {what} tensors (e.g. {keys[:5]})" for what, keys in (("missing", missing), ("unexpected", unexpected)) if keys]
+        raise EncoderLoadError(f"{path}: not a timm {arch!r} state dict: " + ", ".join(parts))
+
+
+def load_timm_weights(model_or_arch: nn.Module | str, file: str | os.PathLike, *, features_only: bool = False,
+                      **create_kwargs: Any) -> nn.Module:
+    """A timm model with its weights from a local timm state-dict file, checked to be complete.
+
+    ``model_or_arch`` is a timm model (loaded in place and returned) or an
+    architecture name, created as ``timm.create_model(arch, pretrained=False,
+    **create_kwargs)``; ``features_only=True`` (name only) returns timm's
+    ``features_only`` model of it. ``file`` is ``.safetensors`` or a
+    ``torch.load(weights_only=True)``-safe ``.pth``/``.bin``, with or without
+    the classifier. Nothing is downloaded. A tensor of the backbone missing
+    from the file, a tensor the model does not have, or a shape that does not
+    fit is an :class:`EncoderLoadError` naming the file, the architecture and
+    the keys.
+
+        >>> import tempfile, torch
+        >>> from safetensors.torch import save_file
+        >>> src = timm.create_model("resnet18")
+        >>> file = os.path.join(tempfile.mkdtemp(), "resnet18.safetensors")
+        >>> save_file({k: v for k, v in src.state_dict().items() if not k.startswith("layer4")}, file)
+        >>> try:
+        ...     load_timm_weights("resnet18", file, num_classes=0)
+        ... except EncoderLoadError as err:
+        ...     print(str(err).split(": ", 1)[1].split(" (")[0])
+        not a timm 'resnet18' state dict: 30 missing tensors
+    """
+    path = Path(os.fspath(file)).expanduser()
+    if isinstance(model_or_arch, str):
+        arch = model_or_arch
+        # Features models rename or drop modules, so the check runs on the plain model.
+        kwargs = {"num_classes": 0, **create_kwargs} if features_only else create_kwargs
+        model = timm.create_model(arch, pretrained=False, **kwargs)
+    else:
+        if features_only or create_kwargs:
+            raise TypeError("features_only / timm.create_model arguments apply only when an architecture name is given")
+        model = model_or_arch
+        if isinstance(model, _FEATURE_WRAPPERS):
+            raise TypeError(f"{type(model).__name__} renames the model's modules: pass the architecture name "
+                            "and features_only=True instead")
+        cfg = getattr(model, "pretrained_cfg", None) or {}
+        arch = (cfg.get("architecture") if isinstance(cfg, dict) else None) or type(model).__name__
+    if not path.is_file():
+        raise EncoderLoadError(f"{path}: weights file for {arch!r} not found; nothing is downloaded")
+    _load_checked(model, _read_timm_state(path, arch), path, arch)
+    if not features_only:
+        return model
+    # The file is now known to fill the backbone; timm builds its features
+    # wrapper from it (source=None: never let a hub source win over the file).
+    overlay = {"file": str(path), "source": None}
+    return timm.create_model(arch, pretrained=True, features_only=True, pretrained_cfg_overlay=overlay, **create_kwargs)
+
+
+@contextmanager
+def _timm_load_log() -> Iterator[Any]:
+    """Deprecated: records timm's load log; kept only until ``methods`` use :func:`load_timm_weights`."""
+
+    class _Record(logging.Handler):
+        def __init__(self) -> None:
+            super().__init__(level=logging.INFO)
+            self.messages: list[str] = []
+
+        def emit(self, record: logging.LogRecord) -> None:
+            self.messages.append(record.getMessage())
+
+    logger = logging.getLogger("timm.models._builder")
+    handler, old_level = _Record(), logger.level
+    logger.addHandler(handler)
+    logger.setLevel(logging.INFO)
+    try:
+        yield handler
+    finally:
+        logger.removeHandler(handler)
+        logger.setLevel(old_level)
+
+
+# --------------------------------------------------------------------------------------
+# encoder initializations
+# --------------------------------------------------------------------------------------
+def _require_arch(arch: str | None, init: str) -> str:
+    if not arch:
+        raise ConfigError(f"encoder init {init!r} needs an architecture (arch=...)")
+    if not timm.is_model(arch):
+        raise ConfigError(f"unknown timm architecture {arch!r}")
+    return arch
+
+
+def _imagenet_encoder(file: str, arch: str) -> nn.Module:
+    if not file:
+        raise EncoderLoadError("encoder 'imagenet:' needs a weights file: imagenet:/path/to/weights.safetensors")
+    path = Path(file).expanduser()
+    if not path.is_file():
+        raise EncoderLoadError(f"{path}: ImageNet weights file not found (encoder 'imagenet:{file}'); nothing is downloaded")
+    return load_timm_weights(arch, path, features_only=True)
+
+
+def _export_encoder(init: str, arch: str | None) -> tuple[nn.Module, str, dict[str, Any]]:
+    from grmc_plugin.export import create_encoder, read_export_metadata
+
+    path = Path(init[len("local-dir:") :] if init.startswith("local-dir:") else init).expanduser()
+    if not path.exists():
+        raise EncoderLoadError(
+            f"{path}: no such encoder export (encoder must be 'random', 'imagenet:<file>', "
+            "or a path to an exported .safetensors file / export directory)"
+        )
+    meta = read_export_metadata(path)
+    exported = meta.get("architecture")
+    if arch and exported and arch != exported:
+        raise EncoderLoadError(f"{path}: encoder was exported for architecture {exported!r}, but arch={arch!r} was requested")
+    try:
+        encoder = create_encoder(path, arch=arch or None, features_only=True)
+    except EncoderLoadError:
+        raise
+    except Exception as exc:
+        raise EncoderLoadError(f"{path}: cannot build a features_only encoder from this export ({type(exc).__name__}: {exc})") from None
+    resolved = exported or arch
+    return encoder, str(resolved), {"init": "export", "source": str(path), "arch": resolved, "metadata": meta}
+
+
+def build_encoder(init: str | os.PathLike, arch: str | None = None) -> tuple[nn.Module, str, dict[str, Any]]:
+    """Create a timm ``features_only`` encoder; returns ``(encoder, arch, info)``.
+
+    ``init`` is one of
+
+    * ``"random"``: ``timm.create_model(arch, pretrained=False, features_only=True)``
+      followed by an explicit He (Kaiming normal, fan_out) init of every conv
+      and unit/zero norms (``he_init_``) -- the paper's "random" baseline;
+    * a path to an exported encoder (``.safetensors`` file or export
+      directory, see ``grmc_plugin.export``): the export names its own
+      architecture; an ``arch`` that disagrees is an ``EncoderLoadError``;
+    * ``"imagenet:<file>"``: timm's weights for ``arch`` from a local file
+      (``.safetensors`` or a ``torch.load(weights_only=True)``-safe ``.pth``),
+      read by :func:`load_timm_weights`.
+
+    Nothing is ever downloaded. ``info`` records ``init`` (``random``,
+    ``export`` or ``imagenet``), ``source`` (the path or None) and, for
+    exports, their ``metadata``.
+    """
+    if not isinstance(init, (str, os.PathLike)):
+        raise ConfigError(f"encoder init must be 'random', 'imagenet:<file>' or a path, got {init!r}")
+    init = os.fspath(init)
+    if init == "random":
+        arch = _require_arch(arch, init)
+        encoder = timm.create_model(arch, pretrained=False, features_only=True)
+        he_init_(encoder)
+        return encoder, arch, {"init": "random", "source": None, "arch": arch}
+    if init.startswith(IMAGENET_PREFIX):
+        arch = _require_arch(arch, init)
+        file = init[len(IMAGENET_PREFIX) :]
+        encoder = _imagenet_encoder(file, arch)
+        return encoder, arch, {"init": "imagenet", "source": file, "arch": arch}
+    if init == "imagenet":
+        raise EncoderLoadError("encoder 'imagenet' needs a local weights file: 'imagenet:/path/to/weights.safetensors'")
+    return _export_encoder(init, arch)
+
+
+def normalization(encoder: nn.Module) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """The ``(mean, std)`` an encoder expects, from its timm ``pretrained_cfg`` (ImageNet's otherwise)."""
+    cfg = getattr(encoder, "pretrained_cfg", None) or getattr(encoder, "default_cfg", None) or {}
+    get = cfg.get if isinstance(cfg, dict) else (lambda k, d=None: getattr(cfg, k, d))
+    mean = get("mean", None) or timm.data.IMAGENET_DEFAULT_MEAN
+    std = get("std", None) or timm.data.IMAGENET_DEFAULT_STD
+    return tuple(float(m) for m in mean), tuple(float(s) for s in std)

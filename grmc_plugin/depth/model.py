@@ -1,0 +1,312 @@
+"""The depth network (``DepthNet``: encoder + head, output in metres) and its Lightning module.
+
+Every head outputs one channel at half the input resolution; ``DepthNet`` turns
+that into metres. ``DepthModel`` is the Lightning module used for fine-tuning;
+``predict_depth`` is the one-image inference helper.
+
+    >>> import torch
+    >>> from grmc_plugin.depth import DepthNet, build_encoder
+    >>> encoder, arch, info = build_encoder("random", "resnet18")
+    >>> net = DepthNet(encoder, head="fcrn").eval()
+    >>> net(torch.rand(1, 3, 64, 96)).shape
+    torch.Size([1, 1, 32, 48])
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any, Sequence
+
+import numpy as np
+import pytorch_lightning as pl
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from grmc_plugin.depth.encoders import IMAGENET_PREFIX, build_encoder, normalization
+from grmc_plugin.depth.heads import OUTPUT_KINDS, create_head, default_arch_for, default_loss_for, get_head
+from grmc_plugin.errors import ConfigError
+from grmc_plugin.losses import depth_to_inverse, get_loss, inverse_to_depth
+
+__all__ = ["DepthNet", "DepthModel", "predict_depth", "resize_like"]
+
+
+def resize_like(pred: torch.Tensor, size: Sequence[int]) -> torch.Tensor:
+    """Bilinear resize of ``(B, 1, h, w)`` depth to ``size = (H, W)`` (identity if equal).
+
+        >>> resize_like(torch.ones(1, 1, 4, 4), (8, 6)).shape
+        torch.Size([1, 1, 8, 6])
+    """
+    size = (int(size[0]), int(size[1]))
+    if tuple(pred.shape[-2:]) == size:
+        return pred
+    return F.interpolate(pred, size=size, mode="bilinear", align_corners=False)
+
+
+# --------------------------------------------------------------------------------------
+# the network
+# --------------------------------------------------------------------------------------
+class DepthNet(nn.Module):
+    """Encoder + head; ``forward(image01)`` -> depth in metres at half resolution.
+
+    ``image01`` is RGB in [0, 1], ``(B, 3, H, W)``; it is normalised here with the
+    encoder's ``pretrained_cfg`` mean/std. The output is ``(B, 1, H//2, W//2)``
+    metres. ``forward_raw`` returns what the head predicts (DenseDepth's inverse
+    target for ``densedepth``), ``to_metres`` converts it.
+
+        >>> from grmc_plugin.depth import DepthNet, build_encoder
+        >>> net = DepthNet(build_encoder("random", "resnet18")[0], head="densedepth").eval()
+        >>> net.predict(torch.rand(2, 3, 64, 64), flip_tta=True).shape
+        torch.Size([2, 1, 32, 32])
+    """
+
+    def __init__(self, encoder: nn.Module, head: str | nn.Module = "densedepth", **head_kwargs: Any) -> None:
+        super().__init__()
+        feature_info = getattr(encoder, "feature_info", None)
+        if feature_info is None:
+            raise ConfigError("DepthNet needs a timm encoder created with features_only=True")
+        self.encoder = encoder
+        self.head = create_head(head, feature_info, **head_kwargs) if isinstance(head, str) else head
+        self.head_name = head if isinstance(head, str) else type(head).__name__
+        kind = getattr(self.head, "output_kind", "metric")
+        if kind not in OUTPUT_KINDS:
+            raise ConfigError(f"head {self.head_name!r} has output_kind {kind!r}; expected 'metric' or 'inverse'")
+        self.output_kind = kind
+        mean, std = normalization(encoder)
+        # Not persistent: they follow from the architecture, and keeping them out of
+        # the state dict keeps checkpoints equal to encoder + head weights.
+        self.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
+
+    @staticmethod
+    def output_size(height: int, width: int) -> tuple[int, int]:
+        return max(height // 2, 1), max(width // 2, 1)
+
+    def forward_raw(self, image01: torch.Tensor) -> torch.Tensor:
+        if image01.ndim != 4 or image01.shape[1] != 3:
+            raise ValueError(f"DepthNet expects RGB images (B, 3, H, W) in [0, 1], got shape {tuple(image01.shape)}")
+        x = (image01 - self.mean.to(image01.dtype)) / self.std.to(image01.dtype)
+        features = self.encoder(x)
+        size = self.output_size(*image01.shape[-2:])
+        out = self.head(list(features), size)
+        if out.ndim != 4 or out.shape[1] != 1 or tuple(out.shape[-2:]) != size:
+            raise RuntimeError(f"head {self.head_name!r} returned shape {tuple(out.shape)}, expected (B, 1, {size[0]}, {size[1]})")
+        return out
+
+    def to_metres(self, raw: torch.Tensor) -> torch.Tensor:
+        """Head output -> metres (the one place this conversion happens)."""
+        return inverse_to_depth(raw) if self.output_kind == "inverse" else raw
+
+    def raw_for_domain(self, raw: torch.Tensor, domain: str) -> torch.Tensor:
+        """The head output expressed in a loss's domain (``metric`` or ``inverse``)."""
+        if domain == self.output_kind:
+            return raw
+        metres = self.to_metres(raw)
+        return depth_to_inverse(metres) if domain == "inverse" else metres
+
+    def forward(self, image01: torch.Tensor) -> torch.Tensor:
+        return self.to_metres(self.forward_raw(image01))
+
+    @torch.no_grad()
+    def predict(
+        self, image01: torch.Tensor, flip_tta: bool = True, output_size: Sequence[int] | None = None
+    ) -> torch.Tensor:
+        """Depth in metres, ``(B, 1, H//2, W//2)`` or bilinearly resized to ``output_size``.
+
+        With ``flip_tta`` the result is the mean (in metres) of the prediction
+        and the un-flipped prediction of the horizontally flipped image.
+        Runs in the module's current mode; call ``.eval()`` first.
+        """
+        depth = self(image01)
+        if flip_tta:
+            flipped = self(torch.flip(image01, dims=[-1]))
+            depth = 0.5 * (depth + torch.flip(flipped, dims=[-1]))
+        if output_size is not None:
+            depth = resize_like(depth, output_size)
+        return depth
+
+
+def _as_net(model: nn.Module) -> DepthNet:
+    if isinstance(model, DepthNet):
+        return model
+    net = getattr(model, "net", None)
+    if isinstance(net, DepthNet):
+        return net
+    raise TypeError(f"expected a DepthNet or DepthModel, got {type(model).__name__}")
+
+
+@torch.no_grad()
+def predict_depth(
+    model: nn.Module, rgb: np.ndarray | torch.Tensor, *, flip_tta: bool = True, device: str | torch.device | None = None
+) -> np.ndarray:
+    """Depth map (metres, float32 ``H x W``) for one RGB image at its native resolution.
+
+    ``rgb`` is ``H x W x 3`` uint8 (RGB order, as the datasets return it) or a
+    float ``(3, H, W)`` tensor in [0, 1]. The network sees the image as it is
+    and its half-resolution output is upsampled bilinearly to ``H x W``.
+    """
+    net = _as_net(model)
+    if device is None:
+        device = next(net.parameters()).device
+    if isinstance(rgb, np.ndarray):
+        if rgb.ndim != 3 or rgb.shape[2] != 3:
+            raise ValueError(f"expected an H x W x 3 RGB image, got shape {rgb.shape}")
+        scale = 255.0 if rgb.dtype == np.uint8 else 1.0
+        image = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float() / scale
+    else:
+        image = rgb.float()
+    if image.ndim == 3:
+        image = image[None]
+    was_training = net.training
+    net.eval()
+    try:
+        depth = net.predict(image.to(device), flip_tta=flip_tta, output_size=image.shape[-2:])
+    finally:
+        net.train(was_training)
+    return depth[0, 0].float().cpu().numpy()
+
+
+# --------------------------------------------------------------------------------------
+# Lightning module
+# --------------------------------------------------------------------------------------
+def _resize_target(depth: torch.Tensor, mask: torch.Tensor, size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+    # Nearest neighbour for both: never invents a depth between foreground and
+    # background at an edge, and keeps each depth value paired with its own
+    # validity bit (a mix of valid/invalid pixels cannot leak into the target).
+    if tuple(depth.shape[-2:]) == tuple(size):
+        return depth, mask
+    depth = F.interpolate(depth.float(), size=size, mode="nearest")
+    mask = F.interpolate(mask.float(), size=size, mode="nearest") > 0.5
+    return depth, mask
+
+
+class DepthModel(pl.LightningModule):
+    """Fine-tuning module: ``DepthNet`` + loss + Adam.
+
+    Arguments (all plain values, so a YAML config maps onto them):
+
+    * ``encoder``: ``"random"``, ``"imagenet:<file>"`` or a path to an exported
+      encoder (see ``build_encoder``);
+    * ``arch``: timm architecture; ``None`` means the export's own architecture,
+      else the head's ``default_arch`` (the paper's pairing: densedepth ->
+      densenet161, fcrn -> resnet50; resnet50 for a head that names none);
+    * ``head``: registered head name; ``loss``: a registered depth loss
+      (``"densedepth"``, ``"berhu"``, see ``grmc_plugin.losses.register_loss``) or
+      ``None`` for the head's ``default_loss`` (densedepth -> DenseDepth loss,
+      fcrn -> berHu, a head that names none -> the loss native to its output);
+    * ``lr`` (Adam), ``min_depth``/``max_depth`` (metres; predictions are clipped
+      to this range for validation metrics, and ground truth outside it is not
+      scored), ``decoder_width``;
+    * ``freeze_encoder``: train only the head (the frozen-encoder protocol, which
+      isolates representation quality). The encoder's weights stay fixed; its
+      BatchNorm statistics are still estimated from the labeled images, the same
+      way for every initialization (a random encoder has no statistics of its own);
+    * ``encoder_source``: provenance only (filled in when a checkpoint is saved).
+
+    Batches are dicts ``{"image": (B,3,H,W) in [0,1], "depth": (B,1,H,W) m,
+    "mask": (B,1,H,W) bool}``. Ground truth is resized to the output resolution
+    with nearest neighbour for the loss; validation metrics are computed at the
+    ground-truth resolution after a bilinear upsampling of the prediction.
+
+    A saved checkpoint records ``encoder="random"`` and the resolved ``arch``
+    (the weights are in the checkpoint), so
+    ``DepthModel.load_from_checkpoint(path, weights_only=True)`` works without
+    the original encoder file; the original value is kept as ``encoder_source``.
+
+        >>> model = DepthModel(encoder="random", arch="resnet18", head="fcrn")
+        >>> model.net(torch.rand(1, 3, 64, 64)).shape
+        torch.Size([1, 1, 32, 32])
+    """
+
+    def __init__(
+        self,
+        encoder: str = "random",
+        arch: str | None = None,
+        head: str = "densedepth",
+        lr: float = 1e-4,
+        max_depth: float = 10.0,
+        min_depth: float = 1e-3,
+        loss: str | None = None,
+        decoder_width: float = 0.5,
+        freeze_encoder: bool = False,
+        encoder_source: str | None = None,
+    ) -> None:
+        super().__init__()
+        if not isinstance(freeze_encoder, bool):
+            raise ConfigError(f"freeze_encoder must be true or false, got {freeze_encoder!r}")
+        get_head(head)  # fail on an unknown head before building a large encoder
+        if not (0 < min_depth < max_depth):
+            raise ConfigError(f"need 0 < min_depth < max_depth, got min_depth={min_depth}, max_depth={max_depth}")
+        if lr <= 0:
+            raise ConfigError(f"lr must be positive, got {lr}")
+        encoder = os.fspath(encoder)
+        if arch is None and (encoder == "random" or encoder.startswith(IMAGENET_PREFIX)):
+            arch = default_arch_for(head)  # before save_hyperparameters: the checkpoint records it
+        self.loss_fn, self.loss_domain = get_loss(loss if loss is not None else default_loss_for(head))
+        self.save_hyperparameters()
+
+        enc, resolved_arch, info = build_encoder(encoder, arch)
+        self.arch = resolved_arch
+        self.encoder_info = info
+        self.net = DepthNet(enc, head=head, decoder_width=decoder_width)
+        if freeze_encoder:
+            self.net.encoder.requires_grad_(False)
+
+    # -- checkpoint: rebuild from the checkpoint's weights, not the encoder file --
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        hp = checkpoint.get(self.CHECKPOINT_HYPER_PARAMS_KEY)
+        if isinstance(hp, dict):
+            if hp.get("encoder") != "random" and not hp.get("encoder_source"):
+                hp["encoder_source"] = hp.get("encoder")
+            hp["encoder"] = "random"
+            hp["arch"] = self.arch
+
+    def forward(self, image01: torch.Tensor) -> torch.Tensor:
+        return self.net(image01)
+
+    def predict(
+        self, image01: torch.Tensor, flip_tta: bool = True, output_size: Sequence[int] | None = None
+    ) -> torch.Tensor:
+        """See ``DepthNet.predict`` (metres, half resolution unless ``output_size``)."""
+        return self.net.predict(image01, flip_tta=flip_tta, output_size=output_size)
+
+    def _loss(self, batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
+        image = batch["image"]
+        raw = self.net.forward_raw(image)
+        depth, mask = batch["depth"], batch.get("mask")
+        if mask is None:
+            mask = depth > 0
+        if depth.ndim == 3:
+            depth, mask = depth[:, None], mask[:, None]
+        depth_s, mask_s = _resize_target(depth, mask.bool(), tuple(raw.shape[-2:]))
+        loss = self.loss_fn(self.net.raw_for_domain(raw, self.loss_domain), depth_s.to(raw.dtype), mask_s)
+        return loss, raw
+
+    def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
+        loss, _ = self._loss(batch)
+        self.log("train/loss", loss, prog_bar=True, batch_size=batch["image"].shape[0])
+        return loss
+
+    def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+        from grmc_plugin.metrics import compute_depth_metrics
+
+        loss, raw = self._loss(batch)
+        bs = batch["image"].shape[0]
+        self.log("val/loss", loss, prog_bar=True, batch_size=bs, sync_dist=True)
+        depth = batch["depth"]
+        mask = batch.get("mask")
+        if depth.ndim == 3:
+            depth = depth[:, None]
+            mask = mask[:, None] if mask is not None else None
+        pred = resize_like(self.net.to_metres(raw).detach().float(), depth.shape[-2:])
+        try:
+            metrics = compute_depth_metrics(
+                pred, depth, mask, min_depth=self.hparams.min_depth, max_depth=self.hparams.max_depth
+            )
+        except ValueError:
+            return  # no valid ground truth in this batch: nothing to score
+        for key in ("d1", "d2", "d3", "rel", "rms", "log10"):
+            self.log(f"val/{key}", metrics[key], prog_bar=key in ("d1", "rel"), batch_size=bs, sync_dist=True)
+
+    def configure_optimizers(self) -> torch.optim.Optimizer:
+        return torch.optim.Adam([p for p in self.parameters() if p.requires_grad], lr=self.hparams.lr)
