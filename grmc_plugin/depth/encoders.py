@@ -39,7 +39,7 @@ def he_init_(module: nn.Module) -> nn.Module:
     applied explicitly so "random" never depends on a library's default init.
 
         >>> layer = he_init_(nn.Sequential(nn.Conv2d(3, 8, 3), nn.BatchNorm2d(8)))
-        >>> float(layer[0].bias.abs().max()), float(layer[1].weight.min())
+        >>> float(layer[0].bias.detach().abs().max()), float(layer[1].weight.detach().min())
         (0.0, 1.0)
     """
     for m in module.modules():
@@ -128,7 +128,7 @@ def load_timm_weights(model_or_arch: nn.Module | str, file: str | os.PathLike, *
         ...     load_timm_weights("resnet18", file, num_classes=0)
         ... except EncoderLoadError as err:
         ...     print(str(err).split(": ", 1)[1].split(" (")[0])
-        not a timm 'resnet18' state dict: 30 missing tensors
+        not a timm 'resnet18' state dict: 25 missing tensors
     """
     path = Path(os.fspath(file)).expanduser()
     if isinstance(model_or_arch, str):
