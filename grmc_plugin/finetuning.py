@@ -18,7 +18,6 @@ from typing import Any, Sequence
 import numpy as np
 import pytorch_lightning as pl
 import torch
-import yaml
 from torch.utils.data import DataLoader, Dataset
 
 from grmc_plugin.config import FinetuneConfig
@@ -85,10 +84,10 @@ def finetune(cfg: FinetuneConfig, resume: str | None = None, *, dataset: Any = N
     from grmc_plugin.training import (
         RunStateCallback,
         build_trainer,
-        environment,
         fit_resuming,
         resolve_resume,
         resumable_loader,
+        write_run_record,
     )
 
     d = cfg.data
@@ -119,9 +118,7 @@ def finetune(cfg: FinetuneConfig, resume: str | None = None, *, dataset: Any = N
     model = DepthModel(**cfg.model)
     trainer = build_trainer(cfg.trainer, run_dir, [RunStateCallback(sampler)])
     if trainer.is_global_zero:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(run_dir / "config.yaml", yaml.safe_dump(cfg.to_dict(), sort_keys=False).encode())
-        atomic_write_json(run_dir / "environment.json", environment(cfg.trainer.seed))
+        write_run_record(run_dir, cfg.to_dict(), cfg.trainer.seed)
         if labeled is not base:
             labeled.write(subset_file)
     fit_resuming(trainer, model, loader, ckpt_path, run_dir, val_loader=val_loader)

@@ -275,6 +275,24 @@ def build_loggers(names: str | list[str], run_dir: Path) -> list[Any] | bool:
     return out
 
 
+def write_run_record(run_dir: Path, config: dict[str, Any], seed: int) -> None:
+    """Write ``config.yaml`` and ``environment.json``, keeping the ones a resumed run had.
+
+    A resume may change flags, versions or the machine: the earlier files
+    become ``config.resume-N.yaml`` / ``environment.resume-N.json`` (N = 1 for
+    the first resume), so nothing a run wrote is lost.
+    """
+    run_dir.mkdir(parents=True, exist_ok=True)
+    n = 1
+    while (run_dir / f"config.resume-{n}.yaml").exists() or (run_dir / f"environment.resume-{n}.json").exists():
+        n += 1
+    for name, suffix in (("config", ".yaml"), ("environment", ".json")):
+        if (run_dir / f"{name}{suffix}").exists():
+            os.replace(run_dir / f"{name}{suffix}", run_dir / f"{name}.resume-{n}{suffix}")
+    atomic_write_bytes(run_dir / "config.yaml", yaml.safe_dump(config, sort_keys=False).encode())
+    atomic_write_json(run_dir / "environment.json", environment(seed))
+
+
 def environment(seed: int) -> dict[str, Any]:
     """Versions, platform, seed and command line, for a run directory's environment.json."""
     import cv2
@@ -381,8 +399,7 @@ def pretrain(cfg: PretrainConfig, resume: str | None = None) -> dict[str, Any]:
         callbacks.append(build_probe(cfg.probe, method.input_size))
     trainer = build_trainer(cfg.trainer, run_dir, callbacks)
     if trainer.is_global_zero:
-        atomic_write_bytes(run_dir / "config.yaml", yaml.safe_dump(cfg.to_dict(), sort_keys=False).encode())
-        atomic_write_json(run_dir / "environment.json", environment(cfg.trainer.seed))
+        write_run_record(run_dir, cfg.to_dict(), cfg.trainer.seed)
     if method.requires_training:
         fit_resuming(trainer, method, loader, ckpt_path, run_dir)
     result: dict[str, Any] = {"run_dir": str(run_dir), "global_step": int(trainer.global_step)}

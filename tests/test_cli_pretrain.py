@@ -44,6 +44,10 @@ def test_pretrain_on_a_folder_writes_checkpoint_and_timm_loadable_encoder(image_
     assert rc == 0
     assert torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)["global_step"] == 3
     assert len(list((run / "logs").iterdir())) == 2  # the first run's logs are kept
+    # ...and so are its config and environment, next to the resumed run's.
+    assert yaml.safe_load((run / "config.resume-1.yaml").read_text())["trainer"]["max_steps"] == 2
+    assert yaml.safe_load((run / "config.yaml").read_text())["trainer"]["max_steps"] == 3
+    assert json.loads((run / "environment.resume-1.json").read_text())["seed"] == 0
 
     # grmc export turns any checkpoint into an encoder.
     out_file = tmp_path / "again.safetensors"
