@@ -256,7 +256,10 @@ def cmd_predict(args: argparse.Namespace) -> int:
     from grmc_plugin.finetuning import predict_images
 
     for row in predict_images(args.model, args.images, args.out, flip_tta=not args.no_flip, device=args.device):
-        print(f"{row['image']}: {row['depth_png_mm']} ({row['min_m']:.2f}-{row['max_m']:.2f} m), {row['color_png']}")
+        clipped = row["clipped_fraction"]
+        note = f"; {100 * clipped:.1f} % of pixels clipped to the model's {row['range_m'][0]:g}-{row['range_m'][1]:g} m" \
+            if clipped else ""
+        print(f"{row['image']}: {row['depth_png_mm']} ({row['min_m']:.2f}-{row['max_m']:.2f} m{note}), {row['color_png']}")
     return 0
 
 

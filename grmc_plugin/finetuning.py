@@ -257,7 +257,13 @@ def colorize_depth(depth: np.ndarray, vmin: float | None = None, vmax: float | N
 
 def predict_images(model_path: str | os.PathLike, images: Sequence[str], out_dir: str | os.PathLike, *,
                    flip_tta: bool = True, device: str = "auto") -> list[dict[str, str]]:
-    """Write ``<stem>_depth.png`` (16-bit, millimetres) and ``<stem>_depth_color.png`` per image."""
+    """Write ``<stem>_depth.png`` (16-bit, millimetres) and ``<stem>_depth_color.png`` per image.
+
+    Depth is clipped to the model's ``[min_depth, max_depth]``, the range it
+    was trained and is evaluated in (an unclipped DenseDepth output reaches
+    100 m on images unlike its training data); each row says which fraction
+    of the pixels was clipped.
+    """
     import cv2
 
     from grmc_plugin.data.folder import load_rgb
@@ -272,13 +278,17 @@ def predict_images(model_path: str | os.PathLike, images: Sequence[str], out_dir
         if not path.is_file():
             raise DataFormatError(f"{path}: no such image file")
         rgb = np.asarray(load_rgb(path))
-        depth = predict_depth(model, rgb, flip_tta=flip_tta)
+        raw = predict_depth(model, rgb, flip_tta=flip_tta)
+        lo, hi = float(model.hparams.min_depth), float(model.hparams.max_depth)
+        depth = np.clip(raw, lo, hi)
+        clipped = float(np.mean((raw < lo) | (raw > hi)))
         mm = np.clip(np.rint(depth * 1000.0), 0, 65535).astype(np.uint16)
         raw_path, color_path = out / f"{path.stem}_depth.png", out / f"{path.stem}_depth_color.png"
         _write_png(raw_path, mm)
         _write_png(color_path, cv2.cvtColor(colorize_depth(depth), cv2.COLOR_RGB2BGR))
         written.append({"image": str(path), "depth_png_mm": str(raw_path), "color_png": str(color_path),
-                        "min_m": float(depth.min()), "max_m": float(depth.max())})
+                        "min_m": float(depth.min()), "max_m": float(depth.max()), "clipped_fraction": clipped,
+                        "range_m": (lo, hi)})
     return written
 
 

@@ -1,6 +1,7 @@
 """End to end: grmc finetune on a tiny nyu_data.zip, grmc evaluate on a tiny nyu_test.zip, grmc predict."""
 
 import json
+import warnings
 
 import cv2
 import numpy as np
@@ -61,7 +62,7 @@ def test_finetune_then_evaluate_end_to_end(nyu, tmp_path, capsys):
     assert (run / "labeled_subset.txt").read_text().split() == subset
 
 
-def test_fcrn_random_init_and_predict(nyu, tmp_path, capsys):
+def test_fcrn_random_init_and_predict(nyu, tmp_path, capsys, monkeypatch):
     data_zip, _, written = nyu
     run = tmp_path / "fcrn"
     rc = main(["finetune", "--encoder", "random", "--arch", "resnet18", "--head", "fcrn", "--data", str(data_zip),
@@ -69,13 +70,26 @@ def test_fcrn_random_init_and_predict(nyu, tmp_path, capsys):
     assert rc == 0
     image = tmp_path / "photo.png"
     cv2.imwrite(str(image), cv2.cvtColor(written["train"][0]["rgb"], cv2.COLOR_RGB2BGR))
-    rc = main(["predict", "--model", str(run / "checkpoints" / "last.ckpt"), str(image), "--out", str(tmp_path / "pred"),
-               "--device", "cpu"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)  # e.g. torch's "NumPy array is not writable"
+        rc = main(["predict", "--model", str(run / "checkpoints" / "last.ckpt"), str(image), "--out",
+                   str(tmp_path / "pred"), "--device", "cpu"])
     assert rc == 0
     depth_mm = cv2.imread(str(tmp_path / "pred" / "photo_depth.png"), cv2.IMREAD_UNCHANGED)
     color = cv2.imread(str(tmp_path / "pred" / "photo_depth_color.png"), cv2.IMREAD_UNCHANGED)
     assert depth_mm.dtype == np.uint16 and depth_mm.shape == (64, 64)
     assert color.shape == (64, 64, 3) and color.dtype == np.uint8
+
+    # A prediction outside the model's range (10 m here) is clipped to it, and the output says so.
+    import grmc_plugin.depth
+
+    real = grmc_plugin.depth.predict_depth
+    monkeypatch.setattr(grmc_plugin.depth, "predict_depth", lambda *a, **k: real(*a, **k) * 0 + np.linspace(0, 100, 64))
+    capsys.readouterr()
+    assert main(["predict", "--model", str(run / "checkpoints" / "last.ckpt"), str(image), "--out",
+                 str(tmp_path / "far"), "--device", "cpu"]) == 0
+    assert "90.6 % of pixels clipped to the model's 0.001-10 m" in capsys.readouterr().out  # 58 of 64 columns
+    assert cv2.imread(str(tmp_path / "far" / "photo_depth.png"), cv2.IMREAD_UNCHANGED).max() == 10000
 
 
 def test_evaluate_make3d_and_synthetic_defaults(tmp_path, capsys):

@@ -152,7 +152,8 @@ def predict_depth(
         if rgb.ndim != 3 or rgb.shape[2] != 3:
             raise ValueError(f"expected an H x W x 3 RGB image, got shape {rgb.shape}")
         scale = 255.0 if rgb.dtype == np.uint8 else 1.0
-        image = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float() / scale
+        # a copy: arrays from PIL are read-only, and torch warns about wrapping those
+        image = torch.from_numpy(np.array(rgb, copy=True)).permute(2, 0, 1).float() / scale
     else:
         image = rgb.float()
     if image.ndim == 3:
