@@ -39,6 +39,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from grmc_plugin.data.crops import eigen_crop_bounds, eigen_crop_mask, make3d_crop_rows
+from grmc_plugin.data.make3d import MAKE3D_MAX_DEPTH
 from grmc_plugin.errors import ConfigError, DataFormatError
 
 __all__ = [
@@ -63,14 +65,6 @@ MAKE3D_TABLE_ROW = ("rel", "rms", "log10")
 # Per-image sufficient statistics; every metric is a function of these sums.
 _SUM_KEYS = ("n", "t1", "t2", "t3", "abs_rel", "sq_rel", "sq", "sq_log", "log10")
 
-# Eigen et al.'s NYU crop at 480 x 640: rows [20, 460), cols [24, 616)
-# (DenseDepth's eigen_test_crop.npy = [20, 459, 24, 615], inclusive).
-_EIGEN = (480, 640, 20, 460, 24, 616)
-# Make3D C1 (Godard et al.): image rows [(2272-852)//2, (2272+852)//2) of 2272,
-# ground-truth rows [17, 38) of 55.
-_MAKE3D_IMAGE = (2272, (2272 - 852) // 2, (2272 + 852) // 2)
-_MAKE3D_GT = (55, 17, 38)
-MAKE3D_MAX_DEPTH = 70.0
 MAKE3D_INPUT_SIZE = (320, 640)
 
 
@@ -216,47 +210,8 @@ def compute_depth_metrics(
 
 
 # --------------------------------------------------------------------------------------
-# crops
+# resizing (the crops themselves are defined once, in grmc_plugin.data.crops)
 # --------------------------------------------------------------------------------------
-def _scaled(bound: int, ref: int, size: int) -> int:
-    return int(round(bound * size / ref))
-
-
-def eigen_crop_bounds(h: int, w: int) -> tuple[int, int, int, int]:
-    """``(top, bottom, left, right)`` (exclusive ends) of the Eigen crop at ``h x w``.
-
-    Exactly ``[20:460, 24:616]`` at 480 x 640; other sizes scale each bound by
-    ``h/480`` (rows) and ``w/640`` (columns), rounded to the nearest pixel.
-    """
-    ref_h, ref_w, top, bottom, left, right = _EIGEN
-    return _scaled(top, ref_h, h), _scaled(bottom, ref_h, h), _scaled(left, ref_w, w), _scaled(right, ref_w, w)
-
-
-def eigen_crop_mask(h: int, w: int) -> np.ndarray:
-    """Boolean ``h x w`` mask, True inside the Eigen crop (see ``eigen_crop_bounds``)."""
-    top, bottom, left, right = eigen_crop_bounds(h, w)
-    mask = np.zeros((h, w), dtype=bool)
-    mask[top:bottom, left:right] = True
-    return mask
-
-
-def make3d_crop_rows(h: int, *, kind: str) -> tuple[int, int]:
-    """Rows ``[start, end)`` of Make3D's central crop for an image or ground truth of height ``h``.
-
-    ``kind="image"``: ``[(2272-852)//2, (2272+852)//2)`` at 2272 rows;
-    ``kind="gt"``: ``[17, 38)`` at 55 rows. Other heights scale both bounds
-    by ``h / 2272`` (resp. ``h / 55``), rounded to the nearest row.
-    """
-    if kind == "image":
-        ref, start, end = _MAKE3D_IMAGE
-    elif kind == "gt":
-        ref, start, end = _MAKE3D_GT
-    else:
-        raise ValueError(f"kind must be 'image' or 'gt', got {kind!r}")
-    start, end = _scaled(start, ref, h), _scaled(end, ref, h)
-    return start, max(end, start + 1)
-
-
 def upsample_to(pred: Any, size: Sequence[int]) -> torch.Tensor:
     """Bilinear resize of a ``(B, 1, h, w)`` (or ``(h, w)``) prediction to ``size = (H, W)``."""
     t = torch.as_tensor(pred)

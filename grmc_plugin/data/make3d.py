@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 from torch.utils.data import Dataset
 
-from grmc_plugin.data.nyu import check_metres, sanitize_depth
+from grmc_plugin.data.nyu.common import check_metres, sanitize_depth
 from grmc_plugin.errors import DataFormatError
 
 __all__ = [

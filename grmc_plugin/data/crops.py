@@ -1,0 +1,89 @@
+"""The evaluation crops, defined once: Eigen et al.'s NYU crop and Make3D's C1 central rows.
+
+Every consumer (the NYU readers' ``eigen_crop`` attribute, the evaluation
+mask in :mod:`grmc_plugin.metrics`, tests) derives its numbers from
+:data:`EIGEN_CROP` here, so the crop cannot drift between the reader and the
+metric.
+
+    >>> eigen_crop_bounds(480, 640)
+    (20, 460, 24, 616)
+    >>> eigen_crop_slices()
+    (slice(20, 460, None), slice(24, 616, None))
+    >>> int(eigen_crop_mask(48, 64).sum())
+    2640
+    >>> make3d_crop_rows(55, kind="gt")
+    (17, 38)
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+__all__ = [
+    "EIGEN_CROP",
+    "EIGEN_CROP_SIZE",
+    "eigen_crop_slices",
+    "eigen_crop_bounds",
+    "eigen_crop_mask",
+    "make3d_crop_rows",
+]
+
+#: Eigen et al.'s evaluation crop as DenseDepth stores it in ``eigen_test_crop.npy``:
+#: inclusive ``[top, bottom, left, right]``, i.e. rows ``[20:460]``, cols ``[24:616]``.
+EIGEN_CROP: tuple[int, int, int, int] = (20, 459, 24, 615)
+#: The (H, W) image size :data:`EIGEN_CROP` is defined at (NYU Depth v2's 480 x 640).
+EIGEN_CROP_SIZE: tuple[int, int] = (480, 640)
+
+# Make3D C1 (Godard et al.): (reference height, start row, end row) of the image
+# (2272 rows, the central 852) and of the 55-row laser ground-truth grid.
+_MAKE3D_IMAGE = (2272, (2272 - 852) // 2, (2272 + 852) // 2)
+_MAKE3D_GT = (55, 17, 38)
+
+
+def eigen_crop_slices(crop: Sequence[int] = EIGEN_CROP) -> tuple[slice, slice]:
+    """Row/column slices for an inclusive ``[top, bottom, left, right]`` crop (e.g. a file's own)."""
+    top, bottom, left, right = (int(v) for v in crop)
+    return slice(top, bottom + 1), slice(left, right + 1)
+
+
+def _scaled(bound: int, ref: int, size: int) -> int:
+    return int(round(bound * size / ref))
+
+
+def eigen_crop_bounds(h: int, w: int) -> tuple[int, int, int, int]:
+    """``(top, bottom, left, right)`` (exclusive ends) of the Eigen crop at ``h x w``.
+
+    Exactly ``[20:460, 24:616]`` at 480 x 640; other sizes scale each bound by
+    ``h/480`` (rows) and ``w/640`` (columns), rounded to the nearest pixel.
+    """
+    rows, cols = eigen_crop_slices(EIGEN_CROP)
+    ref_h, ref_w = EIGEN_CROP_SIZE
+    return (_scaled(rows.start, ref_h, h), _scaled(rows.stop, ref_h, h),
+            _scaled(cols.start, ref_w, w), _scaled(cols.stop, ref_w, w))
+
+
+def eigen_crop_mask(h: int, w: int) -> np.ndarray:
+    """Boolean ``h x w`` mask, True inside the Eigen crop (see :func:`eigen_crop_bounds`)."""
+    top, bottom, left, right = eigen_crop_bounds(h, w)
+    mask = np.zeros((h, w), dtype=bool)
+    mask[top:bottom, left:right] = True
+    return mask
+
+
+def make3d_crop_rows(h: int, *, kind: str) -> tuple[int, int]:
+    """Rows ``[start, end)`` of Make3D's central crop for an image or ground truth of height ``h``.
+
+    ``kind="image"``: ``[(2272-852)//2, (2272+852)//2)`` at 2272 rows;
+    ``kind="gt"``: ``[17, 38)`` at 55 rows. Other heights scale both bounds
+    by ``h / 2272`` (resp. ``h / 55``), rounded to the nearest row.
+    """
+    if kind == "image":
+        ref, start, end = _MAKE3D_IMAGE
+    elif kind == "gt":
+        ref, start, end = _MAKE3D_GT
+    else:
+        raise ValueError(f"kind must be 'image' or 'gt', got {kind!r}")
+    start, end = _scaled(start, ref, h), _scaled(end, ref, h)
+    return start, max(end, start + 1)
