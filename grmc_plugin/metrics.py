@@ -41,6 +41,7 @@ import torch.nn.functional as F
 
 from grmc_plugin.data.crops import eigen_crop_bounds, eigen_crop_mask, make3d_crop_rows
 from grmc_plugin.data.make3d import MAKE3D_MAX_DEPTH
+from grmc_plugin.data.transforms_depth import sample_to_tensors
 from grmc_plugin.errors import ConfigError, DataFormatError
 
 __all__ = [
@@ -230,31 +231,9 @@ def upsample_to(pred: Any, size: Sequence[int]) -> torch.Tensor:
 # evaluation
 # --------------------------------------------------------------------------------------
 def _sample_tensors(sample: Mapping[str, Any], index: int) -> tuple[torch.Tensor, np.ndarray, np.ndarray, str]:
-    """(image (3,H,W) float in [0,1], depth HxW metres, mask HxW bool, name)."""
-    name = str(sample.get("name", index))
-    if "rgb" in sample:
-        rgb = np.asarray(sample["rgb"])
-        if rgb.ndim != 3 or rgb.shape[2] != 3:
-            raise DataFormatError(f"sample {name!r}: 'rgb' must be H x W x 3, got shape {rgb.shape}")
-        image = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float()
-        if rgb.dtype == np.uint8:
-            image = image / 255.0
-    elif "image" in sample:
-        image = torch.as_tensor(sample["image"]).float()
-        if image.ndim != 3 or image.shape[0] != 3:
-            raise DataFormatError(f"sample {name!r}: 'image' must be 3 x H x W, got shape {tuple(image.shape)}")
-    else:
-        raise DataFormatError(f"sample {name!r} has neither 'rgb' nor 'image'")
-    if "depth" not in sample:
-        raise DataFormatError(f"sample {name!r} has no 'depth': evaluation needs labeled data")
-    depth = _to_numpy(sample["depth"], "depth").astype(np.float32)
-    depth = depth.reshape(depth.shape[-2:]) if depth.ndim == 3 and depth.shape[0] == 1 else depth
-    mask = sample.get("mask")
-    mask = np.isfinite(depth) & (depth > 0) if mask is None else _to_numpy(mask, "mask").astype(bool)
-    mask = mask.reshape(mask.shape[-2:]) if mask.ndim == 3 and mask.shape[0] == 1 else mask
-    if depth.ndim != 2 or mask.shape != depth.shape:
-        raise DataFormatError(f"sample {name!r}: depth {depth.shape} / mask {mask.shape} must be one H x W shape")
-    return image, depth, mask, name
+    """(image (3,H,W) float in [0,1], depth HxW metres, mask HxW bool, name): the scoring view of a sample."""
+    t = sample_to_tensors(sample, evaluation=True, index=index)
+    return t["image"], t["depth"][0].numpy(), t["mask"][0].numpy(), str(t["name"])
 
 
 def _predict_fn(model: Any):

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 from typing import Any, Sequence
 
-import numpy as np
 import pytorch_lightning as pl
 import torch
 import torch.nn.functional as F
@@ -100,13 +99,14 @@ class DepthProbe(pl.Callback):
 
     @staticmethod
     def _load(dataset: Any, n: int, size: Sequence[int] | None) -> tuple[torch.Tensor, torch.Tensor]:
-        from grmc_plugin.metrics import _sample_tensors
+        from grmc_plugin.data.transforms_depth import sample_to_tensors
 
         images, depths = [], []
         for i in range(n):
-            image, depth, mask, name = _sample_tensors(dataset[i], i)
-            depth = torch.from_numpy(np.where(mask, depth, 0.0).astype(np.float32))[None, None]
-            image = image[None]
+            t = sample_to_tensors(dataset[i], evaluation=True, index=i)
+            name = str(t["name"])
+            depth = torch.where(t["mask"], t["depth"], 0.0)[None]
+            image = t["image"][None]
             if size is not None and tuple(image.shape[-2:]) != tuple(size):
                 image = F.interpolate(image, size=tuple(size), mode="bilinear", align_corners=False)
                 depth = F.interpolate(depth, size=tuple(size), mode="nearest")

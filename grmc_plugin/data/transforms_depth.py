@@ -23,7 +23,7 @@ Example::
 from __future__ import annotations
 
 import os
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -65,27 +65,80 @@ def resize_sample(sample: dict[str, Any], size: Sequence[int]) -> dict[str, Any]
     return out
 
 
-def sample_to_tensors(sample: dict[str, Any]) -> dict[str, Any]:
-    """Sample dict -> tensor dict (see the module docstring); ``depth``/``mask`` only if present."""
-    rgb = sample["rgb"]
-    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
-        raise DataFormatError(f"sample {sample.get('name')!r}: rgb must be uint8 HxWx3, got {rgb.dtype} {rgb.shape}")
-    out: dict[str, Any] = {
-        "image": torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1))).float().div_(255.0),
-        "name": sample.get("name", ""),
-    }
-    if "depth" in sample:
-        depth = np.asarray(sample["depth"], dtype=np.float32)
-        mask = sample.get("mask")
-        if mask is None:
-            mask = np.isfinite(depth) & (depth > 0)
-        if depth.shape != rgb.shape[:2] or mask.shape != rgb.shape[:2]:
-            raise DataFormatError(
-                f"sample {sample.get('name')!r}: depth {depth.shape} / mask {mask.shape} do not match rgb {rgb.shape[:2]}; "
-                "pass size= to the transform to resize them together"
-            )
-        out["depth"] = torch.from_numpy(np.ascontiguousarray(depth))[None]
-        out["mask"] = torch.from_numpy(np.ascontiguousarray(mask, dtype=bool))[None]
+def _as_array(x: Any, what: str) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        x = x.detach().cpu()
+        x = x.numpy() if x.dtype != torch.bool else x.numpy().astype(bool)
+    arr = np.asarray(x)
+    if arr.dtype == object:
+        raise ValueError(f"{what}: expected a numeric array, got dtype object")
+    return arr
+
+
+def _squeeze_channel(arr: np.ndarray) -> np.ndarray:
+    return arr.reshape(arr.shape[-2:]) if arr.ndim == 3 and arr.shape[0] == 1 else arr
+
+
+def _image_tensor(sample: Mapping[str, Any], shown: Any, evaluation: bool) -> torch.Tensor:
+    """(3, H, W) float32 in [0, 1] from ``rgb`` (or, for evaluation, an already converted ``image``)."""
+    if not evaluation:
+        rgb = sample["rgb"]
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+            raise DataFormatError(f"sample {shown!r}: rgb must be uint8 HxWx3, got {rgb.dtype} {rgb.shape}")
+        return torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1))).float().div_(255.0)
+    if "rgb" in sample:
+        rgb = np.asarray(sample["rgb"])
+        if rgb.ndim != 3 or rgb.shape[2] != 3:
+            raise DataFormatError(f"sample {shown!r}: 'rgb' must be H x W x 3, got shape {rgb.shape}")
+        image = torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1))).float()
+        # a float rgb is taken to be in [0, 1] already
+        return image.div_(255.0) if rgb.dtype == np.uint8 else image
+    if "image" in sample:
+        image = torch.as_tensor(sample["image"]).float()
+        if image.ndim != 3 or image.shape[0] != 3:
+            raise DataFormatError(f"sample {shown!r}: 'image' must be 3 x H x W, got shape {tuple(image.shape)}")
+        return image
+    raise DataFormatError(f"sample {shown!r} has neither 'rgb' nor 'image'")
+
+
+def sample_to_tensors(sample: Mapping[str, Any], *, evaluation: bool = False, index: int | None = None) -> dict[str, Any]:
+    """Sample dict -> tensor dict (see the module docstring); ``depth``/``mask`` only if present.
+
+    The one conversion of the project's samples to tensors, for training
+    (the transforms) and for scoring (:func:`grmc_plugin.metrics.evaluate`,
+    the depth probe). ``evaluation=True`` is what scoring needs: depth is
+    required, the sample may already be converted (an ``image`` tensor, a
+    float ``rgb`` in [0, 1], 1 x H x W depth/mask), and the ground truth may
+    be coarser than the image (Make3D's 55 x 305 laser grid), since
+    predictions are resized to it. ``index`` names a sample without a ``name``.
+
+        >>> import numpy as np
+        >>> s = {"rgb": np.full((2, 3, 3), 255, np.uint8), "depth": np.ones((1, 2), np.float32)}
+        >>> t = sample_to_tensors(s, evaluation=True, index=7)
+        >>> tuple(t["image"].shape), float(t["image"].max()), tuple(t["depth"].shape), t["name"]
+        ((3, 2, 3), 1.0, (1, 1, 2), 7)
+    """
+    name = sample.get("name", "" if index is None else index)
+    shown = str(name) if evaluation else sample.get("name")  # as each caller has always reported it
+    out: dict[str, Any] = {"image": _image_tensor(sample, shown, evaluation), "name": name}
+    if "depth" not in sample:
+        if evaluation:
+            raise DataFormatError(f"sample {shown!r} has no 'depth': evaluation needs labeled data")
+        return out
+    depth = np.asarray(_as_array(sample["depth"], "depth"), dtype=np.float32)
+    mask = sample.get("mask")
+    mask = np.isfinite(depth) & (depth > 0) if mask is None else np.asarray(_as_array(mask, "mask"), dtype=bool)
+    if evaluation:
+        depth, mask = _squeeze_channel(depth), _squeeze_channel(mask)
+        if depth.ndim != 2 or mask.shape != depth.shape:
+            raise DataFormatError(f"sample {shown!r}: depth {depth.shape} / mask {mask.shape} must be one H x W shape")
+    elif depth.shape != out["image"].shape[1:] or mask.shape != out["image"].shape[1:]:
+        raise DataFormatError(
+            f"sample {shown!r}: depth {depth.shape} / mask {mask.shape} do not match rgb {tuple(out['image'].shape[1:])}; "
+            "pass size= to the transform to resize them together"
+        )
+    out["depth"] = torch.from_numpy(np.ascontiguousarray(depth))[None]
+    out["mask"] = torch.from_numpy(np.ascontiguousarray(mask, dtype=bool))[None]
     return out
 
 
