@@ -50,6 +50,7 @@ def __getattr__(name: str):
         "compute_depth_metrics": "grmc_plugin.metrics",
         "SyntheticRGBD": "grmc_plugin.data.synthetic",
         "open_depth_dataset": "grmc_plugin.data.depth_datasets",
+        "open_dataset": "grmc_plugin.data",
     }
     if name in lazy:
         import importlib

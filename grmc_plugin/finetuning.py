@@ -51,14 +51,15 @@ class TransformedDataset(Dataset):
 
 
 def open_labeled(path: str | None, split: str, *, synthetic_images: int = 1000, synthetic_size: Sequence[int] = (96, 128)):
-    """A labeled depth dataset: an NYU / Make3D file, or the synthetic scenes when ``path`` is None."""
+    """A labeled depth dataset: an NYU / Make3D file, or the synthetic scenes when ``path`` is None.
+
+    :func:`grmc_plugin.data.open_dataset` with ``labeled=True``.
+    """
+    from grmc_plugin.data import open_dataset
+
     if path is None:
-        from grmc_plugin.data.synthetic import SyntheticRGBD
-
-        return SyntheticRGBD(num_images=synthetic_images, size=tuple(synthetic_size), split=split)
-    from grmc_plugin.data.depth_datasets import open_depth_dataset
-
-    return open_depth_dataset(path, split=split)
+        return open_dataset(None, split, num_images=synthetic_images, size=tuple(synthetic_size))
+    return open_dataset(path, split)
 
 
 def _describe(dataset: Any) -> str:

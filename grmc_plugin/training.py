@@ -67,31 +67,15 @@ def open_unlabeled(
     size=(96, 128),
     bad_file_log: str | os.PathLike | None = None,
 ) -> Dataset:
-    """The unlabeled source: an image folder, an NYU Depth v2 file (RGB only), or synthetic scenes."""
+    """The unlabeled source: an image folder, an NYU Depth v2 file (RGB only), or synthetic scenes.
+
+    :func:`grmc_plugin.data.open_dataset` with ``labeled=False``.
+    """
+    from grmc_plugin.data import open_dataset
+
     if path is None:
-        from grmc_plugin.data.synthetic import SyntheticRGBD
-
-        return SyntheticRGBD(num_images=synthetic_images, size=tuple(size), split="unlabeled", load_depth=False)
-    p = Path(path)
-    from grmc_plugin.data.make3d import is_make3d_root
-
-    if p.is_dir() and not is_make3d_root(p):
-        from grmc_plugin.data.folder import ImageFolder
-
-        return ImageFolder(p, on_bad_image=on_bad_image, bad_file_log=bad_file_log)
-    if not p.exists():
-        raise DataFormatError(f"{p}: no such file or directory (expected an image folder or an NYU Depth v2 file)")
-    from grmc_plugin.data.depth_datasets import detect_depth_format, open_depth_dataset
-
-    split = "train"
-    if detect_depth_format(p) == "nyu_test_zip":
-        import warnings
-
-        # Accepted (the spec allows any NYU file's RGB images), but pretraining on the
-        # evaluation images makes later test numbers optimistic: say so.
-        warnings.warn(f"{p} holds the 654 NYU *test* images; do not evaluate on them after pretraining on them")
-        split = "test"
-    return open_depth_dataset(p, split=split, load_depth=False)
+        return open_dataset(None, labeled=False, num_images=synthetic_images, size=tuple(size))
+    return open_dataset(path, labeled=False, on_bad_image=on_bad_image, bad_file_log=bad_file_log)
 
 
 class NonFiniteLossError(GrmcError):

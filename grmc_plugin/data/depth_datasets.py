@@ -1,4 +1,7 @@
-"""Open any supported labeled depth dataset from a path, detecting its format from the content.
+"""The labeled depth formats: their registry, detection from a file's content, and opening one.
+
+:func:`grmc_plugin.data.open_dataset` is the one entry point for opening data;
+for a labeled path it comes here.
 
 * ``nyu_data_zip`` -- DenseDepth ``nyu_data.zip`` (``data/nyu2_*.csv``): :class:`NYUDataZip`
 * ``nyu_test_zip`` -- DenseDepth ``nyu_test.zip`` (``eigen_test_*.npy``): :class:`NYUTestZip`
@@ -27,12 +30,16 @@ from torch.utils.data import Dataset
 from grmc_plugin.data.make3d import Make3DDataset, is_make3d_root
 from grmc_plugin.data.nyu import NYUDataZip, NYULabeledMat, NYUTestZip
 from grmc_plugin.errors import DataFormatError
+from grmc_plugin.registry import Registry, UnknownNameError
 
-__all__ = ["DEPTH_FORMATS", "register_depth_format", "detect_depth_format", "open_depth_dataset", "open_validation_set",
+__all__ = ["DEPTH_FORMATS", "register_depth_format", "detect_depth_format", "open_format", "open_depth_dataset", "open_validation_set",
            "SYNTHETIC_VALIDATION_SEED"]
 
 #: format name -> dataset class; each class takes ``(path, split=..., load_depth=..., **kwargs)``.
-DEPTH_FORMATS: dict[str, Callable[..., Dataset]] = {}
+#: Third-party formats register with :func:`register_depth_format` or an entry point
+#: in the ``grmc_plugin.depth_formats`` group (see :mod:`grmc_plugin.registry`).
+DEPTH_FORMATS: Registry[Callable[..., Dataset]] = Registry("depth data format",
+                                                           entry_point_group="grmc_plugin.depth_formats")
 
 _EXPECTED = (
     "a DenseDepth nyu_data.zip (data/nyu2_train.csv + data/nyu2_test.csv), a DenseDepth nyu_test.zip "
@@ -43,15 +50,8 @@ _EXPECTED = (
 
 
 def register_depth_format(name: str) -> Callable[[Callable[..., Dataset]], Callable[..., Dataset]]:
-    """Register a dataset class under a format name (usable as ``open_depth_dataset(..., format=name)``)."""
-
-    def deco(cls: Callable[..., Dataset]) -> Callable[..., Dataset]:
-        if name in DEPTH_FORMATS and DEPTH_FORMATS[name] is not cls:
-            raise ValueError(f"depth format {name!r} is already registered")
-        DEPTH_FORMATS[name] = cls
-        return cls
-
-    return deco
+    """Register a dataset class under a format name (usable as ``open_dataset(..., format=name)``)."""
+    return DEPTH_FORMATS.register(name)
 
 
 for _name, _cls in (
@@ -109,6 +109,25 @@ def detect_depth_format(path: str | os.PathLike) -> str:
     raise DataFormatError(f"{path}: unrecognised file ({head[:16]!r}...); expected {_EXPECTED}")
 
 
+def open_format(path: str | os.PathLike, split: str, load_depth: bool, *, format: str | None = None,  # noqa: A002
+                **kwargs: Any) -> Dataset:
+    """The dataset class of ``format`` (detected from the content when ``None``) opened on ``path``.
+
+    The labeled-file step of :func:`grmc_plugin.data.open_dataset`; options a
+    format does not take are one error naming them, not a TypeError from inside.
+    """
+    name = format if format is not None else detect_depth_format(path)
+    try:
+        cls = DEPTH_FORMATS.get(name)
+    except UnknownNameError as err:
+        raise DataFormatError(str(err)) from None
+    accepted = set(inspect.signature(cls).parameters)
+    unknown = sorted(set(kwargs) - accepted)
+    if unknown:  # e.g. splits= given for a zip: say so instead of a TypeError from deep inside
+        raise DataFormatError(f"{path}: the {name} format does not take option(s) {unknown}; it takes {sorted(accepted)}")
+    return cls(path, split=split, load_depth=load_depth, **kwargs)
+
+
 def open_depth_dataset(
     path: str | os.PathLike,
     split: str = "train",
@@ -117,7 +136,7 @@ def open_depth_dataset(
     format: str | None = None,  # noqa: A002 - mirrors the CLI flag
     **kwargs: Any,
 ) -> Dataset:
-    """Open ``path`` as a depth dataset of sample dicts (see ``sample.md``).
+    """Open ``path`` as a depth dataset of sample dicts (see ``sample.md``); :func:`grmc_plugin.data.open_dataset` with ``labeled=True``.
 
     Args:
         path: an NYU file or a Make3D folder (see the module table).
@@ -128,15 +147,10 @@ def open_depth_dataset(
         **kwargs: passed to the dataset class (e.g. ``splits=`` for the
             labeled .mat, ``max_depth=``).
     """
-    name = format if format is not None else detect_depth_format(path)
-    if name not in DEPTH_FORMATS:
-        raise DataFormatError(f"unknown depth data format {name!r}; known: {sorted(DEPTH_FORMATS)}")
-    cls = DEPTH_FORMATS[name]
-    accepted = set(inspect.signature(cls).parameters)
-    unknown = sorted(set(kwargs) - accepted)
-    if unknown:  # e.g. splits= given for a zip: say so instead of a TypeError from deep inside
-        raise DataFormatError(f"{path}: the {name} format does not take option(s) {unknown}; it takes {sorted(accepted)}")
-    return cls(path, split=split, load_depth=load_depth, **kwargs)
+    from grmc_plugin.data.sources import open_dataset
+
+    # a path is required here (None means the synthetic scenes to open_dataset)
+    return open_dataset(os.fspath(path), split, labeled=True, format=format, load_depth=load_depth, **kwargs)
 
 
 #: Base seed of the synthetic *validation* scenes: the training distribution
@@ -152,14 +166,14 @@ def open_validation_set(data: str, *, split: str = "test", num_images: int | Non
     ``num_images`` keeps the first N samples (all when ``None``; the synthetic
     scenes need it). ``split`` applies to files (e.g. ``test`` for ``nyu_test.zip``).
     """
-    if data == "synthetic":
-        from grmc_plugin.data.synthetic import SyntheticRGBD
+    from grmc_plugin.data.sources import open_dataset
 
+    if data == "synthetic":
         if num_images is None:
             raise DataFormatError("the synthetic validation scenes need a number of images")
-        return SyntheticRGBD(num_images=num_images, size=tuple(size), split="train", seed=SYNTHETIC_VALIDATION_SEED,
-                             cache=True)
-    dataset = open_depth_dataset(data, split=split)
+        return open_dataset(None, "train", num_images=num_images, size=tuple(size), seed=SYNTHETIC_VALIDATION_SEED,
+                            cache=True)
+    dataset = open_dataset(data, split=split)
     if num_images is not None and num_images < len(dataset):
         from grmc_plugin.data.labels import LabeledSubset
 

@@ -4,7 +4,7 @@ Example::
 
     >>> from grmc_plugin.data.folder import ImageFolder
     >>> ds = ImageFolder("path/to/images")          # doctest: +SKIP
-    >>> image = ds[0]                                # a PIL RGB image
+    >>> image = ds[0]                  # a PIL RGB image  # doctest: +SKIP
 """
 
 from __future__ import annotations

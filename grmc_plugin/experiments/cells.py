@@ -106,9 +106,10 @@ def _synthetic(n: int, size: Sequence[int], **kwargs: Any):
     attribute ``grmc_plugin.data.labels.dataset_names`` would render the whole
     pool just to read them.
     """
-    from grmc_plugin.data.synthetic import SyntheticRGBD
+    from grmc_plugin.data import open_dataset
 
-    ds = SyntheticRGBD(num_images=int(n), size=tuple(int(s) for s in size), cache=True, **kwargs)
+    ds = open_dataset(None, kwargs.pop("split", "train"), num_images=int(n), size=tuple(int(s) for s in size),
+                      cache=True, **kwargs)
     if getattr(ds, "names", None) is None:
         ds.names = [ds.name_of(i) for i in range(len(ds))]
     return ds
