@@ -10,20 +10,19 @@ A fine-tuning run directory holds::
 
 from __future__ import annotations
 
-import csv
 import os
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 import pytorch_lightning as pl
-import torch
 import yaml
 from torch.utils.data import DataLoader, Dataset
 
 from grmc_plugin.config import FinetuneConfig
 from grmc_plugin.errors import CheckpointError, ConfigError, DataFormatError
-from grmc_plugin.io import atomic_write, atomic_write_bytes, atomic_write_json
+from grmc_plugin.io import atomic_write_bytes, atomic_write_json, write_csv
+from grmc_plugin.runtime import resolve_device
 
 __all__ = [
     "TransformedDataset",
@@ -179,14 +178,6 @@ def load_depth_model(path: str | os.PathLike, map_location: str = "cpu"):
     return model
 
 
-def _device(name: str) -> str:
-    if name == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if name == "cuda" and not torch.cuda.is_available():
-        raise ConfigError("--device cuda was requested but torch sees no CUDA device")
-    return name
-
-
 def evaluate_checkpoint(
     model_path: str | os.PathLike,
     data: str | None,
@@ -215,7 +206,7 @@ def evaluate_checkpoint(
 
         dataset = LabeledSubset(dataset, list(range(min(limit, len(dataset)))))
     result = evaluate(model, dataset, protocol=protocol, flip_tta=flip_tta, eigen_crop=eigen_crop, mode=mode,
-                      device=_device(device), progress=progress)
+                      device=resolve_device(device), progress=progress)
     result["model"] = str(model_path)
     result["data"] = _describe(dataset)
     result["protocol"] = protocol
@@ -229,15 +220,6 @@ def write_metrics(result: dict[str, Any], out_dir: str | os.PathLike) -> dict[st
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {"json": atomic_write_json(out / "metrics.json", result)}
-
-    def write_csv(path: Path, rows: list[dict[str, Any]], columns: list[str]) -> Path:
-        def writer(tmp: Path) -> None:
-            with open(tmp, "w", newline="") as fh:
-                w = csv.DictWriter(fh, fieldnames=columns, extrasaction="ignore")
-                w.writeheader()
-                w.writerows(rows)
-
-        return atomic_write(path, writer)
 
     summary = {k: result.get(k) for k in ("model", "data", "protocol", "num_images", "num_scored", *METRIC_NAMES)}
     paths["csv"] = write_csv(out / "metrics.csv", [summary], list(summary))
@@ -267,7 +249,7 @@ def predict_images(model_path: str | os.PathLike, images: Sequence[str], out_dir
     from grmc_plugin.data.folder import load_rgb
     from grmc_plugin.depth import predict_depth
 
-    model = load_depth_model(model_path).to(_device(device))
+    model = load_depth_model(model_path).to(resolve_device(device))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written = []

@@ -7,15 +7,16 @@ then renamed over the target (rename is atomic on POSIX filesystems).
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import shutil
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
-__all__ = ["atomic_write", "atomic_write_bytes", "atomic_write_json", "atomic_directory"]
+__all__ = ["atomic_write", "atomic_write_bytes", "atomic_write_json", "atomic_directory", "write_csv"]
 
 
 def _fsync_dir(path: Path) -> None:
@@ -57,6 +58,26 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
 def atomic_write_json(path: str | os.PathLike, obj: Any) -> Path:
     text = json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n"
     return atomic_write(path, lambda p: p.write_text(text))
+
+
+def write_csv(path: str | os.PathLike, rows: Sequence[Mapping[str, Any]], columns: Sequence[str]) -> Path:
+    """Write ``rows`` (dicts) as a CSV with a header of ``columns``, atomically.
+
+    Keys outside ``columns`` are ignored; missing values and ``None`` are empty cells.
+
+        >>> import tempfile, pathlib
+        >>> p = write_csv(pathlib.Path(tempfile.mkdtemp()) / "t.csv", [{"a": 1, "b": None, "x": 0}], ["a", "b"])
+        >>> p.read_text().splitlines()
+        ['a,b', '1,']
+    """
+
+    def writer(tmp: Path) -> None:
+        with open(tmp, "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=list(columns), extrasaction="ignore")
+            w.writeheader()
+            w.writerows(rows)
+
+    return atomic_write(path, writer)
 
 
 @contextmanager

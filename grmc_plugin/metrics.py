@@ -31,7 +31,6 @@ Example::
 
 from __future__ import annotations
 
-import sys
 import warnings
 from typing import Any, Iterable, Mapping, Sequence
 
@@ -43,6 +42,7 @@ from grmc_plugin.data.crops import eigen_crop_bounds, eigen_crop_mask, make3d_cr
 from grmc_plugin.data.make3d import MAKE3D_MAX_DEPTH
 from grmc_plugin.data.transforms_depth import sample_to_tensors
 from grmc_plugin.errors import ConfigError, DataFormatError
+from grmc_plugin.runtime import progress_bar
 
 __all__ = [
     "METRIC_NAMES",
@@ -244,14 +244,7 @@ def _predict_fn(model: Any):
 
 
 def _progress(iterable: Iterable, total: int, enabled: bool) -> Iterable:
-    if not enabled:
-        return iterable
-    try:
-        from tqdm import tqdm
-
-        return tqdm(iterable, total=total, desc="evaluate", file=sys.stderr)
-    except ImportError:  # pragma: no cover - tqdm ships with lightning
-        return iterable
+    return progress_bar(total, "evaluate", enabled, iterable)
 
 
 def evaluate(

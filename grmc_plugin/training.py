@@ -25,8 +25,9 @@ from lightning_fabric.plugins.io.torch_io import TorchCheckpointIO
 from torch.utils.data import DataLoader, Dataset
 
 from grmc_plugin.config import PretrainConfig, ProbeConfig, TrainerConfig
-from grmc_plugin.errors import CheckpointError, ConfigError, DataFormatError, GrmcError
+from grmc_plugin.errors import CheckpointError, DataFormatError, GrmcError
 from grmc_plugin.io import atomic_write, atomic_write_bytes, atomic_write_json
+from grmc_plugin.runtime import accelerator_for
 
 __all__ = ["AtomicCheckpointIO", "open_unlabeled", "build_trainer", "build_probe", "pretrain", "load_checkpoint", "accelerator_for"]
 
@@ -176,14 +177,6 @@ def resumable_loader(dataset: Dataset, *, batch_size: int, seed: int, num_worker
         pin_memory=torch.cuda.is_available(),
     )
     return loader, sampler
-
-
-def accelerator_for(device: str) -> str:
-    if device in ("cuda", "gpu"):
-        if not torch.cuda.is_available():
-            raise ConfigError("--device cuda was requested but torch sees no CUDA device")
-        return "gpu"
-    return device  # "auto" or "cpu"
 
 
 def build_trainer(t: TrainerConfig, run_dir: Path, extra_callbacks: list[pl.Callback] | None = None) -> pl.Trainer:

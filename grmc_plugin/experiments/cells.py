@@ -11,12 +11,10 @@ evaluation sets, and the progress bar and results-file helpers.
 from __future__ import annotations
 
 import contextlib
-import csv
 import json
 import logging
 import math
 import os
-import sys
 import time
 import warnings
 from pathlib import Path
@@ -25,7 +23,8 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 import numpy as np
 
 from grmc_plugin.errors import CheckpointError, ConfigError
-from grmc_plugin.io import atomic_directory, atomic_write, atomic_write_json
+from grmc_plugin.io import atomic_directory, atomic_write_json, write_csv
+from grmc_plugin.runtime import progress_bar as _progress_bar  # noqa: F401 - benchmark and demo import it from here
 
 __all__ = ["CellSettingsError", "materialize_unlabeled"]
 
@@ -340,7 +339,8 @@ def _check_final_checkpoint(path: Path, global_step: int) -> None:
 # ======================================================================================
 def _synthetic_evaluator(dataset: Any, device: str, batch_size: int = 16) -> Callable[[str], dict]:
     def run(ckpt: str) -> dict:
-        from grmc_plugin.finetuning import _device, load_depth_model
+        from grmc_plugin.finetuning import load_depth_model
+        from grmc_plugin.runtime import resolve_device as _device
         from grmc_plugin.metrics import evaluate
 
         model = load_depth_model(ckpt)
@@ -365,16 +365,6 @@ def _file_evaluator(path: str, device: str) -> Callable[[str], dict]:
 # ======================================================================================
 # progress and results files
 # ======================================================================================
-def _progress_bar(total: int, desc: str, enabled: bool):
-    if not enabled:
-        return None
-    try:
-        from tqdm import tqdm
-    except ImportError:  # pragma: no cover - tqdm ships with Lightning
-        return None
-    return tqdm(total=total, desc=desc, file=sys.stderr, dynamic_ncols=True)
-
-
 def _advance(progress: Any, n: int = 1) -> None:
     if progress is not None:
         progress.update(n)
@@ -390,11 +380,4 @@ def _shared(path: Path) -> Path:
 
 
 def _write_csv(path: Path, rows: Sequence[Mapping[str, Any]], columns: Sequence[str]) -> Path:
-    def writer(tmp: Path) -> None:
-        with open(tmp, "w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=list(columns), extrasaction="ignore")
-            w.writeheader()
-            for row in rows:
-                w.writerow({k: ("" if row.get(k) is None else row.get(k)) for k in columns})
-
-    return _shared(atomic_write(path, writer))
+    return _shared(write_csv(path, rows, columns))
