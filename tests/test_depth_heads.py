@@ -269,3 +269,25 @@ def test_frozen_encoder_protocol_trains_only_the_head_and_adapts_bn_statistics()
     assert any(not torch.equal(v, now[k]) for k, v in bn_stats.items())
     with pytest.raises(ConfigError, match="freeze_encoder"):
         DepthModel(encoder="random", arch="resnet18", freeze_encoder="yes")
+
+
+@pytest.mark.parametrize("arch, kwargs", [
+    ("swin_tiny_patch4_window7_224", dict(img_size=64, window_size=2)),  # NHWC features
+    ("vit_tiny_patch16_224", dict(img_size=64)),                        # three levels at one stride
+    ("convnext_atto", {}),
+    ("efficientnet_b0", {}),
+    ("densenet121", {}),
+])
+@pytest.mark.parametrize("head", ["densedepth", "fcrn"])
+def test_heads_on_every_encoder_family(arch, kwargs, head):
+    import timm
+
+    from grmc_plugin.depth import DepthNet
+
+    encoder = timm.create_model(arch, features_only=True, pretrained=False, **kwargs)
+    net = DepthNet(encoder, head=head)
+    assert net.channels_last_features == arch.startswith("swin")
+    out = net(torch.rand(2, 3, 64, 64))
+    assert out.shape == (2, 1, 32, 32) and torch.isfinite(out).all()
+    out.mean().backward()  # the head and the encoder both get gradients
+    assert all(p.grad is not None for p in net.head.parameters())

@@ -72,6 +72,10 @@ class DepthNet(nn.Module):
         if kind not in OUTPUT_KINDS:
             raise ConfigError(f"head {self.head_name!r} has output_kind {kind!r}; expected 'metric' or 'inverse'")
         self.output_kind = kind
+        # timm feature extractors say their layout: Swin-style encoders return
+        # (B, H, W, C) maps, which the heads (and any conv decoder) take as NCHW.
+        fmt = getattr(encoder, "output_fmt", "NCHW")
+        self.channels_last_features = str(getattr(fmt, "value", fmt)).upper() == "NHWC"
         mean, std = normalization(encoder)
         # Not persistent: they follow from the architecture, and keeping them out of
         # the state dict keeps checkpoints equal to encoder + head weights.
@@ -87,6 +91,8 @@ class DepthNet(nn.Module):
             raise ValueError(f"DepthNet expects RGB images (B, 3, H, W) in [0, 1], got shape {tuple(image01.shape)}")
         x = (image01 - self.mean.to(image01.dtype)) / self.std.to(image01.dtype)
         features = self.encoder(x)
+        if self.channels_last_features:
+            features = [f.permute(0, 3, 1, 2) for f in features]
         size = self.output_size(*image01.shape[-2:])
         out = self.head(list(features), size)
         if out.ndim != 4 or out.shape[1] != 1 or tuple(out.shape[-2:]) != size:
