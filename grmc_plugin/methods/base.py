@@ -121,9 +121,38 @@ class PretrainMethod(pl.LightningModule):
         """The encoder that is exported and initializes the depth network."""
         return self.backbone
 
+    # What a caller (``grmc pretrain``, ``grmc benchmark``) needs to know about a
+    # method without building it lives here, so no caller keeps a list of names.
+
     #: False for initializations that need no training (``random``, ``imagenet``):
     #: ``grmc pretrain`` then exports the encoder without running the Trainer.
     requires_training: bool = True
+
+    #: True for MoCo-style methods (:class:`~grmc_plugin.methods.moco_base.MoCoBase`): they keep a
+    #: queue of ``queue_size`` negatives and take ``key_momentum``, ``bn_splits`` and ``proj_batch_norm``.
+    uses_queue: bool = False
+
+    @classmethod
+    def dataset_arguments(cls, num_images: int) -> dict[str, Any]:
+        """Constructor arguments that follow the size of the unlabeled set (none by default).
+
+            >>> PretrainMethod.dataset_arguments(100)
+            {}
+        """
+        return {}
+
+    @classmethod
+    def depth_encoder(cls, weights: str | None = None) -> str | None:
+        """The depth fine-tuner's ``encoder`` spec that builds this initialization without a pretraining run.
+
+        ``None`` for methods that must be pretrained and exported first
+        (``requires_training``), and for an initialization that needs a
+        ``weights`` file when none is given.
+
+            >>> PretrainMethod.depth_encoder() is None
+            True
+        """
+        return None
 
     def collate_fn(self) -> Callable[[list[Any]], Any]:
         """The DataLoader collate function that builds this method's batches from raw images."""

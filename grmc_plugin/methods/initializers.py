@@ -1,0 +1,211 @@
+"""``random`` and ``imagenet``: initializations exported as built, without training.
+
+``random`` is He et al. 2015's Kaiming-normal (fan_out, ReLU) init; ``imagenet``
+is timm's supervised ImageNet weights from a local file (never downloaded).
+Both still have a collate (:class:`RGBCollate`) so ``grmc pretrain`` can build
+its loader, and both name the depth fine-tuner's ``encoder`` spec that builds
+them directly (:meth:`~grmc_plugin.methods.base.PretrainMethod.depth_encoder`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+from typing import Any, Sequence
+
+import torch
+from torch import nn
+from torchvision.transforms import v2 as T
+
+from grmc_plugin.errors import ConfigError, EncoderLoadError
+from grmc_plugin.methods.base import PretrainMethod
+from grmc_plugin.registry import register_method
+from grmc_plugin.transforms import IMAGENET_MEAN, IMAGENET_STD, _first, _size2, _to_normalized_tensor, to_pil_rgb
+
+__all__ = ["RandomInit", "ImageNetInit", "RGBCollate", "load_timm_backbone"]
+
+
+class RGBCollate:
+    """Items -> one ``(B, 3, H, W)`` batch: resized to ``input_size``, ImageNet-normalized.
+
+    The batch format of the methods that do not train (``random``,
+    ``imagenet``): ``grmc pretrain`` still builds a loader for them, and it is
+    handy for feature extraction. ``None`` items are dropped.
+    """
+
+    def __init__(
+        self,
+        input_size: int | Sequence[int],
+        mean: Sequence[float] = IMAGENET_MEAN,
+        std: Sequence[float] = IMAGENET_STD,
+    ) -> None:
+        self.input_size = _size2(input_size)
+        self.mean, self.std = tuple(mean), tuple(std)
+        self._resize = T.Resize(self.input_size, antialias=True)
+
+    def __call__(self, batch: Sequence[Any]) -> torch.Tensor:
+        images = [
+            _to_normalized_tensor(self._resize(to_pil_rgb(_first(item))), self.mean, self.std)
+            for item in batch
+            if item is not None
+        ]
+        if not images:
+            raise ValueError("RGBCollate: every item of this batch was unreadable (None)")
+        return torch.stack(images)
+
+
+class _NoTraining:
+    """Mixin for initializations that are exported as built (``requires_training = False``)."""
+
+    requires_training = False
+
+    def collate_fn(self) -> RGBCollate:
+        return RGBCollate(self.input_size)  # type: ignore[attr-defined]
+
+    def training_step(self, batch: Any, batch_idx: int) -> torch.Tensor:
+        raise ConfigError(
+            f"method {self.method_name!r} needs no training (requires_training=False); "  # type: ignore[attr-defined]
+            "export it directly with model.export(path) or `grmc pretrain`"
+        )
+
+
+@register_method("random")
+class RandomInit(_NoTraining, PretrainMethod):
+    """He et al. 2015 initialization, exported without training (``requires_training = False``).
+
+    ``grmc_plugin.depth.he_init_`` is applied explicitly to the backbone:
+    Kaiming-normal ``fan_out``/ReLU for every conv and linear weight, zero
+    biases, unit/zero norm affines. timm's families otherwise initialize
+    differently (e.g. ResNet zero-inits the last BN of each block,
+    EfficientNet divides a depthwise conv's fan-out by its groups), so "random"
+    means the same for every architecture, and the same as the depth
+    fine-tuner's ``encoder: random``. The draw follows torch's seed
+    (``trainer.seed`` in ``grmc pretrain``).
+
+    Example::
+
+        >>> model = RandomInit(arch="resnet18")
+        >>> model.requires_training, float(model.backbone.layer1[0].bn2.weight.detach().min())
+        (False, 1.0)
+    """
+
+    @classmethod
+    def depth_encoder(cls, weights: str | None = None) -> str:
+        """``"random"``: the depth fine-tuner applies the same He init itself (``weights`` is ignored)."""
+        return "random"
+
+    def __init__(self, **base: Any) -> None:
+        if base.get("backbone_weights"):
+            raise ConfigError("method 'random' starts from He initialization: remove model.backbone_weights")
+        super().__init__(**base)
+        from grmc_plugin.depth import he_init_
+
+        he_init_(self.backbone)
+
+    def export_metadata(self) -> dict[str, Any]:
+        meta = super().export_metadata()
+        meta["init"] = "kaiming_normal(fan_out, relu)"
+        return meta
+
+
+def load_timm_backbone(arch: str, weights: str | Path | None) -> nn.Module:
+    """``timm.create_model(arch, num_classes=0)`` with weights from a local timm file, checked.
+
+    The file is a timm state dict (``.safetensors``, or a ``.pth``/``.bin``
+    that ``torch.load(weights_only=True)`` reads), with or without its
+    classifier. Nothing is downloaded. Any encoder tensor that is missing
+    from, or extra in, the file is an :class:`EncoderLoadError` (timm only
+    logs these when it drops the classifier).
+    """
+    if not weights:
+        raise ConfigError(
+            "method 'imagenet' needs model.backbone_weights: the path of a local timm weights file for "
+            f"{arch!r} (e.g. model.safetensors from the timm/{arch} Hugging Face repo); nothing is downloaded"
+        )
+    path = Path(weights).expanduser()
+    if not path.is_file():
+        raise ConfigError(f"model.backbone_weights: {path} does not exist (a local timm weights file for {arch!r})")
+    from grmc_plugin.depth import _timm_load_log
+
+    # source=None: never let a hub source in timm's pretrained_cfg win over the file.
+    overlay = {"file": str(path), "source": None}
+    try:
+        with _timm_load_log() as log:
+            model = _timm_create(arch, overlay)
+    except Exception as exc:  # torch/timm/safetensors raise RuntimeError, KeyError, SafetensorError ...
+        first = str(exc).strip().splitlines()[0][:300] if str(exc).strip() else ""
+        raise EncoderLoadError(
+            f"{path}: cannot load {arch!r} weights from this file ({type(exc).__name__}: {first})"
+        ) from None
+    for msg in log.messages:
+        for tag in ("Missing keys", "Unexpected keys"):
+            if msg.startswith(tag):
+                keys = msg[msg.find("(") + 1 : msg.find(")")].split(", ")
+                raise EncoderLoadError(
+                    f"{path}: not a timm {arch!r} state dict: {len(keys)} {tag.split()[0].lower()} encoder tensors "
+                    f"(e.g. {keys[:3]})"
+                )
+    return model
+
+
+def _timm_create(arch: str, overlay: dict[str, Any]) -> nn.Module:
+    import timm
+
+    return timm.create_model(arch, pretrained=True, num_classes=0, pretrained_cfg_overlay=overlay)
+
+
+def _sha256(path: Path) -> str | None:
+    try:
+        digest = hashlib.sha256()
+        with open(path, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                digest.update(block)
+        return digest.hexdigest()
+    except OSError:
+        return None
+
+
+@register_method("imagenet")
+class ImageNetInit(_NoTraining, PretrainMethod):
+    """timm's supervised ImageNet weights from a local file, exported without training.
+
+    ``backbone_weights`` (the base's argument) is required: a timm state dict
+    for ``arch`` on disk (see :func:`load_timm_backbone`); a missing file is a
+    :class:`ConfigError`, a file for another architecture an
+    :class:`EncoderLoadError`. The export's metadata records the file and its
+    SHA-256.
+
+    Example::
+
+        >>> ImageNetInit(arch="resnet18")  # doctest: +IGNORE_EXCEPTION_DETAIL
+        Traceback (most recent call last):
+        grmc_plugin.errors.ConfigError: method 'imagenet' needs model.backbone_weights ...
+    """
+
+    @classmethod
+    def depth_encoder(cls, weights: str | None = None) -> str | None:
+        """``"imagenet:<weights>"``, or ``None`` without a weights file.
+
+            >>> ImageNetInit.depth_encoder("w.safetensors"), ImageNetInit.depth_encoder(None)
+            ('imagenet:w.safetensors', None)
+        """
+        from grmc_plugin.depth import IMAGENET_PREFIX
+
+        return f"{IMAGENET_PREFIX}{weights}" if weights else None
+
+    def __init__(self, **base: Any) -> None:
+        if not base.get("backbone_weights"):
+            load_timm_backbone(base.get("arch", "resnet50"), None)  # raises the ConfigError
+        super().__init__(**base)
+
+    @staticmethod
+    def build_backbone(arch: str, weights: str | None = None) -> nn.Module:
+        return load_timm_backbone(arch, weights)
+
+    def export_metadata(self) -> dict[str, Any]:
+        meta = super().export_metadata()
+        path = Path(self.hparams.backbone_weights).expanduser()
+        meta["init"] = "imagenet"
+        meta["weights_file"] = str(path)
+        meta["weights_sha256"] = _sha256(path)
+        return meta
