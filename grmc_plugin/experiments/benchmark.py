@@ -41,7 +41,6 @@ from grmc_plugin.experiments.cells import (
 )
 from grmc_plugin.experiments.efficiency import _fraction_key
 from grmc_plugin.experiments.paper import (
-    _NO_TRAINING,
     HEADS,
     LABEL_FRACTIONS,
     SHIFT_DESCRIPTION,
@@ -53,6 +52,7 @@ from grmc_plugin.experiments.paper import (
 )
 from grmc_plugin.experiments.tables import benchmark_markdown
 from grmc_plugin.io import atomic_write, atomic_write_json
+from grmc_plugin.registry import get_method
 
 __all__ = ["BenchmarkSettings", "run_benchmark"]
 
@@ -220,7 +220,7 @@ class BenchmarkSettings:
                 raise ConfigError(f"{flag} {path}: no such file or directory")
         if self.nyu_test and not self.nyu:
             raise ConfigError("--nyu-test needs --nyu (the NYU training data to fine-tune on)")
-        if {"grmc", "moco"} & set(self.methods) and self.queue_size and self.pretrain_batch_size and (
+        if any(get_method(m).uses_queue for m in self.methods) and self.queue_size and self.pretrain_batch_size and (
                 self.queue_size % self.pretrain_batch_size):
             raise ConfigError(f"--queue-size ({self.queue_size}) must be a multiple of the pretraining batch "
                               f"({self.pretrain_batch_size})")
@@ -251,9 +251,10 @@ class BenchmarkSettings:
 # ======================================================================================
 def _pretrain_config(s: BenchmarkSettings, method: str, arch: str, seed: int, run_dir: Path,
                      data_path: str | None, num_unlabeled: int | None) -> dict:
+    cls = get_method(method)
     model: dict[str, Any] = {"arch": arch, "batch_size": s.pretrain_batch_size}
     model["input_size"] = list(s.input_size) if s.input_size is not None else [480, 640]
-    if method in ("grmc", "moco"):
+    if cls.uses_queue:
         model.update(queue_size=s.queue_size, key_momentum=s.key_momentum)
         if s.bn_splits:
             model["bn_splits"] = int(s.bn_splits)
@@ -261,8 +262,8 @@ def _pretrain_config(s: BenchmarkSettings, method: str, arch: str, seed: int, ru
             model["proj_batch_norm"] = bool(s.proj_batch_norm)
     if s.pretrain_lr_schedule:
         model["lr_schedule"] = s.pretrain_lr_schedule
-    if method == "exemplar" and num_unlabeled is not None:
-        model["num_exemplars"] = int(min(8000, num_unlabeled))
+    if num_unlabeled is not None:
+        model.update(cls.dataset_arguments(int(num_unlabeled)))
     trainer: dict[str, Any] = {"run_dir": str(run_dir), "seed": int(seed), "device": s.device, "progress_bar": False}
     if s.pretrain_steps:
         steps, every = _steps_multiple(s.pretrain_steps, s.checkpoint_every)
@@ -343,7 +344,7 @@ def _plan(s: BenchmarkSettings) -> _Plan:
                         continue  # the 100 % point is Table 1's cell
                     ft_cells.append(dict(head="densedepth", method=method, fraction=fraction, seed=seed, tables=[2]))
     archs = {head: _arch_for(head, s.arch) for head in s.heads}
-    pre_methods = sorted({c["method"] for c in ft_cells if c["method"] not in _NO_TRAINING})
+    pre_methods = sorted({c["method"] for c in ft_cells if get_method(c["method"]).requires_training})
     if s.pretrain_seeds:
         pre_seeds = list(s.pretrain_seeds)
     else:
@@ -472,11 +473,10 @@ def _cell_encoder(run: _Run, encoders: Mapping[tuple[str, str, int], str], metho
                   seed: int) -> tuple[str | None, str]:
     """``(encoder, status)`` of a fine-tuning cell; ``encoder`` is ``None`` when the cell cannot run."""
     s = run.s
-    if method == "random":
-        return "random", "ok"
-    if method == "imagenet":
-        file = s.imagenet_file(arch)
-        return (f"imagenet:{file}", "ok") if file else (None, "not run (no --imagenet-weights)")
+    cls = get_method(method)
+    if not cls.requires_training:  # built by the depth fine-tuner itself (random, imagenet:<file>)
+        spec = cls.depth_encoder(s.imagenet_file(arch))
+        return (spec, "ok") if spec else (None, "not run (no --imagenet-weights)")
     encoder = encoders.get((method, arch, _pretrain_seed_for(s, run.plan, seed)))
     return (encoder, "ok") if encoder is not None else (None, "not run (pretraining failed)")
 

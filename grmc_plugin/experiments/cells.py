@@ -59,9 +59,9 @@ def paired_pretrain_seed(seeds: Sequence[int], pretrain_seeds: Sequence[int], se
 
 
 def _import_baselines() -> None:
-    # The baselines register themselves when their module is imported.
+    # The built-in methods register themselves when their package is imported.
     with contextlib.suppress(ImportError):
-        import grmc_plugin.methods.baselines  # noqa: F401
+        import grmc_plugin.methods  # noqa: F401
 
 
 def _all_metrics() -> tuple[str, ...]:

@@ -30,7 +30,6 @@ HEADS = ("densedepth", "fcrn")
 LABEL_FRACTIONS = (0.01, 0.03, 0.05, 0.10)
 ROW_METRICS = ("d1", "d2", "d3", "rel", "rms", "log10")
 ZERO_SHOT_METRICS = ("rel", "rms", "log10")
-_NO_TRAINING = ("random", "imagenet")  # initialisations built directly by the depth model
 _HEAD_TITLES = {"densedepth": "DenseDepth", "fcrn": "FCRN"}
 
 # The paper's numbers (NYU Depth v2 test, 654 images; Make3D Test134). Facts from
