@@ -10,22 +10,14 @@ import torch
 from safetensors.torch import save_file
 from torch.utils.data import DataLoader
 
-import grmc_plugin.methods.baselines  # noqa: F401  (runs the registrations)
 from grmc_plugin import GradMoCo, get_method, list_methods
 from grmc_plugin.config import PretrainConfig
 from grmc_plugin.depth import build_encoder
 from grmc_plugin.errors import CheckpointError, ConfigError, EncoderLoadError
 from grmc_plugin.export import read_export_metadata
+from grmc_plugin.methods import ExemplarCNN, ImageNetInit, MoCoBase, MoCoV2, RandomInit, RotNet
 from grmc_plugin.methods.base import method_arguments
-from grmc_plugin.methods.baselines import (
-    ExemplarCNN,
-    ImageNetInit,
-    MoCoV2,
-    RandomInit,
-    RotNet,
-    hsv_jitter,
-)
-from grmc_plugin.methods.grmc import MoCoBase
+from grmc_plugin.methods.exemplar import hsv_jitter
 from grmc_plugin.training import pretrain
 from helpers import ListDataset, cpu_trainer, loader_for, params, small_images
 
@@ -71,6 +63,40 @@ def test_every_baseline_is_registered_and_listed():
     for name, cls in CLASSES.items():
         assert name in names and get_method(name) is cls and cls.method_name == name
     assert {n for n, c in CLASSES.items() if c.requires_training} == {"moco", "rotation", "exemplar"}
+
+
+def test_the_old_baselines_module_still_exports_every_name():
+    import importlib
+    import sys
+
+    sys.modules.pop("grmc_plugin.methods.baselines", None)
+    with pytest.warns(DeprecationWarning, match="baselines is deprecated"):
+        old = importlib.import_module("grmc_plugin.methods.baselines")
+    from grmc_plugin.methods import exemplar, initializers, moco, rotation
+
+    for name in old.__all__:
+        new_home = next(m for m in (moco, rotation, exemplar, initializers) if hasattr(m, name))
+        assert getattr(old, name) is getattr(new_home, name), name
+    assert old.MoCoBase is MoCoBase and old._sha256 is initializers._sha256
+    from grmc_plugin.methods.grmc import MoCoBase as from_grmc
+
+    assert from_grmc is MoCoBase
+
+
+def test_what_callers_need_to_know_is_on_the_method_classes(imagenet_file):
+    assert {n for n, c in CLASSES.items() if c.uses_queue} == {"moco"} and GradMoCo.uses_queue
+    # exemplar: one class per image, at most the default 8000
+    assert ExemplarCNN.dataset_arguments(16) == {"num_exemplars": 16}
+    assert ExemplarCNN.dataset_arguments(10**5) == {"num_exemplars": 8000} == {
+        "num_exemplars": method_arguments(ExemplarCNN)["num_exemplars"]}
+    assert all(CLASSES[n].dataset_arguments(16) == {} for n in ("moco", "rotation", "random", "imagenet"))
+    # the depth fine-tuner builds the untrained initializations itself
+    assert RandomInit.depth_encoder() == RandomInit.depth_encoder("w.pth") == "random"
+    assert ImageNetInit.depth_encoder(str(imagenet_file[0])) == f"imagenet:{imagenet_file[0]}"
+    assert ImageNetInit.depth_encoder(None) is None
+    assert all(CLASSES[n].depth_encoder("w.pth") is None for n in ("moco", "rotation", "exemplar"))
+    build_encoder(RandomInit.depth_encoder(), "resnet18")
+    build_encoder(ImageNetInit.depth_encoder(str(imagenet_file[0])), "resnet18")
 
 
 @pytest.mark.parametrize("name", sorted(CLASSES))
@@ -156,6 +182,21 @@ def test_moco_key_is_a_second_augmented_view(photos):
     assert all(torch.equal(a, b) for a, b in zip(*views))
     plain = tiny("moco", input_size=(32, 48), keep_aspect=False)
     assert plain.pair_transform.transform.transforms[0].transform.transforms[0].ratio == pytest.approx((3 / 4, 4 / 3))
+
+
+def test_moco_forward_and_lightly_batch_layout():
+    # forward is the query embedding; lightly's ((query, key), targets, filenames)
+    # batch gives exactly the loss of the native (query, key) batch.
+    torch.manual_seed(3)
+    query, key = torch.randn(4, 3, 32, 32), torch.randn(4, 3, 32, 32)
+    losses = []
+    for batch in ((query, key), ([query, key], torch.zeros(4, dtype=torch.long), [f"{i}.png" for i in range(4)])):
+        torch.manual_seed(0)
+        model = tiny("moco")
+        assert model(query).shape == (4, 16)
+        torch.manual_seed(1)
+        losses.append(model.training_step(batch, 0))
+    assert torch.equal(losses[0], losses[1]) and torch.isfinite(losses[0])
 
 
 def test_moco_augmentation_defaults_are_lightlys_mocov2():

@@ -197,3 +197,34 @@ def test_projection_head_batch_norm_centres_the_batch_of_query_embeddings(photos
     cpu_trainer(max_steps=2).fit(with_bn, loader_for(with_bn, small_images(photos, n=16)))
     with pytest.raises(ConfigError, match="proj_batch_norm"):
         tiny_model(proj_batch_norm="yes")
+
+
+def test_forward_is_the_query_embedding():
+    model = tiny_model().eval()
+    x = torch.randn(4, 3, 32, 32)
+    out = model(x)
+    assert out.shape == (4, 16)  # proj_out_dim
+    torch.testing.assert_close(out, model.projection_head(model.backbone(x)), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("views", [tuple, list])
+def test_lightly_batch_layout_gives_the_native_loss(views):
+    # lightly's LightlyDataset + two-view transform yield ((query, key), targets, filenames)
+    torch.manual_seed(3)
+    query, key = torch.randn(4, 3, 32, 32), torch.rand(4, 3, 32, 32)
+    lightly_batch = (views([query, key]), torch.zeros(4, dtype=torch.long), [f"{i}.png" for i in range(4)])
+    losses, queues = [], []
+    for batch in ((query, key), lightly_batch):
+        torch.manual_seed(0)
+        model = tiny_model()
+        torch.manual_seed(1)  # shuffle-BN's permutation
+        losses.append(model.training_step(batch, 0))
+        queues.append(model.queue.clone())
+    assert torch.isfinite(losses[0]) and torch.equal(losses[0], losses[1])
+    assert torch.equal(queues[0], queues[1])
+
+
+def test_a_batch_of_three_views_is_refused():
+    x = torch.randn(4, 3, 32, 32)
+    with pytest.raises(ValueError, match="exactly two views"):
+        tiny_model().training_step(([x, x, x], torch.zeros(4), ["a"] * 4), 0)
