@@ -260,9 +260,14 @@ def create_encoder(path: str | os.PathLike, arch: str | None = None, **timm_kwar
         raise EncoderLoadError(f"{path}: encoder was exported for architecture {exported!r}, not {arch!r}")
     weights, _, _ = _resolve(path)
     timm_kwargs.setdefault("num_classes", 0)
-    return timm.create_model(
-        arch or exported, pretrained=True, pretrained_cfg_overlay=timm_overlay(weights), **timm_kwargs
-    )
+    from grmc_plugin.depth.encoders import load_timm_weights
+
+    # checked like every other weights file; for features_only the tensors the
+    # features model does not use are dropped quietly (no timm "Unexpected keys")
+    features_only = bool(timm_kwargs.pop("features_only", False))
+    if features_only:
+        timm_kwargs.pop("num_classes")
+    return load_timm_weights(arch or exported, weights, features_only=features_only, **timm_kwargs)
 
 
 def timm_overlay(path: str | os.PathLike) -> dict[str, Any]:

@@ -123,3 +123,22 @@ def test_bad_exports(tmp_path):
     wrapped = torch.nn.Sequential(timm.create_model("resnet18", num_classes=0))
     with pytest.raises(ValueError, match="not a headless timm 'resnet18'"):
         export_encoder(wrapped, tmp_path / "x.safetensors", arch="resnet18")
+
+
+@pytest.mark.parametrize("arch", ["efficientnet_b0", "mobilenetv3_small_100"])
+def test_features_encoder_from_an_export_loads_quietly_and_exactly(arch, tmp_path, caplog):
+    # Their features models have no conv_head / bn2: those tensors are dropped before
+    # loading, so timm's "Unexpected keys" warning never reaches the user.
+    import logging
+
+    from grmc_plugin.depth import build_encoder
+
+    src = timm.create_model(arch, num_classes=0)
+    torch.nn.init.normal_(next(iter(src.parameters())))  # not timm's default init: the copy must be real
+    export_encoder(src, tmp_path / "enc.safetensors", arch=arch)
+    with caplog.at_level(logging.INFO, logger="timm"):
+        encoder, resolved, info = build_encoder(str(tmp_path / "enc.safetensors"))
+    assert resolved == arch and not [r for r in caplog.records if "Unexpected" in r.getMessage()]
+    own = src.state_dict()
+    feats = encoder.state_dict()
+    assert feats and all(torch.equal(v, own[k]) for k, v in feats.items())

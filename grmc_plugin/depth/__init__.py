@@ -30,7 +30,7 @@ Example::
 
 from __future__ import annotations
 
-from grmc_plugin.depth.encoders import IMAGENET_PREFIX, _timm_load_log, build_encoder, he_init_, load_timm_weights
+from grmc_plugin.depth.encoders import IMAGENET_PREFIX, build_encoder, he_init_, load_timm_weights
 from grmc_plugin.depth.heads import (
     DEFAULT_ARCH,
     DEFAULT_LOSS,

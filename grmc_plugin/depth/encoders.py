@@ -15,11 +15,9 @@ file is read into a model; a file that does not fill the backbone is an
 
 from __future__ import annotations
 
-import logging
 import os
-from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import timm
 import torch
@@ -150,33 +148,35 @@ def load_timm_weights(model_or_arch: nn.Module | str, file: str | os.PathLike, *
     _load_checked(model, _read_timm_state(path, arch), path, arch)
     if not features_only:
         return model
-    # The file is now known to fill the backbone; timm builds its features
-    # wrapper from it (source=None: never let a hub source win over the file).
+    return _features_from(model, arch, path, create_kwargs)
+
+
+def _features_from(model: nn.Module, arch: str, path: Path, create_kwargs: dict[str, Any]) -> nn.Module:
+    """timm's ``features_only`` model of ``arch`` with the (checked) weights of ``model``.
+
+    Feature models keep a subset of the backbone's tensors under names timm
+    derives from the original ones (``model.`` prefixed, or the leading module
+    path flattened: ``stem.0`` -> ``stem_0``). Mapping them here and loading
+    strictly drops what the features model does not use (EfficientNet's
+    ``conv_head`` / ``bn2``) without timm's "Unexpected keys" warning.
+    """
+    features = timm.create_model(arch, pretrained=False, features_only=True, **create_kwargs)
+    source = model.state_dict()
+    by_name: dict[str, str] = {}
+    for key in source:
+        parts = key.split(".")
+        by_name.setdefault(key, key)
+        by_name.setdefault("model." + key, key)
+        for j in range(2, min(len(parts), 4)):
+            by_name.setdefault("_".join(parts[:j]) + "." + ".".join(parts[j:]), key)
+    wanted = features.state_dict()
+    if all(k in by_name and source[by_name[k]].shape == v.shape for k, v in wanted.items()):
+        features.load_state_dict({k: source[by_name[k]] for k in wanted}, strict=True)
+        return features
+    # A wrapper whose names this mapping does not know: let timm build it from the
+    # file (already checked above); source=None: never let a hub source win.
     overlay = {"file": str(path), "source": None}
     return timm.create_model(arch, pretrained=True, features_only=True, pretrained_cfg_overlay=overlay, **create_kwargs)
-
-
-@contextmanager
-def _timm_load_log() -> Iterator[Any]:
-    """Deprecated: records timm's load log; kept only until ``methods`` use :func:`load_timm_weights`."""
-
-    class _Record(logging.Handler):
-        def __init__(self) -> None:
-            super().__init__(level=logging.INFO)
-            self.messages: list[str] = []
-
-        def emit(self, record: logging.LogRecord) -> None:
-            self.messages.append(record.getMessage())
-
-    logger = logging.getLogger("timm.models._builder")
-    handler, old_level = _Record(), logger.level
-    logger.addHandler(handler)
-    logger.setLevel(logging.INFO)
-    try:
-        yield handler
-    finally:
-        logger.removeHandler(handler)
-        logger.setLevel(old_level)
 
 
 # --------------------------------------------------------------------------------------

@@ -113,7 +113,10 @@ class PretrainMethod(pl.LightningModule):
             path = Path(weights)
             if not path.is_file():
                 raise ConfigError(f"backbone_weights: {path} does not exist")
-            return timm.create_model(arch, pretrained=True, num_classes=0, pretrained_cfg_overlay={"file": str(path)})
+            from grmc_plugin.depth.encoders import load_timm_weights
+
+            # checked: an incomplete or foreign file is an EncoderLoadError, never a silent partial start
+            return load_timm_weights(arch, path, num_classes=0)
         return timm.create_model(arch, pretrained=False, num_classes=0)
 
     @property

@@ -33,7 +33,6 @@ from grmc_plugin.methods.initializers import (  # noqa: F401
     RGBCollate,
     _NoTraining,
     _sha256,
-    _timm_create,
     load_timm_backbone,
 )
 from grmc_plugin.methods.moco import MoCoV2, MoCoV2PairTransform, ViewPairCollate, _crops_following_aspect  # noqa: F401

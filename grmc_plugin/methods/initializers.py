@@ -114,8 +114,8 @@ def load_timm_backbone(arch: str, weights: str | Path | None) -> nn.Module:
     The file is a timm state dict (``.safetensors``, or a ``.pth``/``.bin``
     that ``torch.load(weights_only=True)`` reads), with or without its
     classifier. Nothing is downloaded. Any encoder tensor that is missing
-    from, or extra in, the file is an :class:`EncoderLoadError` (timm only
-    logs these when it drops the classifier).
+    from, or extra in, the file is an :class:`EncoderLoadError`
+    (:func:`grmc_plugin.depth.encoders.load_timm_weights`).
     """
     if not weights:
         raise ConfigError(
@@ -125,33 +125,9 @@ def load_timm_backbone(arch: str, weights: str | Path | None) -> nn.Module:
     path = Path(weights).expanduser()
     if not path.is_file():
         raise ConfigError(f"model.backbone_weights: {path} does not exist (a local timm weights file for {arch!r})")
-    from grmc_plugin.depth import _timm_load_log
+    from grmc_plugin.depth.encoders import load_timm_weights
 
-    # source=None: never let a hub source in timm's pretrained_cfg win over the file.
-    overlay = {"file": str(path), "source": None}
-    try:
-        with _timm_load_log() as log:
-            model = _timm_create(arch, overlay)
-    except Exception as exc:  # torch/timm/safetensors raise RuntimeError, KeyError, SafetensorError ...
-        first = str(exc).strip().splitlines()[0][:300] if str(exc).strip() else ""
-        raise EncoderLoadError(
-            f"{path}: cannot load {arch!r} weights from this file ({type(exc).__name__}: {first})"
-        ) from None
-    for msg in log.messages:
-        for tag in ("Missing keys", "Unexpected keys"):
-            if msg.startswith(tag):
-                keys = msg[msg.find("(") + 1 : msg.find(")")].split(", ")
-                raise EncoderLoadError(
-                    f"{path}: not a timm {arch!r} state dict: {len(keys)} {tag.split()[0].lower()} encoder tensors "
-                    f"(e.g. {keys[:3]})"
-                )
-    return model
-
-
-def _timm_create(arch: str, overlay: dict[str, Any]) -> nn.Module:
-    import timm
-
-    return timm.create_model(arch, pretrained=True, num_classes=0, pretrained_cfg_overlay=overlay)
+    return load_timm_weights(arch, path, num_classes=0)
 
 
 def _sha256(path: Path) -> str | None:
