@@ -30,7 +30,6 @@ from grmc_plugin.experiments.cells import (
     _import_baselines,
     _pretrain_cell,
     _progress_bar,
-    _shared,
     _steps_multiple,
     _synthetic,
     _synthetic_evaluator,
@@ -529,9 +528,9 @@ _CSV_COLUMNS = ("table", "head", "arch", "method", "label_fraction", "num_labele
 
 
 def _write_benchmark_outputs(out: Path, rows: list[dict], markdown: str, s: BenchmarkSettings) -> dict[str, str]:
-    md = _shared(atomic_write(out / "results.md", lambda p: p.write_text(markdown, encoding="utf-8")))
+    md = atomic_write(out / "results.md", lambda p: p.write_text(markdown, encoding="utf-8"))
     csv_path = _write_csv(out / "results.csv", rows, _CSV_COLUMNS)
     settings = {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(s).items()}
     settings["imagenet_weights"] = s.imagenet_files()
-    js = _shared(atomic_write_json(out / "results.json", {"settings": settings, "preset": s.preset, "rows": rows}))
+    js = atomic_write_json(out / "results.json", {"settings": settings, "preset": s.preset, "rows": rows})
     return {"markdown": str(md), "csv": str(csv_path), "json": str(js)}

@@ -370,14 +370,5 @@ def _advance(progress: Any, n: int = 1) -> None:
         progress.update(n)
 
 
-def _shared(path: Path) -> Path:
-    """Make a results file readable like any other file (atomic writes create it 0600)."""
-    umask = os.umask(0o022)
-    os.umask(umask)
-    with contextlib.suppress(OSError):
-        os.chmod(path, 0o666 & ~umask)
-    return Path(path)
-
-
 def _write_csv(path: Path, rows: Sequence[Mapping[str, Any]], columns: Sequence[str]) -> Path:
-    return _shared(write_csv(path, rows, columns))
+    return write_csv(path, rows, columns)

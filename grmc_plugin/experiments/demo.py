@@ -31,7 +31,6 @@ from grmc_plugin.experiments.cells import (
     _pretrain_cell,
     _progress_bar,
     _quiet_lightning,
-    _shared,
     _steps_multiple,
     _synthetic,
     _synthetic_evaluator,
@@ -44,6 +43,7 @@ from grmc_plugin.experiments.efficiency import _fmt, _pct, label_efficiency
 from grmc_plugin.experiments.stats import paired_difference
 from grmc_plugin.experiments.paper import ROW_METRICS, VALIDATION_SPLIT
 from grmc_plugin.io import atomic_write_json
+from grmc_plugin.registry import get_method
 
 __all__ = ["DemoSettings", "run_demo", "demo_table", "demo_verdict"]
 
@@ -227,8 +227,8 @@ def run_demo(settings: DemoSettings | None = None) -> dict[str, Any]:
     index = _write_demo_index(report, s, table, figures, notes)
     _write_csv(report / "results.csv", results,
                ("protocol", "method", "labels", "fraction", "seed", "pretrain_seed", *_all_metrics(), "run_dir"))
-    _shared(atomic_write_json(report / "results.json", {"settings": _jsonable(dataclasses.asdict(s)),
-                                                        "results": results, "verdict": verdict, "timing": timing}))
+    atomic_write_json(report / "results.json", {"settings": _jsonable(dataclasses.asdict(s)),
+                                                "results": results, "verdict": verdict, "timing": timing})
     return {"table": table, "verdict": verdict, "timing": timing, "results": results, "figures": figures,
             "index": str(index), "report_dir": str(report), "trained": cells.trained, "skipped": cells.skipped}
 
@@ -303,7 +303,8 @@ def _demo_finetune(s: DemoSettings, cells: _Cells, out: Path, runs: Sequence[tup
         cells.note(f"{protocol} {method}, {labels} labels, seed {seed}")
         run_dir = out / protocol / method / f"labels{labels}" / f"seed{seed}"
         pretrain_seed = s.pretrain_seed_for(seed)
-        encoder = "random" if method == "random" else encoders[method, pretrain_seed]
+        direct = get_method(method).depth_encoder()  # "random": no pretraining run to start from
+        encoder = direct if direct is not None else encoders[method, pretrain_seed]
         cfg = _finetune_config(s, protocol, encoder, labels, seed, run_dir)
         # the report's figures use the first seed at the smallest budget
         keep = s.keep_checkpoints == "all" or (seed == s.seeds[0] and labels == s.labels[0])
@@ -311,7 +312,7 @@ def _demo_finetune(s: DemoSettings, cells: _Cells, out: Path, runs: Sequence[tup
                                train_sets=train_sets)
         metrics = state["evals"]["eval"]
         results.append(dict(protocol=protocol, method=method, labels=labels, fraction=labels / s.train_images,
-                            seed=seed, pretrain_seed=None if method == "random" else pretrain_seed,
+                            seed=seed, pretrain_seed=None if direct is not None else pretrain_seed,
                             run_dir=str(run_dir), **{k: metrics.get(k) for k in _all_metrics()}))
         _advance(cells.progress)
     return results
