@@ -8,7 +8,7 @@ attribute named ``gradient_field`` would shadow the ``grmc_plugin.gradient_field
 module.
 """
 
-__version__ = "0.1.0"
+from grmc_plugin._version import __version__
 
 from grmc_plugin.registry import get_method, list_methods, register_method
 from grmc_plugin.methods import ExemplarCNN, GradMoCo, GradientFieldMoCo, ImageNetInit, MoCoV2, PretrainMethod, RandomInit, RotNet

@@ -430,7 +430,7 @@ def add_demo_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from grmc_plugin import __version__
+    from grmc_plugin._version import __version__
 
     parser = argparse.ArgumentParser(prog="grmc", description="Gradient-field momentum contrast for timm encoders.")
     parser.add_argument("--version", action="version", version=f"grmc_plugin {__version__}")

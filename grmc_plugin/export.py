@@ -60,7 +60,7 @@ HF_CONFIG = "config.json"
 
 
 def _version() -> str:
-    from grmc_plugin import __version__
+    from grmc_plugin._version import __version__
 
     return __version__
 

@@ -277,7 +277,7 @@ def environment(seed: int) -> dict[str, Any]:
     import numpy
     import timm
 
-    from grmc_plugin import __version__
+    from grmc_plugin._version import __version__
 
     return {
         "grmc_plugin": __version__,

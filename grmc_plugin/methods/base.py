@@ -199,7 +199,7 @@ class PretrainMethod(pl.LightningModule):
 
     # ---------------------------------------------------------------- metadata
     def export_metadata(self) -> dict[str, Any]:
-        from grmc_plugin import __version__
+        from grmc_plugin._version import __version__
 
         hp = {k: (list(v) if isinstance(v, tuple) else v) for k, v in dict(self.hparams).items()}
         meta: dict[str, Any] = {
@@ -224,7 +224,7 @@ class PretrainMethod(pl.LightningModule):
         return export_encoder(self.query_encoder, path, arch=self.arch, metadata=meta)
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        from grmc_plugin import __version__
+        from grmc_plugin._version import __version__
 
         checkpoint["grmc"] = {"method": self.method_name, "plugin_version": __version__, "arch": self.arch}
 
