@@ -17,8 +17,12 @@ falls back to a default.
 
 from __future__ import annotations
 
+import collections.abc
 import dataclasses
 import inspect
+import os
+import types
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
@@ -148,12 +152,92 @@ def _nonneg_int(name: str, value: Any) -> None:
         raise ConfigError(f"{name} must be an integer >= 0, got {value!r}")
 
 
+# --------------------------------------------------------------------------------------
+# argument types: every key is checked against its annotation before anything is built
+# --------------------------------------------------------------------------------------
+def argument_types(target: Any) -> dict[str, Any]:
+    """Annotations of a dataclass's fields, or of ``__init__`` along a class's MRO."""
+    if dataclasses.is_dataclass(target):
+        return _hints(target)
+    out: dict[str, Any] = {}
+    for klass in reversed(getattr(target, "__mro__", (target,))):
+        if klass is not object:
+            out.update({k: v for k, v in _hints(getattr(klass, "__init__", None)).items() if k != "return"})
+    return out
+
+
+def _hints(obj: Any) -> dict[str, Any]:
+    try:
+        return typing.get_type_hints(obj) if obj is not None else {}
+    except Exception:  # an annotation that cannot be evaluated: the constructor checks instead
+        return {}
+
+
+def check_types(values: Mapping[str, Any], types_: Mapping[str, Any], section: str, source: str) -> None:
+    """A one-line :class:`ConfigError` for the first value whose type does not fit its annotation.
+
+        >>> check_types({"lr": "abc"}, {"lr": float}, "model", "command line")
+        Traceback (most recent call last):
+        ...
+        grmc_plugin.errors.ConfigError: command line: model.lr must be a number, got 'abc'
+    """
+    for key, value in values.items():
+        hint = types_.get(key)
+        if hint is not None and not _matches(value, hint):
+            raise ConfigError(f"{source}: {section}.{key} must be {_describe(hint)}, got {value!r}")
+
+
+def _matches(value: Any, hint: Any) -> bool:
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if hint is Any or hint is object:
+        return True
+    if origin in (typing.Union, types.UnionType):
+        return any(_matches(value, a) for a in args)
+    if hint is type(None):
+        return value is None
+    if hint is bool:
+        return isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if hint is str:
+        return isinstance(value, str)
+    if origin is typing.Literal:
+        return value in args
+    if origin in (list, tuple, collections.abc.Sequence):
+        if not isinstance(value, (list, tuple)):
+            return False
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            return len(value) == len(args) and all(_matches(v, a) for v, a in zip(value, args))
+        return all(_matches(v, args[0]) for v in value) if args else True
+    if origin in (dict, collections.abc.Mapping):
+        return isinstance(value, dict)
+    if isinstance(hint, type) and hint.__module__ in ("os", "pathlib"):  # os.PathLike, Path: a path string
+        return isinstance(value, (str, os.PathLike))
+    return True  # anything else: the constructor decides
+
+
+def _describe(hint: Any) -> str:
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_describe(a) for a in args)
+    if origin is typing.Literal:
+        return "one of " + ", ".join(repr(a) for a in args)
+    if origin in (list, tuple, collections.abc.Sequence):
+        plural = {int: "integers", float: "numbers", str: "strings", bool: "true/false values"}
+        return f"a list of {plural.get(args[0], _describe(args[0])) if args else 'values'}"
+    names = {bool: "true or false", int: "an integer", float: "a number", str: "a string", type(None): "null"}
+    return names.get(hint, getattr(hint, "__name__", str(hint)))
+
+
 def _build_dataclass(cls: type, values: Mapping[str, Any] | None, section: str, source: str) -> Any:
     values = dict(values or {})
     names = [f.name for f in dataclasses.fields(cls)]
     unknown = sorted(set(values) - set(names))
     if unknown:
         raise ConfigError(f"{source}: unknown key(s) {unknown} in '{section}'; valid keys: {', '.join(names)}")
+    check_types(values, argument_types(cls), section, source)
     obj = cls(**values)
     obj.validate()
     return obj
@@ -243,6 +327,7 @@ class PretrainConfig:
             raise ConfigError(
                 f"{source}: unknown key(s) {bad} in 'model' for method {method!r}; valid keys: {', '.join(sorted(valid))}"
             )
+        check_types(model, argument_types(method_cls), "model", source)
         arch = model.get("arch")
         if arch is not None:
             import timm
@@ -393,6 +478,7 @@ class FinetuneConfig:
         bad = sorted(set(model) - set(valid))
         if bad:
             raise ConfigError(f"{source}: unknown key(s) {bad} in 'model'; valid keys: {', '.join(valid)}")
+        check_types(model, argument_types(DepthModel), "model", source)
         trainer = dict(FINETUNE_TRAINER_DEFAULTS)
         trainer.update(raw.get("trainer") or {})
         return cls(

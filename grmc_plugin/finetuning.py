@@ -83,6 +83,7 @@ def finetune(cfg: FinetuneConfig, resume: str | None = None, *, dataset: Any = N
     from grmc_plugin.depth import DepthModel
     from grmc_plugin.training import (
         RunStateCallback,
+        build_checked,
         build_trainer,
         fit_resuming,
         resolve_resume,
@@ -115,7 +116,7 @@ def finetune(cfg: FinetuneConfig, resume: str | None = None, *, dataset: Any = N
         drop_last=False,
     )
     val_loader = _validation_loader(cfg, val_dataset)
-    model = DepthModel(**cfg.model)
+    model = build_checked(DepthModel, cfg.model)
     trainer = build_trainer(cfg.trainer, run_dir, [RunStateCallback(sampler)])
     if trainer.is_global_zero:
         write_run_record(run_dir, cfg.to_dict(), cfg.trainer.seed)

@@ -252,6 +252,22 @@ def build_loggers(names: str | list[str], run_dir: Path) -> list[Any] | bool:
     return out
 
 
+def build_checked(cls: Any, kwargs: dict[str, Any]) -> Any:
+    """``cls(**kwargs)`` for a config's ``model`` section: a bad value is one line, never a traceback.
+
+    Our constructors raise :class:`ConfigError` naming the key; a ``ValueError``
+    or ``TypeError`` from a library they call (timm, lightly, torchvision) is
+    turned into one line naming the section.
+    """
+    try:
+        return cls(**kwargs)
+    except GrmcError:
+        raise
+    except (ValueError, TypeError) as exc:
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise ConfigError(f"model ({cls.__name__}): {first}") from None
+
+
 def write_run_record(run_dir: Path, config: dict[str, Any], seed: int) -> None:
     """Write ``config.yaml`` and ``environment.json``, keeping the ones a resumed run had.
 
@@ -346,7 +362,7 @@ def pretrain(cfg: PretrainConfig, resume: str | None = None) -> dict[str, Any]:
     run_dir = Path(cfg.trainer.run_dir)
     ckpt_path = resolve_resume(resume, run_dir)
     pl.seed_everything(cfg.trainer.seed, workers=True, verbose=False)
-    method = get_method(cfg.method)(**cfg.model)
+    method = build_checked(get_method(cfg.method), cfg.model)
     run_dir.mkdir(parents=True, exist_ok=True)
     bad_log = run_dir / "skipped_images.tsv"
     dataset = open_unlabeled(

@@ -246,6 +246,9 @@ class DepthModel(pl.LightningModule):
             raise ConfigError(f"need 0 < min_depth < max_depth, got min_depth={min_depth}, max_depth={max_depth}")
         if lr <= 0:
             raise ConfigError(f"lr must be positive, got {lr}")
+        if not isinstance(decoder_width, (int, float)) or isinstance(decoder_width, bool) or not 0 < decoder_width <= 8:
+            raise ConfigError(f"decoder_width (decoder channels / deepest encoder channels) must be in (0, 8], "
+                              f"got {decoder_width!r}")
         encoder = os.fspath(encoder)
         if arch is None and (encoder == "random" or encoder.startswith(IMAGENET_PREFIX)):
             arch = default_arch_for(head)  # before save_hyperparameters: the checkpoint records it

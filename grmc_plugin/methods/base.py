@@ -96,6 +96,10 @@ class PretrainMethod(pl.LightningModule):
             raise ConfigError(f"momentum must be in [0, 1), got {momentum!r}")
         if lr_schedule not in ("cosine", "step", "constant"):
             raise ConfigError(f"lr_schedule must be 'cosine', 'step' or 'constant', got {lr_schedule!r}")
+        if isinstance(lr_step_epochs, bool) or not isinstance(lr_step_epochs, int) or lr_step_epochs < 1:
+            raise ConfigError(f"lr_step_epochs must be a positive integer, got {lr_step_epochs!r}")
+        if not isinstance(lr_step_gamma, (int, float)) or not 0 < lr_step_gamma <= 1:
+            raise ConfigError(f"lr_step_gamma must be in (0, 1], got {lr_step_gamma!r}")
         self.arch = arch
         self.input_size = _input_size(input_size)
         self.batch_size = batch_size

@@ -24,7 +24,7 @@ import torch
 from grmc_plugin.errors import ConfigError
 from grmc_plugin.methods.moco_base import MoCoBase  # also importable from here, as before
 from grmc_plugin.registry import register_method
-from grmc_plugin.transforms import GradientFieldCollate, GradientFieldPairTransform
+from grmc_plugin.transforms import GradientFieldCollate, GradientFieldPairTransform, _check_prob, _check_range
 
 __all__ = ["MoCoBase", "GradMoCo", "GradientFieldMoCo"]
 
@@ -57,6 +57,14 @@ class GradMoCo(MoCoBase):
         super().__init__(**moco)
         if key_field not in ("loader", "device"):
             raise ConfigError(f"key_field must be 'loader' or 'device', got {key_field!r}")
+        # checked here, under their config names, before the transform sees them
+        _check_prob("hflip_prob", hflip_prob)
+        crop_scale = _check_range("crop_scale", crop_scale, 0.0, 1.0, positive=True)
+        for name, value in (("low", low), ("high", high)):
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not 0 <= value < float("inf"):
+                raise ConfigError(f"{name} (Canny threshold) must be a finite number >= 0, got {value!r}")
+        if low > high:
+            raise ConfigError(f"low ({low}) must not exceed high ({high}): they are Canny's hysteresis thresholds")
         self.pair_transform = GradientFieldPairTransform(
             input_size=self.input_size,
             scale=tuple(crop_scale),

@@ -193,6 +193,12 @@ class MoCoV2(MoCoBase):
         )
         for name, p in probabilities.items():
             _check_prob(name, p)
+        jitter = dict(cj_strength=cj_strength, cj_bright=cj_bright, cj_contrast=cj_contrast, cj_sat=cj_sat)
+        for name, value in jitter.items():
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not 0 <= value < float("inf"):
+                raise ConfigError(f"{name} (colour jitter) must be a finite number >= 0, got {value!r}")
+        if not isinstance(cj_hue, (int, float)) or isinstance(cj_hue, bool) or not 0 <= cj_hue <= 0.5:
+            raise ConfigError(f"cj_hue must be in [0, 0.5] (a fraction of the hue circle), got {cj_hue!r}")
         _check_range("sigmas", sigmas, 0.0, math.inf, positive=True)
         try:
             self.pair_transform = MoCoV2PairTransform(

@@ -127,6 +127,9 @@ class MoCoBase(PretrainMethod):
         if momentum_schedule not in ("constant", "cosine"):
             raise ConfigError(f"momentum_schedule must be 'constant' or 'cosine', got {momentum_schedule!r}")
         self.queue_size = queue_size
+        for name, dim in (("proj_hidden_dim", proj_hidden_dim), ("proj_out_dim", proj_out_dim)):
+            if isinstance(dim, bool) or not isinstance(dim, int) or dim < 1:
+                raise ConfigError(f"{name} must be a positive integer, got {dim!r}")
         if not isinstance(proj_batch_norm, bool):
             raise ConfigError(f"proj_batch_norm must be true or false, got {proj_batch_norm!r}")
         self.projection_head = MoCoProjectionHead(self.feature_dim, proj_hidden_dim, proj_out_dim,
