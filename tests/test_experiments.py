@@ -364,3 +364,26 @@ def test_demo_settings_are_validated():
         DemoSettings(queue_size=100, pretrain_batch_size=32).resolved()
     with pytest.raises(ConfigError, match="eval_split"):
         DemoSettings(eval_split="train").resolved()
+
+
+def test_every_nyu_table2_cell_trains_exactly_the_epochs_it_reports(tmp_path):
+    # Computed, not trained: the NYU preset's fine-tuning steps per label budget are epochs x
+    # ceil(labels / batch), not rounded up to a checkpoint interval (the 1 % cell used to run
+    # 4,000 steps, about 31.5 epochs, for its documented 20 epochs = 2,540 steps).
+    import math
+
+    from grmc_plugin.data.labels import num_labeled
+    from grmc_plugin.experiments.benchmark import _finetune_config
+
+    nyu = tmp_path / "nyu_data.zip"
+    nyu.write_bytes(b"")  # only its existence is checked while resolving the settings
+    s = ex.BenchmarkSettings(nyu=str(nyu)).resolved()
+    assert (s.finetune_epochs, s.finetune_batch_size, s.checkpoint_every) == (20, 4, 2000)
+    steps = {}
+    for fraction in s.label_fractions:
+        n = num_labeled(50688, fraction=fraction)
+        cfg = _finetune_config(s, "random", "densenet161", "densedepth", 0, tmp_path / "run", fraction, n)
+        steps[fraction] = cfg["trainer"]["max_steps"]
+        assert steps[fraction] == 20 * math.ceil(n / 4)
+        assert cfg["trainer"]["checkpoint_every_n_steps"] <= steps[fraction]
+    assert steps[0.01] == 2540

@@ -37,15 +37,14 @@ def _jsonable(obj: Any) -> Any:
 
 
 def _steps_multiple(steps: int, every: int) -> tuple[int, int]:
-    """``(max_steps, checkpoint_every)`` with the final step landing on a checkpoint.
+    """``(max_steps, checkpoint_every)``: exactly ``steps``, checkpointing every ``every`` (at most ``steps``).
 
-    Lightning's ModelCheckpoint does not save ``last.ckpt`` again at the end of
-    training once it saved one on a step interval, so a run whose length is
-    not a multiple of the interval would leave a stale checkpoint behind.
+    The run is never lengthened to a multiple of the interval (that made the
+    NYU 1 % cell train 4,000 steps for its 20 epochs of 2,540): ``last.ckpt``
+    holds the final step either way (``training.fit_resuming``).
     """
     steps = max(1, int(steps))
-    every = max(1, min(int(every), steps))
-    return int(math.ceil(steps / every) * every), every
+    return steps, max(1, min(int(every), steps))
 
 
 def paired_pretrain_seed(seeds: Sequence[int], pretrain_seeds: Sequence[int], seed: int) -> int:
