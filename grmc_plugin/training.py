@@ -344,15 +344,15 @@ def fit_resuming(trainer: pl.Trainer, model: pl.LightningModule, loader: DataLoa
         trainer.save_checkpoint(last)
 
 
-def build_probe(p: ProbeConfig, method_input_size: Sequence[int]) -> pl.Callback:
-    """The ``DepthProbe`` a ``probe:`` config section asks for."""
+def build_probe(p: ProbeConfig, method: Any) -> pl.Callback:
+    """The ``DepthProbe`` a ``probe:`` config section asks for, normalizing as ``method`` does."""
     from grmc_plugin.data.depth_datasets import open_validation_set
     from grmc_plugin.probe import DepthProbe
 
-    size = tuple(p.input_size or method_input_size)
+    size = tuple(p.input_size or method.input_size)
     dataset = open_validation_set(p.data, split=p.split, num_images=p.num_train + p.num_val, size=size)
     return DepthProbe(dataset, every_n_steps=p.every_n_steps, num_train=p.num_train, num_val=p.num_val,
-                      input_size=size)
+                      input_size=size, mean=method.input_mean, std=method.input_std)
 
 
 def pretrain(cfg: PretrainConfig, resume: str | None = None) -> dict[str, Any]:
@@ -389,7 +389,7 @@ def pretrain(cfg: PretrainConfig, resume: str | None = None) -> dict[str, Any]:
     )
     callbacks: list[pl.Callback] = [RunStateCallback(sampler)]
     if cfg.probe.data is not None and method.requires_training:
-        callbacks.append(build_probe(cfg.probe, method.input_size))
+        callbacks.append(build_probe(cfg.probe, method))
     trainer = build_trainer(cfg.trainer, run_dir, callbacks)
     if trainer.is_global_zero:
         write_run_record(run_dir, cfg.to_dict(), cfg.trainer.seed)

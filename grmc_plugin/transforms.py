@@ -35,6 +35,7 @@ from grmc_plugin.gradient_field import DEFAULT_HIGH, DEFAULT_LOW, gradient_field
 
 __all__ = [
     "IMAGENET_MEAN",
+    "backbone_normalization",
     "IMAGENET_STD",
     "GradientFieldPairTransform",
     "GradientFieldCollate",
@@ -64,6 +65,23 @@ def _target_ratio(size: tuple[int, int]) -> tuple[float, float]:
     # centred on the output's, so resizing does not systematically squash it.
     r = size[1] / size[0]
     return (r * 3 / 4, r * 4 / 3)
+
+
+def backbone_normalization(model: Any) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """The ``(mean, std)`` a timm model expects, from its ``pretrained_cfg`` (ImageNet's otherwise).
+
+    Pretraining and fine-tuning both normalize with these, so an encoder sees
+    identically scaled inputs in both (timm's ViTs and Inception use 0.5 / 0.5).
+
+        >>> import timm
+        >>> backbone_normalization(timm.create_model("vit_tiny_patch16_224", pretrained=False))
+        ((0.5, 0.5, 0.5), (0.5, 0.5, 0.5))
+    """
+    cfg = getattr(model, "pretrained_cfg", None) or getattr(model, "default_cfg", None) or {}
+    get = cfg.get if isinstance(cfg, dict) else (lambda k, d=None: getattr(cfg, k, d))
+    mean = get("mean", None) or IMAGENET_MEAN
+    std = get("std", None) or IMAGENET_STD
+    return tuple(float(m) for m in mean), tuple(float(s) for s in std)
 
 
 def _to_normalized_tensor(pil: Image.Image, mean: Sequence[float], std: Sequence[float]) -> torch.Tensor:

@@ -96,3 +96,41 @@ def test_bad_transform_arguments(kwargs, match):
 def test_collate_of_only_bad_items_is_a_clear_error():
     with pytest.raises(ValueError, match="unreadable"):
         GradientFieldCollate(input_size=(32, 32))([None, None])
+
+
+# Each method with its photometric augmentation switched off, so a grey image stays grey.
+_NO_JITTER = {
+    "grmc": {"queue_size": 4},
+    "moco": {"queue_size": 4, "cj_prob": 0.0, "random_gray_scale": 0.0, "gaussian_blur": 0.0},
+    "rotation": {},
+    "exemplar": {"num_exemplars": 2, "rotation_degrees": 0.0, "hsv_power": (1.0, 1.0), "hsv_scale": (1.0, 1.0),
+                 "hsv_shift": (0.0, 0.0), "hue_shift": 0.0},
+    "random": {},
+}
+
+
+@pytest.mark.parametrize("method", sorted(_NO_JITTER))
+@pytest.mark.parametrize("arch", ["vit_tiny_patch16_224", "inception_v3", "resnet18"])
+def test_pretraining_normalizes_with_the_backbone_statistics(method, arch):
+    # Fine-tuning normalizes with the encoder's timm pretrained_cfg; pretraining must too,
+    # or a ViT / Inception encoder (mean = std = 0.5) sees differently scaled inputs.
+    import timm
+
+    from grmc_plugin.depth.encoders import normalization
+    from grmc_plugin.registry import get_method
+
+    model = get_method(method)(arch=arch, input_size=(64, 64), batch_size=2, **_NO_JITTER[method])
+    mean, std = normalization(timm.create_model(arch, features_only=True, pretrained=False))
+    assert (model.input_mean, model.input_std) == (mean, std)
+    if arch != "resnet18":
+        assert (mean, std) == ((0.5, 0.5, 0.5), (0.5, 0.5, 0.5))
+    grey = np.full((64, 64, 3), 128, np.uint8)
+    if method == "exemplar":
+        rgb = model.exemplar_transform(Image.fromarray(grey))
+    else:
+        rgb = model.collate_fn()([grey, grey])
+        while isinstance(rgb, (tuple, list)):  # (query, key), ((view, view), ...), (images, labels)
+            rgb = rgb[0]
+    centre = rgb[..., 24:40, 24:40].reshape(*rgb.shape[:-2], -1).mean(-1).reshape(-1, 3).mean(0)
+    want = (128 / 255 - torch.tensor(mean)) / torch.tensor(std)
+    assert torch.allclose(centre.float(), want.float(), atol=0.03), (centre, want)

@@ -260,9 +260,7 @@ def build_encoder(init: str | os.PathLike, arch: str | None = None) -> tuple[nn.
 
 
 def normalization(encoder: nn.Module) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    """The ``(mean, std)`` an encoder expects, from its timm ``pretrained_cfg`` (ImageNet's otherwise)."""
-    cfg = getattr(encoder, "pretrained_cfg", None) or getattr(encoder, "default_cfg", None) or {}
-    get = cfg.get if isinstance(cfg, dict) else (lambda k, d=None: getattr(cfg, k, d))
-    mean = get("mean", None) or timm.data.IMAGENET_DEFAULT_MEAN
-    std = get("std", None) or timm.data.IMAGENET_DEFAULT_STD
-    return tuple(float(m) for m in mean), tuple(float(s) for s in std)
+    """The ``(mean, std)`` an encoder expects (see :func:`grmc_plugin.transforms.backbone_normalization`)."""
+    from grmc_plugin.transforms import backbone_normalization
+
+    return backbone_normalization(encoder)

@@ -22,6 +22,7 @@ from lightly.utils.scheduler import cosine_schedule
 from torch import nn
 
 from grmc_plugin.errors import CheckpointError, ConfigError
+from grmc_plugin.transforms import backbone_normalization
 
 __all__ = ["PretrainMethod", "method_arguments"]
 
@@ -109,6 +110,9 @@ class PretrainMethod(pl.LightningModule):
         # Some timm models (MobileNetV3, ...) pool into a wider pre-logits
         # layer than num_features; head_hidden_size is what forward() returns.
         self.feature_dim = int(getattr(self.backbone, "head_hidden_size", None) or self.backbone.num_features)
+        # every pretraining transform normalizes the RGB input with the backbone's own
+        # statistics, the ones the depth network uses when it fine-tunes this encoder
+        self.input_mean, self.input_std = backbone_normalization(self.backbone)
 
     # ----------------------------------------------------------------- building
     @staticmethod

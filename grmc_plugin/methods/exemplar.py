@@ -236,6 +236,8 @@ class ExemplarCNN(ClassifierPretext):
             hsv_scale=hsv_scale,
             hsv_shift=hsv_shift,
             hue_shift=hue_shift,
+            mean=self.input_mean,
+            std=self.input_std,
         )
         self.head = _classifier(self.feature_dim, num_exemplars, head_hidden_dim)
         # -1 until prepare_dataset chose the subset.

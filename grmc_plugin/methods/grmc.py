@@ -74,6 +74,8 @@ class GradMoCo(MoCoBase):
             key_standardize=key_standardize,
             color_jitter=color_jitter,
             key_field="none" if key_field == "device" else "loader",
+            mean=self.input_mean,
+            std=self.input_std,
         )
 
     def collate_fn(self) -> GradientFieldCollate:

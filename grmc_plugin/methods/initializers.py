@@ -60,7 +60,7 @@ class _NoTraining:
     requires_training = False
 
     def collate_fn(self) -> RGBCollate:
-        return RGBCollate(self.input_size)  # type: ignore[attr-defined]
+        return RGBCollate(self.input_size, mean=self.input_mean, std=self.input_std)  # type: ignore[attr-defined]
 
     def training_step(self, batch: Any, batch_idx: int) -> torch.Tensor:
         raise ConfigError(

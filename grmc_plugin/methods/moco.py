@@ -215,6 +215,8 @@ class MoCoV2(MoCoBase):
                 sigmas=sigmas,
                 hflip_prob=hflip_prob,
                 keep_aspect=keep_aspect,
+                mean=self.input_mean,
+                std=self.input_std,
             )
         except (ValueError, TypeError) as exc:  # torchvision rejects e.g. a negative jitter
             raise ConfigError(f"moco augmentation: {exc}") from None

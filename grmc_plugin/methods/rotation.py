@@ -112,7 +112,8 @@ class RotNet(ClassifierPretext):
     ) -> None:
         super().__init__(**base)
         self.crop_side = min(self.input_size)
-        self.rotation_transform = RotationTransform(self.crop_side, scale=crop_scale, hflip_prob=hflip_prob)
+        self.rotation_transform = RotationTransform(self.crop_side, scale=crop_scale, hflip_prob=hflip_prob,
+                                                    mean=self.input_mean, std=self.input_std)
         self.head = _classifier(self.feature_dim, 4, head_hidden_dim)
 
     def collate_fn(self) -> RotationCollate:
