@@ -40,7 +40,10 @@ def _add_pretrain(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", help="image folder (recursive) or NYU Depth v2 file; default: embedded synthetic scenes")
     p.add_argument("--arch", help="timm model name, e.g. resnet50, densenet161")
     p.add_argument("--input-size", nargs=2, type=int, metavar=("H", "W"), help="training crop size")
-    p.add_argument("--batch-size", type=int)
+    p.add_argument("--batch-size", type=int, help="images per device and step (global batch = this x --devices)")
+    p.add_argument("--global-batch-size", type=int, metavar="N",
+                   help="images per step over all devices; sets --batch-size to N / --devices (keep the lr in "
+                        "proportion: the paper's 0.015 is for 64)")
     p.add_argument("--queue-size", type=int, help="MoCo queue length K")
     p.add_argument("--lr", type=float)
     p.add_argument("--epochs", type=int, dest="max_epochs", help="maximum epochs")
@@ -89,7 +92,21 @@ def resolve_pretrain_config(args: argparse.Namespace):
         data["on_bad_image"] = args.on_bad_image
     _apply_trainer_flags(args, trainer)
     raw = apply_overrides(raw, args.set)
+    if args.global_batch_size is not None:
+        raw["model"]["batch_size"] = _per_device_batch(args, raw)
     return PretrainConfig.from_dict(raw, source=args.config or "command line")
+
+
+def _per_device_batch(args: argparse.Namespace, raw: dict[str, Any]) -> int:
+    """``--global-batch-size`` over the devices (DDP runs one process and one batch per device)."""
+    total, devices = args.global_batch_size, raw.get("trainer", {}).get("devices", 1)
+    if args.batch_size is not None:
+        raise ConfigError("give --batch-size (per device) or --global-batch-size (all devices), not both")
+    if isinstance(devices, bool) or not isinstance(devices, int) or devices < 1:
+        raise ConfigError(f"trainer.devices must be a positive integer, got {devices!r}")
+    if total < 1 or total % devices:
+        raise ConfigError(f"--global-batch-size {total} must be a positive multiple of --devices ({devices})")
+    return total // devices
 
 
 def cmd_pretrain(args: argparse.Namespace) -> int:
@@ -324,7 +341,8 @@ def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--share-pretraining", action="store_true", default=None,
                    help="pretrain once (first seed) and fine-tune every seed from it")
     p.add_argument("--input-size", nargs=2, type=int, metavar=("H", "W"))
-    p.add_argument("--batch-size", type=int, dest="pretrain_batch_size", help="pretraining batch")
+    p.add_argument("--pretrain-batch-size", "--batch-size", type=int, dest="pretrain_batch_size",
+                   help="pretraining batch (fine-tuning: --finetune-batch-size)")
     p.add_argument("--queue-size", type=int)
     p.add_argument("--pretrain-steps", type=int)
     p.add_argument("--pretrain-epochs", type=int)

@@ -192,3 +192,16 @@ def test_trainer_logger_option(image_folder, tmp_path, capsys):
                    "--run-dir", str(tmp_path / "tb"), "--set", "trainer.logger=[csv,tensorboard]", *FAST])
         err = capsys.readouterr().err.strip()
         assert rc == 2 and err.endswith("pip install tensorboard") and len(err.splitlines()) == 1
+
+
+def test_global_batch_size_is_split_over_the_devices(capsys):
+    assert main(["pretrain", "--global-batch-size", "64", "--devices", "4", "--print-config"]) == 0
+    resolved = yaml.safe_load(capsys.readouterr().out)
+    assert resolved["model"]["batch_size"] == 16 and resolved["trainer"]["devices"] == 4
+    assert main(["pretrain", "--global-batch-size", "64", "--print-config"]) == 0
+    assert yaml.safe_load(capsys.readouterr().out)["model"]["batch_size"] == 64
+    for argv, message in ((["--global-batch-size", "30", "--devices", "4"], "multiple of --devices (4)"),
+                          (["--global-batch-size", "64", "--batch-size", "8"], "not both")):
+        assert main(["pretrain", *argv, "--print-config"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert message in err and len(err.splitlines()) == 1
