@@ -291,3 +291,19 @@ def test_heads_on_every_encoder_family(arch, kwargs, head):
     assert out.shape == (2, 1, 32, 32) and torch.isfinite(out).all()
     out.mean().backward()  # the head and the encoder both get gradients
     assert all(p.grad is not None for p in net.head.parameters())
+
+
+def test_validation_batches_without_ground_truth_are_counted_and_reported_once():
+    import pytorch_lightning as pl
+
+    model = DepthModel(encoder="random", arch="resnet18", head="fcrn")
+    valid = [{k: v[i] for k, v in _batch(3, size=32).items()} for i in range(2)]
+    empty = [dict(sample, mask=torch.zeros_like(sample["mask"])) for sample in valid]
+    val = torch.utils.data.DataLoader(valid + empty + empty, batch_size=2)  # 3 batches, 2 unscorable
+    trainer = pl.Trainer(max_steps=2, val_check_interval=1, check_val_every_n_epoch=None, accelerator="cpu",
+                         logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                         enable_model_summary=False, num_sanity_val_steps=0)
+    with pytest.warns(UserWarning, match="2 of 3 batches have no valid ground-truth") as record:
+        trainer.fit(model, torch.utils.data.DataLoader(valid, batch_size=2), val_dataloaders=val)
+    assert sum("no valid ground-truth" in str(w.message) for w in record) == 1  # two validations, one warning
+    assert 0.0 <= float(trainer.callback_metrics["val/d1"]) <= 1.0  # the scorable batch is still scored

@@ -15,6 +15,7 @@ that into metres. ``DepthModel`` is the Lightning module used for fine-tuning;
 from __future__ import annotations
 
 import os
+import warnings
 from typing import Any, Sequence
 
 import numpy as np
@@ -313,10 +314,24 @@ class DepthModel(pl.LightningModule):
             metrics = compute_depth_metrics(
                 pred, depth, mask, min_depth=self.hparams.min_depth, max_depth=self.hparams.max_depth
             )
-        except ValueError:
-            return  # no valid ground truth in this batch: nothing to score
+        except ValueError:  # no valid ground truth in this batch: nothing to score, but say so
+            self._val_unscored[0] += 1
+            return
+        finally:
+            self._val_unscored[1] += 1
         for key in ("d1", "d2", "d3", "rel", "rms", "log10"):
             self.log(f"val/{key}", metrics[key], prog_bar=key in ("d1", "rel"), batch_size=bs, sync_dist=True)
+
+    def on_validation_epoch_start(self) -> None:
+        self._val_unscored = [0, 0]  # [batches without valid ground truth, batches]
+
+    def on_validation_epoch_end(self) -> None:
+        skipped, total = getattr(self, "_val_unscored", (0, 0))
+        if skipped and not getattr(self, "_warned_unscored", False):
+            self._warned_unscored = True  # once per run: the same batches are skipped every time
+            warnings.warn(f"validation: {skipped} of {total} batches have no valid ground-truth depth in "
+                          f"[{self.hparams.min_depth}, {self.hparams.max_depth}] m and are not scored; val/d1, "
+                          "val/rel, ... average the other batches", stacklevel=1)
 
     def configure_optimizers(self) -> torch.optim.Optimizer:
         return torch.optim.Adam([p for p in self.parameters() if p.requires_grad], lr=self.hparams.lr)
