@@ -132,6 +132,7 @@ def finetune(cfg: FinetuneConfig, resume: str | None = None, *, dataset: Any = N
         "global_step": int(trainer.global_step),
         "arch": model.arch,
         "encoder": cfg.model.get("encoder", "random"),
+        "encoder_info": {k: v for k, v in model.encoder_info.items() if k != "metadata"},
     }
     if trainer.is_global_zero:
         atomic_write_json(run_dir / "result.json", result)

@@ -21,7 +21,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Callable, Iterator, Mapping, Sequence
 
-__all__ = ["atomic_write", "atomic_write_bytes", "atomic_write_json", "atomic_directory", "current_umask", "write_csv"]
+__all__ = ["atomic_write", "atomic_write_bytes", "atomic_write_json", "atomic_directory", "current_umask", "write_csv", "file_sha256"]
 
 
 def _fsync_dir(path: Path) -> None:
@@ -42,6 +42,20 @@ def current_umask() -> int:
     mask = os.umask(0o022)
     os.umask(mask)
     return mask
+
+
+def file_sha256(path: str | os.PathLike) -> str | None:
+    """Hex sha256 of a file (``None`` if it cannot be read): which weights a run started from."""
+    import hashlib
+
+    try:
+        digest = hashlib.sha256()
+        with open(path, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                digest.update(block)
+        return digest.hexdigest()
+    except OSError:
+        return None
 
 
 def atomic_write(path: str | os.PathLike, writer: Callable[[Path], Any]) -> Path:

@@ -402,3 +402,22 @@ def test_pretrain_end_to_end(name, image_folder, imagenet_file, tmp_path):
         assert torch.equal(state["layer1.0.bn2.weight"], torch.ones(64))
     if name == "exemplar":
         assert "exemplar subset: 8 of 16 images, seed 0" in meta["dataset"]
+
+
+def test_imagenet_runs_record_the_weights_hash_and_the_timm_tag(tmp_path):
+    # The authors' ResNet-50 weights are torchvision's: timm's resnet50.tv_in1k, not the default a1_in1k.
+    import hashlib
+
+    import timm
+    from safetensors.torch import save_file
+
+    from grmc_plugin.depth import build_encoder
+    from grmc_plugin.registry import get_method
+
+    file = tmp_path / "resnet18_tv.safetensors"
+    save_file({k: v.contiguous() for k, v in timm.create_model("resnet18.tv_in1k").state_dict().items()}, str(file))
+    sha = hashlib.sha256(file.read_bytes()).hexdigest()
+    _, arch, info = build_encoder(f"imagenet:{file}", "resnet18.tv_in1k")
+    assert (arch, info["weights_sha256"], info["timm_pretrained_tag"]) == ("resnet18.tv_in1k", sha, "tv_in1k")
+    meta = get_method("imagenet")(arch="resnet18.tv_in1k", backbone_weights=str(file)).export_metadata()
+    assert (meta["weights_sha256"], meta["timm_pretrained_tag"]) == (sha, "tv_in1k")

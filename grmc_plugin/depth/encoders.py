@@ -253,7 +253,12 @@ def build_encoder(init: str | os.PathLike, arch: str | None = None) -> tuple[nn.
         arch = _require_arch(arch, init)
         file = init[len(IMAGENET_PREFIX) :]
         encoder = _imagenet_encoder(file, arch)
-        return encoder, arch, {"init": "imagenet", "source": file, "arch": arch}
+        from grmc_plugin.io import file_sha256
+
+        cfg = getattr(encoder, "pretrained_cfg", None) or {}
+        # which weights exactly: the file's hash, and timm's tag when the arch names one (resnet50.tv_in1k)
+        return encoder, arch, {"init": "imagenet", "source": file, "arch": arch, "weights_sha256": file_sha256(file),
+                               "timm_pretrained_tag": cfg.get("tag") if isinstance(cfg, dict) else None}
     if init == "imagenet":
         raise EncoderLoadError("encoder 'imagenet' needs a local weights file: 'imagenet:/path/to/weights.safetensors'")
     return _export_encoder(init, arch)

@@ -9,7 +9,6 @@ them directly (:meth:`~grmc_plugin.methods.base.PretrainMethod.depth_encoder`).
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -131,14 +130,9 @@ def load_timm_backbone(arch: str, weights: str | Path | None) -> nn.Module:
 
 
 def _sha256(path: Path) -> str | None:
-    try:
-        digest = hashlib.sha256()
-        with open(path, "rb") as fh:
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                digest.update(block)
-        return digest.hexdigest()
-    except OSError:
-        return None
+    from grmc_plugin.io import file_sha256
+
+    return file_sha256(path)
 
 
 @register_method("imagenet")
@@ -184,4 +178,11 @@ class ImageNetInit(_NoTraining, PretrainMethod):
         meta["init"] = "imagenet"
         meta["weights_file"] = str(path)
         meta["weights_sha256"] = _sha256(path)
+        meta["timm_pretrained_tag"] = _pretrained_tag(self.backbone)
         return meta
+
+
+def _pretrained_tag(model: nn.Module) -> str | None:
+    """timm's pretrained tag of ``model`` (``tv_in1k`` for ``resnet50.tv_in1k``), ``None`` without one."""
+    cfg = getattr(model, "pretrained_cfg", None) or {}
+    return cfg.get("tag") if isinstance(cfg, dict) else getattr(cfg, "tag", None)
