@@ -232,7 +232,13 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", help="nyu_test.zip, nyu_data.zip, nyu_depth_v2_labeled.mat or a Make3D folder; default: synthetic")
     p.add_argument("--protocol", choices=["auto", "nyu", "make3d"], default="auto")
     p.add_argument("--no-flip", action="store_true", help="disable flip test-time augmentation")
-    p.add_argument("--no-eigen-crop", action="store_true", help="score the whole NYU image")
+    p.add_argument("--crop", choices=["densedepth", "eigen", "file", "none"], default="densedepth",
+                   help="NYU evaluation crop: densedepth [20:460, 24:616] (DenseDepth, the authors' code; default), "
+                        "eigen [45:471, 41:601] (BTS / AdaBins), file (the crop stored in nyu_test.zip), none")
+    p.add_argument("--no-eigen-crop", action="store_true", help="score the whole NYU image (same as --crop none)")
+    p.add_argument("--clip-min", type=float, metavar="M",
+                   help="clip predictions to [M, max depth] before scoring (default: the min depth, 1e-3 m; "
+                        "the authors' code: 0.1)")
     p.add_argument("--pooled", action="store_true", help="pool pixels over all images (DenseDepth's convention)")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
     p.add_argument("--limit", type=int, help="evaluate only the first N test images")
@@ -247,16 +253,25 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
     result = evaluate_checkpoint(
         args.model, args.data, protocol=args.protocol, flip_tta=not args.no_flip, eigen_crop=not args.no_eigen_crop,
-        mode="pooled" if args.pooled else "per_image", device=args.device, progress=not args.no_progress,
-        limit=args.limit,
+        crop=args.crop, clip_min=args.clip_min, mode="pooled" if args.pooled else "per_image", device=args.device,
+        progress=not args.no_progress, limit=args.limit,
     )
     columns = MAKE3D_TABLE_ROW if result["protocol"] == "make3d" else PAPER_TABLE_ROW
     print(" | ".join(f"{c:>5s}" for c in columns))
     print(format_table_row(result, columns))
+    print(scoring_note(result))
     out = Path(args.out) if args.out else Path(args.model).resolve().parent.parent / f"eval_{result['protocol']}"
     paths = write_metrics(result, out)
     print(f"{result['num_scored']} of {result['num_images']} images scored; metrics written to {paths['json']} and {paths['csv']}")
     return 0
+
+
+def scoring_note(result: dict[str, Any]) -> str:
+    """How a table was scored, printed under it: the crop and the prediction clip."""
+    from grmc_plugin.metrics import crop_description
+
+    lo, hi = result["clip"]
+    return f"scored: {crop_description(result)}; predictions clipped to [{lo:g}, {hi:g}] m"
 
 
 def _add_predict(sub: argparse._SubParsersAction) -> None:

@@ -184,6 +184,8 @@ def evaluate_checkpoint(
     protocol: str = "auto",
     flip_tta: bool = True,
     eigen_crop: bool = True,
+    crop: str = "densedepth",
+    clip_min: float | None = None,
     mode: str = "per_image",
     device: str = "auto",
     progress: bool = True,
@@ -204,8 +206,8 @@ def evaluate_checkpoint(
         from grmc_plugin.data.labels import LabeledSubset
 
         dataset = LabeledSubset(dataset, list(range(min(limit, len(dataset)))))
-    result = evaluate(model, dataset, protocol=protocol, flip_tta=flip_tta, eigen_crop=eigen_crop, mode=mode,
-                      device=resolve_device(device), progress=progress)
+    result = evaluate(model, dataset, protocol=protocol, flip_tta=flip_tta, eigen_crop=eigen_crop, crop=crop,
+                      clip_min=clip_min, mode=mode, device=resolve_device(device), progress=progress)
     result["model"] = str(model_path)
     result["data"] = _describe(dataset)
     result["protocol"] = protocol

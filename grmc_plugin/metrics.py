@@ -97,12 +97,15 @@ def depth_metric_sums(
     *,
     min_depth: float = 1e-3,
     max_depth: float = 10.0,
+    clip_min: float | None = None,
 ) -> dict[str, np.ndarray]:
     """Per-image sums (arrays of length B) from which every metric follows.
 
     Valid pixels: ``mask & isfinite(gt) & (min_depth < gt < max_depth)``;
-    predictions are clipped to ``[min_depth, max_depth]`` (non-finite ones are
-    an error: they would make every number meaningless). Computed in float64.
+    predictions are clipped to ``[clip_min, max_depth]`` (``clip_min`` defaults
+    to ``min_depth``; the GRMC authors' code clipped at 0.1 m). Non-finite
+    predictions are an error: they would make every number meaningless.
+    Computed in float64.
     """
     p = _batched(_to_numpy(pred, "pred"), "pred").astype(np.float64)
     g = _batched(_to_numpy(gt, "gt"), "gt").astype(np.float64)
@@ -122,7 +125,10 @@ def depth_metric_sums(
         valid &= m
     if not np.isfinite(p[valid]).all():
         raise ValueError("prediction has NaN/inf at valid ground-truth pixels")
-    p = np.clip(np.nan_to_num(p, nan=min_depth), min_depth, max_depth)
+    low = min_depth if clip_min is None else float(clip_min)
+    if not 0 < low < max_depth:
+        raise ValueError(f"need 0 < clip_min < max_depth, got {low}, {max_depth}")
+    p = np.clip(np.nan_to_num(p, nan=low), low, max_depth)
     g = np.where(valid, g, 1.0)  # placeholder keeps logs finite; masked out below
     w = valid.astype(np.float64)
     thr = np.maximum(g / p, p / g)
@@ -304,9 +310,10 @@ def _score_batch(
     device: str | torch.device,
     input_size: tuple[int, int] | None,
     flip_tta: bool,
-    eigen_crop: bool,
+    crop_box: Sequence[int] | None,
     min_depth: float,
     max_depth: float,
+    clip_min: float | None,
 ) -> dict[str, np.ndarray]:
     """Predict one batch and return its per-image metric sums (``depth_metric_sums``) at ground-truth resolution."""
     images = torch.stack([g[0] for g in group]).to(device)
@@ -320,9 +327,9 @@ def _score_batch(
     gt = np.stack([g[1] for g in group])
     mask = np.stack([g[2] for g in group])
     pred = upsample_to(pred, gt.shape[-2:])
-    if eigen_crop:
-        mask = mask & eigen_crop_mask(*gt.shape[-2:])[None]
-    return depth_metric_sums(pred, gt, mask, min_depth=min_depth, max_depth=max_depth)
+    if crop_box is not None:
+        mask = mask & eigen_crop_mask(*gt.shape[-2:], crop_box)[None]
+    return depth_metric_sums(pred, gt, mask, min_depth=min_depth, max_depth=max_depth, clip_min=clip_min)
 
 
 def _evaluation_result(
@@ -360,13 +367,20 @@ def evaluate(
     input_size: Sequence[int] | str | None = "auto",
     min_depth: float = 1e-3,
     max_depth: float | None = None,
+    crop: str = "densedepth",
+    clip_min: float | None = None,
 ) -> dict[str, Any]:
     """Score ``model`` on ``dataset`` (samples in the shared format) under a protocol.
 
     ``protocol="nyu"``: the network sees each image as it is; its prediction
     (with flip TTA by default) is upsampled bilinearly to the ground truth and
-    scored where ``min_depth < gt < max_depth`` (10 m) inside the Eigen crop
-    (``eigen_crop=True``). ``protocol="make3d"`` (C1): the image's central
+    scored where ``min_depth < gt < max_depth`` (10 m) inside ``crop``:
+    ``"densedepth"`` (``[20:460, 24:616]``, DenseDepth's and the authors'),
+    ``"eigen"`` (``[45:471, 41:601]``, BTS / AdaBins), ``"file"`` (the crop the
+    dataset read from its file, e.g. ``nyu_test.zip``'s ``eigen_test_crop.npy``)
+    or ``"none"`` (``eigen_crop=False`` is ``"none"`` too). Predictions are
+    clipped to ``[clip_min, max_depth]`` (``clip_min``: ``min_depth`` unless
+    given; the authors' code used 0.1). The crop and clip used are returned. ``protocol="make3d"`` (C1): the image's central
     rows (``make3d_crop_rows(H, kind="image")``) are resized to ``input_size``
     ("auto": 320 x 640, i.e. NYU's width at the crop's 2:1 aspect; ``None``:
     as they are), the prediction is resized bilinearly to the ground-truth rows
@@ -391,14 +405,15 @@ def evaluate(
     if hasattr(model, "eval"):
         model.eval()
 
-    crop = protocol == "nyu" and eigen_crop
+    crop_name, crop_box = _crop_box(dataset, protocol, crop if eigen_crop else "none")
     names: list[str] = []
     all_sums: list[dict[str, np.ndarray]] = []
     try:
         items = (_prepare_sample(dataset[i], i, protocol) for i in _progress(range(n), n, progress))
         for group in _same_size_batches(items, batch_size):
             all_sums.append(_score_batch(group, predict, device=device, input_size=input_size, flip_tta=flip_tta,
-                                         eigen_crop=crop, min_depth=min_depth, max_depth=max_depth))
+                                         crop_box=crop_box, min_depth=min_depth, max_depth=max_depth,
+                                         clip_min=clip_min))
             names.extend(g[3] for g in group)
     finally:
         if hasattr(model, "train"):
@@ -412,9 +427,47 @@ def evaluate(
     except ValueError:
         raise DataFormatError(f"evaluate: none of the {n} images has a valid ground-truth pixel under protocol {protocol!r}") from None
     return _evaluation_result(
-        metrics, names, sums, per_image, protocol=protocol, mode=mode, flip_tta=flip_tta, eigen_crop=bool(crop),
-        min_depth=min_depth, max_depth=max_depth,
+        metrics, names, sums, per_image, protocol=protocol, mode=mode, flip_tta=flip_tta,
+        eigen_crop=crop_box is not None, crop=crop_name, crop_box=list(crop_box) if crop_box is not None else None,
+        min_depth=min_depth, max_depth=max_depth, clip=[min_depth if clip_min is None else float(clip_min), max_depth],
     )
+
+
+def crop_description(result: Mapping[str, Any]) -> str:
+    """``"densedepth crop [20:460, 24:616]"`` for an ``evaluate`` result (rows / cols at 480 x 640).
+
+        >>> crop_description({"crop": "eigen", "crop_box": [45, 470, 41, 600], "protocol": "nyu"})
+        'eigen crop [45:471, 41:601]'
+    """
+    box = result.get("crop_box")
+    if result.get("protocol") == "make3d":
+        return "Make3D C1 central rows"
+    if box is None:
+        return "no crop"
+    return f"{result.get('crop')} crop [{box[0]}:{box[1] + 1}, {box[2]}:{box[3] + 1}]"
+
+
+#: ``evaluate(crop=...)`` choices for NYU
+NYU_CROP_CHOICES = ("densedepth", "eigen", "file", "none")
+
+
+def _crop_box(dataset: Any, protocol: str, crop: str) -> tuple[str, tuple[int, ...] | None]:
+    """The crop name and inclusive ``[top, bottom, left, right]`` box at 480 x 640 (``None``: no crop)."""
+    from grmc_plugin.data.crops import NYU_CROPS
+
+    if crop not in NYU_CROP_CHOICES:
+        raise ValueError(f"evaluate: crop must be one of {', '.join(NYU_CROP_CHOICES)}, got {crop!r}")
+    if protocol != "nyu" or crop == "none":
+        return "none", None
+    if crop == "file":
+        box, inner = None, dataset
+        while box is None and inner is not None:  # through subsets (LabeledSubset.dataset)
+            box, inner = getattr(inner, "eigen_crop", None), getattr(inner, "dataset", None)
+        if box is None:
+            raise DataFormatError(f"evaluate: crop 'file' needs a dataset that reads its crop from its file "
+                                  f"(nyu_test.zip), but {type(dataset).__name__} has none")
+        return "file", tuple(int(v) for v in box)
+    return crop, NYU_CROPS[crop]
 
 
 def format_table_row(metrics: Mapping[str, Any], columns: Sequence[str] = PAPER_TABLE_ROW, *, digits: int = 3) -> str:

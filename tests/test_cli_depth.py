@@ -46,6 +46,7 @@ def test_finetune_then_evaluate_end_to_end(nyu, tmp_path, capsys):
     assert [c.strip() for c in lines[0].split("|")] == ["d1", "d2", "d3", "rel", "rms", "log10"]
     values = [float(v) for v in lines[1].split("|")]
     assert len(values) == 6 and all(np.isfinite(values))
+    assert lines[2] == "scored: densedepth crop [20:460, 24:616]; predictions clipped to [0.001, 10] m"
     metrics = json.loads((tmp_path / "eval" / "metrics.json").read_text())
     assert metrics["num_images"] == 3 and metrics["protocol"] == "nyu"
     for key in ("d1", "d2", "d3", "rel", "sq_rel", "rms", "rms_log", "log10"):
@@ -54,6 +55,11 @@ def test_finetune_then_evaluate_end_to_end(nyu, tmp_path, capsys):
     csv_header = (tmp_path / "eval" / "metrics.csv").read_text().splitlines()[0]
     assert "sq_rel" in csv_header and "rms_log" in csv_header
     assert len((tmp_path / "eval" / "per_image.csv").read_text().splitlines()) == 4
+    # nyu_test.zip stores its own crop (eigen_test_crop.npy): --crop file scores inside it
+    assert main(["evaluate", "--model", str(run / "checkpoints" / "last.ckpt"), "--data", str(test_zip), "--device",
+                 "cpu", "--no-progress", "--out", str(tmp_path / "eval_file"), "--crop", "file", "--clip-min", "0.1"]) == 0
+    metrics = json.loads((tmp_path / "eval_file" / "metrics.json").read_text())
+    assert metrics["crop"] == "file" and metrics["clip"] == [0.1, 10.0] and metrics["crop_box"] is not None
 
     # Resume continues with the recorded labeled subset.
     rc = main(["finetune", "--encoder", str(encoder), "--head", "densedepth", "--data", str(data_zip),
@@ -100,7 +106,8 @@ def test_evaluate_make3d_and_synthetic_defaults(tmp_path, capsys):
     root, _ = make_make3d_dir(tmp_path / "make3d", n_test=2, n_train=1)
     assert main(["evaluate", "--model", ckpt, "--data", str(root), "--device", "cpu", "--no-progress"]) == 0
     lines = capsys.readouterr().out.splitlines()
-    assert [c.strip() for c in lines[-3].split("|")] == ["rel", "rms", "log10"]
+    assert [c.strip() for c in lines[-4].split("|")] == ["rel", "rms", "log10"]
+    assert lines[-2] == "scored: Make3D C1 central rows; predictions clipped to [0.001, 70] m"
     assert main(["evaluate", "--model", ckpt, "--device", "cpu", "--no-progress", "--limit", "3"]) == 0
     assert "3 of 3 images scored" in capsys.readouterr().out
 

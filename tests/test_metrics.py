@@ -234,3 +234,40 @@ def test_evaluate_flip_tta_with_real_net():
         res = evaluate(net, ds, flip_tta=flip)
         for k in METRIC_NAMES:
             assert abs(res[k] - ref[k]) < 1e-6, (flip, k)
+
+
+def test_nyu_crop_choices_and_prediction_clip():
+    # densedepth [20:460, 24:616] (the default), eigen [45:471, 41:601], file (the dataset's own), none;
+    # and the prediction clip: [min_depth, max] by default, the authors' 0.1 m on request.
+    from grmc_plugin.data.crops import NYU_CROPS, eigen_crop_bounds
+    from grmc_plugin.errors import DataFormatError
+
+    assert eigen_crop_bounds(480, 640, NYU_CROPS["eigen"]) == (45, 471, 41, 601)
+    assert eigen_crop_bounds(480, 640) == (20, 460, 24, 616)
+    gt = np.full((480, 640), 2.0, np.float32)
+    sample = {"rgb": np.zeros((480, 640, 3), np.uint8), "depth": gt, "mask": np.ones_like(gt, bool)}
+
+    class Data(list):
+        eigen_crop = (100, 199, 100, 299)  # what a file would store: rows [100:200], cols [100:300]
+
+    class Constant(nn.Module):
+        def __init__(self, value):
+            super().__init__()
+            self.value = value
+
+        def predict(self, x, flip_tta=True):
+            return torch.full((x.shape[0], 1, 240, 320), self.value)
+
+    counts = {}
+    for crop in ("densedepth", "eigen", "file", "none"):
+        result = evaluate(Constant(2.0), Data([sample]), crop=crop)
+        counts[crop] = result["per_image"][0]["num_pixels"]
+        assert result["crop"] == crop and result["d1"] == 1.0
+    assert counts == {"densedepth": 440 * 592, "eigen": 426 * 560, "file": 100 * 200, "none": 480 * 640}
+    with pytest.raises(DataFormatError, match="crop 'file'"):
+        evaluate(Constant(1.0), [sample], crop="file")
+    # A prediction of 0.05 m: clipped to 0.001 it is off by 40x, to 0.1 m by 20x.
+    near = Constant(0.05)
+    default, authors = evaluate(near, [sample]), evaluate(near, [sample], clip_min=0.1)
+    assert default["clip"] == [1e-3, 10.0] and authors["clip"] == [0.1, 10.0]
+    assert default["rel"] == pytest.approx((2.0 - 0.05) / 2.0) and authors["rel"] == pytest.approx((2.0 - 0.1) / 2.0)

@@ -24,6 +24,7 @@ import numpy as np
 __all__ = [
     "EIGEN_CROP",
     "EIGEN_CROP_SIZE",
+    "NYU_CROPS",
     "eigen_crop_slices",
     "eigen_crop_bounds",
     "eigen_crop_mask",
@@ -35,6 +36,10 @@ __all__ = [
 EIGEN_CROP: tuple[int, int, int, int] = (20, 459, 24, 615)
 #: The (H, W) image size :data:`EIGEN_CROP` is defined at (NYU Depth v2's 480 x 640).
 EIGEN_CROP_SIZE: tuple[int, int] = (480, 640)
+#: The NYU evaluation crops in use, inclusive ``[top, bottom, left, right]`` at 480 x 640:
+#: ``densedepth`` is DenseDepth's (and the GRMC authors') ``[20:460, 24:616]``; ``eigen`` is
+#: the tighter ``[45:471, 41:601]`` of Eigen et al.'s valid Kinect area, as BTS / AdaBins use it.
+NYU_CROPS: dict[str, tuple[int, int, int, int]] = {"densedepth": EIGEN_CROP, "eigen": (45, 470, 41, 600)}
 
 # Make3D C1 (Godard et al.): (reference height, start row, end row) of the image
 # (2272 rows, the central 852) and of the 55-row laser ground-truth grid.
@@ -52,21 +57,23 @@ def _scaled(bound: int, ref: int, size: int) -> int:
     return int(round(bound * size / ref))
 
 
-def eigen_crop_bounds(h: int, w: int) -> tuple[int, int, int, int]:
-    """``(top, bottom, left, right)`` (exclusive ends) of the Eigen crop at ``h x w``.
+def eigen_crop_bounds(h: int, w: int, crop: Sequence[int] = EIGEN_CROP) -> tuple[int, int, int, int]:
+    """``(top, bottom, left, right)`` (exclusive ends) of an NYU crop at ``h x w``.
 
-    Exactly ``[20:460, 24:616]`` at 480 x 640; other sizes scale each bound by
-    ``h/480`` (rows) and ``w/640`` (columns), rounded to the nearest pixel.
+    Exactly ``[20:460, 24:616]`` at 480 x 640 for the default crop; other sizes
+    scale each bound by ``h/480`` (rows) and ``w/640`` (columns), rounded to
+    the nearest pixel. ``crop`` is inclusive ``[top, bottom, left, right]`` at
+    480 x 640 (a value of :data:`NYU_CROPS`, or a file's own).
     """
-    rows, cols = eigen_crop_slices(EIGEN_CROP)
+    rows, cols = eigen_crop_slices(crop)
     ref_h, ref_w = EIGEN_CROP_SIZE
     return (_scaled(rows.start, ref_h, h), _scaled(rows.stop, ref_h, h),
             _scaled(cols.start, ref_w, w), _scaled(cols.stop, ref_w, w))
 
 
-def eigen_crop_mask(h: int, w: int) -> np.ndarray:
-    """Boolean ``h x w`` mask, True inside the Eigen crop (see :func:`eigen_crop_bounds`)."""
-    top, bottom, left, right = eigen_crop_bounds(h, w)
+def eigen_crop_mask(h: int, w: int, crop: Sequence[int] = EIGEN_CROP) -> np.ndarray:
+    """Boolean ``h x w`` mask, True inside the crop (see :func:`eigen_crop_bounds`)."""
+    top, bottom, left, right = eigen_crop_bounds(h, w, crop)
     mask = np.zeros((h, w), dtype=bool)
     mask[top:bottom, left:right] = True
     return mask

@@ -36,6 +36,23 @@ def _jsonable(obj: Any) -> Any:
     return json.loads(json.dumps(obj, default=str))
 
 
+#: How the demo and the benchmark score NYU-protocol test sets (the crop is scaled to the image size).
+SCORING_CROP = "densedepth"
+
+
+def scoring_text() -> str:
+    """The scoring line printed next to every demo / benchmark table.
+
+        >>> scoring_text()
+        'densedepth crop [20:460, 24:616] (at 480 x 640, scaled to the image), predictions clipped to [0.001, 10] m, flip TTA, per-image mean'
+    """
+    from grmc_plugin.data.crops import NYU_CROPS
+    from grmc_plugin.metrics import crop_description
+
+    crop = crop_description({"crop": SCORING_CROP, "crop_box": NYU_CROPS[SCORING_CROP], "protocol": "nyu"})
+    return f"{crop} (at 480 x 640, scaled to the image), predictions clipped to [0.001, 10] m, flip TTA, per-image mean"
+
+
 def _steps_multiple(steps: int, every: int) -> tuple[int, int]:
     """``(max_steps, checkpoint_every)``: exactly ``steps``, checkpointing every ``every`` (at most ``steps``).
 
@@ -343,7 +360,7 @@ def _synthetic_evaluator(dataset: Any, device: str, batch_size: int = 16) -> Cal
         from grmc_plugin.metrics import evaluate
 
         model = load_depth_model(ckpt)
-        result = evaluate(model, dataset, protocol="nyu", flip_tta=True, eigen_crop=True, batch_size=batch_size,
+        result = evaluate(model, dataset, protocol="nyu", flip_tta=True, crop=SCORING_CROP, batch_size=batch_size,
                           device=_device(device))
         result["model"] = ckpt
         result["data"] = repr(dataset)

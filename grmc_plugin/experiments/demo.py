@@ -22,6 +22,7 @@ import numpy as np
 
 from grmc_plugin.errors import ConfigError
 from grmc_plugin.experiments.cells import (
+    scoring_text,
     _advance,
     _all_metrics,
     _Cells,
@@ -466,7 +467,7 @@ def _demo_notes(s: DemoSettings, timing: Mapping[str, Any], verdict: Mapping[str
         f"{s.finetune_batch_size}, Adam lr {s.finetune_lr:g}; seeds {', '.join(map(str, s.seeds))}; "
         f"validation d1 every {s.val_every} steps on {s.val_images} validation scenes"
         + ("; the frozen readout trains the head alone with the same settings" if s.frozen_readout else ""),
-        f"- evaluation: {eval_name}, {s.test_images} images, Eigen crop (scaled), flip TTA, per-image mean",
+        f"- evaluation: {eval_name}, {s.test_images} images, {scoring_text()}",
         "",
         *_timing_lines(timing),
         "",

@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 import numpy as np
 
+from grmc_plugin.experiments.cells import scoring_text
 from grmc_plugin.experiments.efficiency import _fmt, _fraction_key, _pct, label_efficiency
 from grmc_plugin.experiments.stats import paired_difference
 from grmc_plugin.experiments.paper import (
@@ -79,7 +80,7 @@ def _header_lines(s: BenchmarkSettings, eval_desc: Mapping[str, str]) -> list[st
         + (f", online depth probe every {s.probe_every} steps" if s.probe_every else "") + ".",
         f"Fine-tuning: Adam lr {s.finetune_lr:g}, batch {s.finetune_batch_size}, " +
         (f"{s.finetune_steps} steps" if s.finetune_steps else f"{s.finetune_epochs} epochs") + ".",
-        f"Test set: {eval_desc.get('test', '-')}.",
+        f"Test set: {eval_desc.get('test', '-')}; scored: {scoring_text()}.",
         "",
     ]
     return lines
