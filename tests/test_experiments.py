@@ -387,3 +387,17 @@ def test_every_nyu_table2_cell_trains_exactly_the_epochs_it_reports(tmp_path):
         assert steps[fraction] == 20 * math.ceil(n / 4)
         assert cfg["trainer"]["checkpoint_every_n_steps"] <= steps[fraction]
     assert steps[0.01] == 2540
+
+
+def test_every_pretraining_method_gets_the_same_step_budget(tmp_path):
+    # NYU preset: 200 epochs of the 50,688-image pool are 158,400 steps at batch 64, for Exemplar
+    # (which trains on 8,000 seed images) as for grmc; before, Exemplar ran ~6x fewer steps.
+    from grmc_plugin.experiments.benchmark import _pretrain_config
+
+    nyu = tmp_path / "nyu_data.zip"
+    nyu.write_bytes(b"")
+    s = ex.BenchmarkSettings(nyu=str(nyu)).resolved()
+    configs = {m: _pretrain_config(s, m, "resnet50", 0, tmp_path / m, str(nyu), 50688)
+               for m in ("grmc", "moco", "rotation", "exemplar")}
+    assert {c["trainer"]["max_steps"] for c in configs.values()} == {200 * (50688 // 64)}
+    assert configs["exemplar"]["model"]["num_exemplars"] == 8000

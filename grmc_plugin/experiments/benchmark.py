@@ -268,6 +268,12 @@ def _pretrain_config(s: BenchmarkSettings, method: str, arch: str, seed: int, ru
         steps, every = _steps_multiple(s.pretrain_steps, s.checkpoint_every)
         trainer.update(max_steps=steps, max_epochs=10**6, checkpoint_every_n_steps=every,
                        log_every_n_steps=max(1, min(10, steps // 5)))
+    elif num_unlabeled is not None:
+        # Epochs over the whole unlabeled pool, as optimizer steps: every method gets the same
+        # step budget, also one that trains on a subset of the pool (Exemplar's seed images
+        # would otherwise get 200 epochs of 8,000 images, ~6x fewer steps).
+        steps = int(s.pretrain_epochs) * max(1, int(num_unlabeled) // int(s.pretrain_batch_size))
+        trainer.update(max_steps=steps, max_epochs=10**6, checkpoint_every_n_steps=min(int(s.checkpoint_every), steps))
     else:
         trainer.update(max_epochs=int(s.pretrain_epochs), checkpoint_every_n_steps=s.checkpoint_every)
     cfg = {"method": method, "model": model,
