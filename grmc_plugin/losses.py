@@ -252,7 +252,14 @@ def register_loss(name: str, *, domain: str = "metric") -> Callable[[LossFn], Lo
     return decorator
 
 
+def densedepth_no_grad_loss(pred_y: torch.Tensor, target_depth_m: torch.Tensor,
+                            mask: torch.Tensor | None = None) -> torch.Tensor:
+    """:func:`densedepth_loss` without its gradient term (SSIM + 0.1 L1), as the GRMC authors' training script."""
+    return densedepth_loss(pred_y, target_depth_m, mask, w_grad=0.0)
+
+
 register_loss("densedepth", domain="inverse")(densedepth_loss)
+register_loss("densedepth_no_grad", domain="inverse")(densedepth_no_grad_loss)
 register_loss("berhu", domain="metric")(berhu_loss)
 
 

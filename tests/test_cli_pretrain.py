@@ -77,7 +77,7 @@ def test_yaml_config_and_overrides(tmp_path, capsys):
 def test_bundled_configs_by_name(capsys):
     from grmc_plugin.config import bundled_configs
 
-    assert bundled_configs() == ["grmc_densenet161_nyu", "grmc_resnet50_nyu"]
+    assert bundled_configs() == ["densedepth_nyu_paper", "grmc_densenet161_nyu", "grmc_resnet50_nyu", "grmc_resnet50_nyu_paper"]
     assert main(["pretrain", "--config", "grmc_densenet161_nyu", "--print-config"]) == 0
     resolved = yaml.safe_load(capsys.readouterr().out)
     assert resolved["model"]["arch"] == "densenet161" and resolved["model"]["batch_size"] == 64

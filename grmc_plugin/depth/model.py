@@ -61,7 +61,8 @@ class DepthNet(nn.Module):
         torch.Size([2, 1, 32, 32])
     """
 
-    def __init__(self, encoder: nn.Module, head: str | nn.Module = "densedepth", **head_kwargs: Any) -> None:
+    def __init__(self, encoder: nn.Module, head: str | nn.Module = "densedepth", *, standardize: bool = True,
+                 **head_kwargs: Any) -> None:
         super().__init__()
         feature_info = getattr(encoder, "feature_info", None)
         if feature_info is None:
@@ -77,7 +78,8 @@ class DepthNet(nn.Module):
         # (B, H, W, C) maps, which the heads (and any conv decoder) take as NCHW.
         fmt = getattr(encoder, "output_fmt", "NCHW")
         self.channels_last_features = str(getattr(fmt, "value", fmt)).upper() == "NHWC"
-        mean, std = normalization(encoder)
+        # standardize=False: RGB in [0, 1] as it is (the paper's protocol, for an encoder pretrained so)
+        mean, std = normalization(encoder) if standardize else ((0.0, 0.0, 0.0), (1.0, 1.0, 1.0))
         # Not persistent: they follow from the architecture, and keeping them out of
         # the state dict keeps checkpoints equal to encoder + head weights.
         self.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
@@ -209,7 +211,10 @@ class DepthModel(pl.LightningModule):
       isolates representation quality). The encoder's weights stay fixed; its
       BatchNorm statistics are still estimated from the labeled images, the same
       way for every initialization (a random encoder has no statistics of its own);
-    * ``encoder_source``: provenance only (filled in when a checkpoint is saved).
+    * ``encoder_source``: provenance only (filled in when a checkpoint is saved);
+    * ``input_standardize``: normalize RGB with the encoder's mean / std (``True``)
+      or feed it in [0, 1] (``False``, the paper's protocol); ``None`` follows
+      the export's metadata (an encoder pretrained on [0, 1] inputs), else ``True``.
 
     Batches are dicts ``{"image": (B,3,H,W) in [0,1], "depth": (B,1,H,W) m,
     "mask": (B,1,H,W) bool}``. Ground truth is resized to the output resolution
@@ -238,8 +243,11 @@ class DepthModel(pl.LightningModule):
         decoder_width: float = 0.5,
         freeze_encoder: bool = False,
         encoder_source: str | None = None,
+        input_standardize: bool | None = None,
     ) -> None:
         super().__init__()
+        if input_standardize is not None and not isinstance(input_standardize, bool):
+            raise ConfigError(f"input_standardize must be true, false or null, got {input_standardize!r}")
         if not isinstance(freeze_encoder, bool):
             raise ConfigError(f"freeze_encoder must be true or false, got {freeze_encoder!r}")
         get_head(head)  # fail on an unknown head before building a large encoder
@@ -259,7 +267,10 @@ class DepthModel(pl.LightningModule):
         enc, resolved_arch, info = build_encoder(encoder, arch)
         self.arch = resolved_arch
         self.encoder_info = info
-        self.net = DepthNet(enc, head=head, decoder_width=decoder_width)
+        # None: as the encoder was pretrained (its export says), standardized otherwise
+        exported = (info.get("metadata") or {}).get("input_standardize")
+        self.input_standardize = input_standardize if input_standardize is not None else exported is not False
+        self.net = DepthNet(enc, head=head, decoder_width=decoder_width, standardize=self.input_standardize)
         if freeze_encoder:
             self.net.encoder.requires_grad_(False)
 
@@ -271,6 +282,7 @@ class DepthModel(pl.LightningModule):
                 hp["encoder_source"] = hp.get("encoder")
             hp["encoder"] = "random"
             hp["arch"] = self.arch
+            hp["input_standardize"] = self.input_standardize
 
     def forward(self, image01: torch.Tensor) -> torch.Tensor:
         return self.net(image01)

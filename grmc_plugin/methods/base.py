@@ -64,6 +64,9 @@ class PretrainMethod(pl.LightningModule):
             every ``lr_step_epochs`` epochs, as the reference code did) or ``"constant"``.
         channels_last: run the backbone in channels-last memory format (faster on GPUs).
         backbone_weights: optional local timm weights file to start from (never downloaded).
+        input_standardize: normalize the RGB input with the backbone's mean / std (default);
+            ``False`` feeds RGB in [0, 1] as the paper does (both query and key in [0, 1]).
+            Exports record it, and ``DepthModel`` follows it when fine-tuning the export.
     """
 
     method_name: str = "base"
@@ -81,6 +84,7 @@ class PretrainMethod(pl.LightningModule):
         lr_step_gamma: float = 0.1,
         channels_last: bool = False,
         backbone_weights: str | None = None,
+        input_standardize: bool = True,
     ) -> None:
         super().__init__()
         # Called here, in the base, so Lightning collects the arguments of
@@ -113,6 +117,10 @@ class PretrainMethod(pl.LightningModule):
         # every pretraining transform normalizes the RGB input with the backbone's own
         # statistics, the ones the depth network uses when it fine-tunes this encoder
         self.input_mean, self.input_std = backbone_normalization(self.backbone)
+        if not isinstance(input_standardize, bool):
+            raise ConfigError(f"input_standardize must be true or false, got {input_standardize!r}")
+        if not input_standardize:  # the paper's protocol: RGB in [0, 1], like the gradient field
+            self.input_mean, self.input_std = (0.0, 0.0, 0.0), (1.0, 1.0, 1.0)
 
     # ----------------------------------------------------------------- building
     @staticmethod
@@ -215,6 +223,7 @@ class PretrainMethod(pl.LightningModule):
             "method": self.method_name,
             "architecture": self.arch,
             "input_size": list(self.input_size),
+            "input_standardize": bool(self.hparams.get("input_standardize", True)),
             "hparams": hp,
         }
         trainer = getattr(self, "_trainer", None)
