@@ -16,7 +16,7 @@ import os
 import platform
 import sys
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import pytorch_lightning as pl
 import torch
@@ -25,7 +25,7 @@ from lightning_fabric.plugins.io.torch_io import TorchCheckpointIO
 from torch.utils.data import DataLoader, Dataset
 
 from grmc_plugin.config import PretrainConfig, ProbeConfig, TrainerConfig
-from grmc_plugin.errors import CheckpointError, DataFormatError, GrmcError
+from grmc_plugin.errors import CheckpointError, ConfigError, DataFormatError, GrmcError
 from grmc_plugin.io import atomic_write, atomic_write_bytes, atomic_write_json
 from grmc_plugin.runtime import accelerator_for
 

@@ -50,6 +50,9 @@ from grmc_plugin.depth.heads.fcrn import FCRNHead, UpProjection, unpool2x
 from grmc_plugin.depth.model import DepthModel, DepthNet, predict_depth, resize_like
 
 __all__ = [
+    "IMAGENET_PREFIX",
+    "UpProjection",
+    "unpool2x",
     "register_head",
     "get_head",
     "list_heads",

@@ -16,7 +16,7 @@ import torch
 from torch import nn
 from torchvision.transforms import v2 as T
 
-from grmc_plugin.errors import ConfigError, EncoderLoadError
+from grmc_plugin.errors import ConfigError
 from grmc_plugin.methods.base import PretrainMethod
 from grmc_plugin.registry import register_method
 from grmc_plugin.transforms import IMAGENET_MEAN, IMAGENET_STD, _first, _size2, _to_normalized_tensor, to_pil_rgb
