@@ -25,7 +25,7 @@ The method registry::
     ...     pass
     >>> get_method("my_method_doc") is MyMethod
     True
-    >>> list_methods("my_*")
+    >>> list_methods("my_method_d*")
     ['my_method_doc']
 """
 

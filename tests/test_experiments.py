@@ -70,8 +70,9 @@ def test_label_efficiency_lower_is_better_and_errors():
         label_efficiency({0.01: float("nan")}, target=0.5, at=0.01)
 
 
-def test_steps_multiple_lands_the_last_step_on_a_checkpoint():
-    assert cells._steps_multiple(750, 500) == (1000, 500)
+def test_steps_multiple_keeps_the_run_length_and_caps_the_interval():
+    # The run is never lengthened to a multiple of the interval: fit_resuming saves the final step.
+    assert cells._steps_multiple(750, 500) == (750, 500)
     assert cells._steps_multiple(3, 500) == (3, 3)
     assert cells._steps_multiple(1000, 500) == (1000, 500)
 

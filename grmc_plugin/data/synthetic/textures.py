@@ -7,8 +7,8 @@ NumPy RNG), so a surface looks the same however the pixels are batched.
 
     >>> import numpy as np
     >>> from grmc_plugin.data.synthetic import Material, list_textures
-    >>> list_textures("t*")
-    ['text', 'tiles']
+    >>> list_textures("ti*")
+    ['tiles']
     >>> albedo = texture(Material("checker", ((1, 0, 0), (0, 0, 1)), {"scale": 1.0}), np.array([0.5, 1.5]), np.zeros(2))
     >>> albedo.tolist()
     [[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
