@@ -307,3 +307,33 @@ def test_validation_batches_without_ground_truth_are_counted_and_reported_once()
         trainer.fit(model, torch.utils.data.DataLoader(valid, batch_size=2), val_dataloaders=val)
     assert sum("no valid ground-truth" in str(w.message) for w in record) == 1  # two validations, one warning
     assert 0.0 <= float(trainer.callback_metrics["val/d1"]) <= 1.0  # the scorable batch is still scored
+
+
+def test_densenets_get_densedepths_taps_by_default(tmp_path):
+    # The paper's network: DenseDepth's relu0 / pool0 / transition1 / transition2 skips and norm5,
+    # about 15.9 M decoder parameters on densenet161; every other encoder keeps timm's feature_info.
+    from safetensors.torch import save_file
+
+    from grmc_plugin.depth.encoders import build_encoder
+    from grmc_plugin.errors import ConfigError
+
+    model = DepthModel(encoder="random", arch="densenet161", head="densedepth")
+    assert model.net.encoder.feature_info.channels() == [96, 96, 192, 384, 2208]
+    assert sum(p.numel() for p in model.net.head.parameters()) == pytest.approx(15.93e6, rel=1e-3)
+    timm_taps = DepthModel(encoder="random", arch="densenet161", head="densedepth", encoder_taps="timm")
+    assert timm_taps.net.encoder.feature_info.channels() == [96, 384, 768, 2112, 2208]
+    assert DepthModel(encoder="random", arch="resnet18", head="fcrn").net.encoder.feature_info.channels() == [
+        64, 64, 128, 256, 512]
+    with pytest.raises(ConfigError, match="not a DenseNet"):
+        DepthModel(encoder="random", arch="resnet18", head="fcrn", encoder_taps="densedepth")
+    # ImageNet weights land in the same tensors whichever taps read them.
+    src = timm.create_model("densenet121", num_classes=0)
+    file = tmp_path / "densenet121.safetensors"
+    save_file({k: v.contiguous() for k, v in src.state_dict().items()}, str(file))
+    enc, _, _ = build_encoder(f"imagenet:{file}", "densenet121")
+    assert enc.feature_info.channels() == [64, 64, 128, 256, 1024]
+    own = src.state_dict()
+    assert all(torch.equal(v, own[k.replace("features_", "features.", 1)]) for k, v in enc.state_dict().items())
+    x = torch.rand(1, 3, 64, 64)
+    src.eval(), enc.eval()
+    assert torch.allclose(enc(x)[-1], src.forward_features(x), atol=1e-5)  # norm5 is the same map

@@ -25,7 +25,8 @@ from torch import nn
 
 from grmc_plugin.errors import ConfigError, EncoderLoadError
 
-__all__ = ["IMAGENET_PREFIX", "he_init_", "build_encoder", "load_timm_weights", "normalization"]
+__all__ = ["IMAGENET_PREFIX", "he_init_", "build_encoder", "load_timm_weights", "normalization", "features_model",
+           "densedepth_taps", "resolve_taps", "DENSEDEPTH_TAPS", "ENCODER_TAPS"]
 
 IMAGENET_PREFIX = "imagenet:"
 
@@ -104,13 +105,13 @@ def _load_checked(model: nn.Module, state: dict[str, torch.Tensor], path: Path, 
 
 
 def load_timm_weights(model_or_arch: nn.Module | str, file: str | os.PathLike, *, features_only: bool = False,
-                      **create_kwargs: Any) -> nn.Module:
+                      taps: str = "timm", **create_kwargs: Any) -> nn.Module:
     """A timm model with its weights from a local timm state-dict file, checked to be complete.
 
     ``model_or_arch`` is a timm model (loaded in place and returned) or an
     architecture name, created as ``timm.create_model(arch, pretrained=False,
     **create_kwargs)``; ``features_only=True`` (name only) returns timm's
-    ``features_only`` model of it. ``file`` is ``.safetensors`` or a
+    ``features_only`` model of it (``taps``: see :func:`features_model`). ``file`` is ``.safetensors`` or a
     ``torch.load(weights_only=True)``-safe ``.pth``/``.bin``, with or without
     the classifier. Nothing is downloaded. A tensor of the backbone missing
     from the file, a tensor the model does not have, or a shape that does not
@@ -148,7 +149,55 @@ def load_timm_weights(model_or_arch: nn.Module | str, file: str | os.PathLike, *
     _load_checked(model, _read_timm_state(path, arch), path, arch)
     if not features_only:
         return model
+    if resolve_taps(arch, taps) == "densedepth":
+        return densedepth_taps(model)  # wraps the loaded model itself: same tensors, checked above
     return _features_from(model, arch, path, create_kwargs)
+
+
+# --------------------------------------------------------------------------------------
+# which feature maps the decoder sees
+# --------------------------------------------------------------------------------------
+#: DenseDepth's taps into a DenseNet: relu0 (timm's ``norm0`` is BatchNorm + ReLU), pool0,
+#: transition1, transition2 as skips, norm5 as the deepest feature (strides 2 ... 32).
+DENSEDEPTH_TAPS = ("norm0", "pool0", "transition1", "transition2", "norm5")
+ENCODER_TAPS = ("auto", "timm", "densedepth")
+
+
+def resolve_taps(arch: str, taps: str) -> str:
+    """``"densedepth"`` or ``"timm"``: ``auto`` is DenseDepth's taps for DenseNets (the paper's network)."""
+    if taps not in ENCODER_TAPS:
+        raise ConfigError(f"encoder_taps must be one of {', '.join(ENCODER_TAPS)}, got {taps!r}")
+    densenet = str(arch).split(".")[0].startswith("densenet")
+    if taps == "densedepth" and not densenet:
+        raise ConfigError(f"encoder_taps 'densedepth' taps a DenseNet's relu0 / pool0 / transition layers; "
+                          f"{arch!r} is not a DenseNet (use 'timm' or 'auto')")
+    return "densedepth" if taps == "densedepth" or (taps == "auto" and densenet) else "timm"
+
+
+def densedepth_taps(model: nn.Module) -> nn.Module:
+    """A timm ``FeatureListNet`` over a (headless) timm DenseNet with DenseDepth's taps.
+
+        >>> enc = densedepth_taps(timm.create_model("densenet121", pretrained=False, num_classes=0))
+        >>> enc.feature_info.channels(), enc.feature_info.reduction()
+        ([64, 64, 128, 256, 1024], [2, 4, 8, 16, 32])
+    """
+    from timm.models import FeatureListNet
+
+    f = model.features
+    channels = (f.norm0.num_features, f.norm0.num_features, f.transition1.conv.out_channels,
+                f.transition2.conv.out_channels, f.norm5.num_features)
+    model.feature_info = [dict(num_chs=int(c), reduction=2 ** (i + 1), module=f"features.{name}")
+                          for i, (c, name) in enumerate(zip(channels, DENSEDEPTH_TAPS))]
+    features = FeatureListNet(model, out_indices=tuple(range(len(DENSEDEPTH_TAPS))), flatten_sequential=True)
+    features.pretrained_cfg = getattr(model, "pretrained_cfg", None)  # its mean / std normalize the input
+    return features
+
+
+def features_model(arch: str, *, taps: str = "auto") -> nn.Module:
+    """A randomly initialized ``features_only`` encoder of ``arch`` with the given ``taps``."""
+    if resolve_taps(arch, taps) == "densedepth":
+        return densedepth_taps(timm.create_model(arch, pretrained=False, num_classes=0))
+    return timm.create_model(arch, pretrained=False, features_only=True)
 
 
 def _features_from(model: nn.Module, arch: str, path: Path, create_kwargs: dict[str, Any]) -> nn.Module:
@@ -190,16 +239,16 @@ def _require_arch(arch: str | None, init: str) -> str:
     return arch
 
 
-def _imagenet_encoder(file: str, arch: str) -> nn.Module:
+def _imagenet_encoder(file: str, arch: str, taps: str = "auto") -> nn.Module:
     if not file:
         raise EncoderLoadError("encoder 'imagenet:' needs a weights file: imagenet:/path/to/weights.safetensors")
     path = Path(file).expanduser()
     if not path.is_file():
         raise EncoderLoadError(f"{path}: ImageNet weights file not found (encoder 'imagenet:{file}'); nothing is downloaded")
-    return load_timm_weights(arch, path, features_only=True)
+    return load_timm_weights(arch, path, features_only=True, taps=taps)
 
 
-def _export_encoder(init: str, arch: str | None) -> tuple[nn.Module, str, dict[str, Any]]:
+def _export_encoder(init: str, arch: str | None, taps: str = "auto") -> tuple[nn.Module, str, dict[str, Any]]:
     from grmc_plugin.export import create_encoder, read_export_metadata
 
     path = Path(init[len("local-dir:") :] if init.startswith("local-dir:") else init).expanduser()
@@ -213,7 +262,7 @@ def _export_encoder(init: str, arch: str | None) -> tuple[nn.Module, str, dict[s
     if arch and exported and arch != exported:
         raise EncoderLoadError(f"{path}: encoder was exported for architecture {exported!r}, but arch={arch!r} was requested")
     try:
-        encoder = create_encoder(path, arch=arch or None, features_only=True)
+        encoder = create_encoder(path, arch=arch or None, features_only=True, taps=taps)
     except EncoderLoadError:
         raise
     except Exception as exc:
@@ -222,7 +271,8 @@ def _export_encoder(init: str, arch: str | None) -> tuple[nn.Module, str, dict[s
     return encoder, str(resolved), {"init": "export", "source": str(path), "arch": resolved, "metadata": meta}
 
 
-def build_encoder(init: str | os.PathLike, arch: str | None = None) -> tuple[nn.Module, str, dict[str, Any]]:
+def build_encoder(init: str | os.PathLike, arch: str | None = None,
+                  taps: str = "auto") -> tuple[nn.Module, str, dict[str, Any]]:
     """Create a timm ``features_only`` encoder; returns ``(encoder, arch, info)``.
 
     ``init`` is one of
@@ -237,6 +287,10 @@ def build_encoder(init: str | os.PathLike, arch: str | None = None) -> tuple[nn.
       (``.safetensors`` or a ``torch.load(weights_only=True)``-safe ``.pth``),
       read by :func:`load_timm_weights`.
 
+    ``taps``: which feature maps the decoder gets: ``"timm"`` (the encoder's
+    ``feature_info``), ``"densedepth"`` (DenseDepth's, DenseNets only), or
+    ``"auto"`` (DenseDepth's for DenseNets, timm's otherwise).
+
     Nothing is ever downloaded. ``info`` records ``init`` (``random``,
     ``export`` or ``imagenet``), ``source`` (the path or None) and, for
     exports, their ``metadata``.
@@ -246,13 +300,13 @@ def build_encoder(init: str | os.PathLike, arch: str | None = None) -> tuple[nn.
     init = os.fspath(init)
     if init == "random":
         arch = _require_arch(arch, init)
-        encoder = timm.create_model(arch, pretrained=False, features_only=True)
+        encoder = features_model(arch, taps=taps)
         he_init_(encoder)
-        return encoder, arch, {"init": "random", "source": None, "arch": arch}
+        return encoder, arch, {"init": "random", "source": None, "arch": arch, "taps": resolve_taps(arch, taps)}
     if init.startswith(IMAGENET_PREFIX):
         arch = _require_arch(arch, init)
         file = init[len(IMAGENET_PREFIX) :]
-        encoder = _imagenet_encoder(file, arch)
+        encoder = _imagenet_encoder(file, arch, taps)
         from grmc_plugin.io import file_sha256
 
         cfg = getattr(encoder, "pretrained_cfg", None) or {}
@@ -261,7 +315,7 @@ def build_encoder(init: str | os.PathLike, arch: str | None = None) -> tuple[nn.
                                "timm_pretrained_tag": cfg.get("tag") if isinstance(cfg, dict) else None}
     if init == "imagenet":
         raise EncoderLoadError("encoder 'imagenet' needs a local weights file: 'imagenet:/path/to/weights.safetensors'")
-    return _export_encoder(init, arch)
+    return _export_encoder(init, arch, taps)
 
 
 def normalization(encoder: nn.Module) -> tuple[tuple[float, ...], tuple[float, ...]]:

@@ -212,6 +212,9 @@ class DepthModel(pl.LightningModule):
       BatchNorm statistics are still estimated from the labeled images, the same
       way for every initialization (a random encoder has no statistics of its own);
     * ``encoder_source``: provenance only (filled in when a checkpoint is saved);
+    * ``encoder_taps``: the encoder maps the head sees: ``"auto"`` (DenseDepth's
+      relu0 / pool0 / transition1 / transition2 / norm5 for DenseNets, the paper's
+      network; timm's ``feature_info`` for every other encoder), ``"timm"``, ``"densedepth"``;
     * ``input_standardize``: normalize RGB with the encoder's mean / std (``True``)
       or feed it in [0, 1] (``False``, the paper's protocol); ``None`` follows
       the export's metadata (an encoder pretrained on [0, 1] inputs), else ``True``.
@@ -244,6 +247,7 @@ class DepthModel(pl.LightningModule):
         freeze_encoder: bool = False,
         encoder_source: str | None = None,
         input_standardize: bool | None = None,
+        encoder_taps: str = "auto",
     ) -> None:
         super().__init__()
         if input_standardize is not None and not isinstance(input_standardize, bool):
@@ -264,7 +268,7 @@ class DepthModel(pl.LightningModule):
         self.loss_fn, self.loss_domain = get_loss(loss if loss is not None else default_loss_for(head))
         self.save_hyperparameters()
 
-        enc, resolved_arch, info = build_encoder(encoder, arch)
+        enc, resolved_arch, info = build_encoder(encoder, arch, taps=encoder_taps)
         self.arch = resolved_arch
         self.encoder_info = info
         # None: as the encoder was pretrained (its export says), standardized otherwise
