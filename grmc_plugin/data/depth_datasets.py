@@ -8,6 +8,8 @@ for a labeled path it comes here.
 * ``nyu_labeled_mat`` -- ``nyu_depth_v2_labeled.mat`` (+ ``splits.mat``): :class:`NYULabeledMat`
 * ``make3d`` -- a folder with ``Test134/`` + ``Gridlaserdata/`` and/or ``Train400Img/`` +
   ``Train400Depth/``: :class:`Make3DDataset`
+* ``rgbd_folder`` -- your own camera's data: a folder with ``rgb/`` + ``depth/`` paired by
+  stem (16-bit PNG at ``depth_scale``, or ``.npy`` metres): :class:`~grmc_plugin.data.rgbd_folder.RGBDFolder`
 
 Example::
 
@@ -29,6 +31,7 @@ from torch.utils.data import Dataset
 
 from grmc_plugin.data.make3d import Make3DDataset, is_make3d_root
 from grmc_plugin.data.nyu import NYUDataZip, NYULabeledMat, NYUTestZip
+from grmc_plugin.data.rgbd_folder import RGBDFolder, is_rgbd_folder
 from grmc_plugin.errors import DataFormatError
 from grmc_plugin.registry import Registry, UnknownNameError
 
@@ -46,6 +49,7 @@ _EXPECTED = (
     "(eigen_test_rgb.npy, eigen_test_depth.npy, eigen_test_crop.npy), the official nyu_depth_v2_labeled.mat "
     "(MATLAB v7.3 with 'images' and 'depths'), or a Make3D folder (Test134/ + Gridlaserdata/, Train400Img/ + "
     "Train400Depth/)"
+    ", or your own data as a folder with rgb/ and depth/ (files paired by stem)"
 )
 
 
@@ -59,6 +63,7 @@ for _name, _cls in (
     ("nyu_test_zip", NYUTestZip),
     ("nyu_labeled_mat", NYULabeledMat),
     ("make3d", Make3DDataset),
+    ("rgbd_folder", RGBDFolder),
 ):
     register_depth_format(_name)(_cls)
 
@@ -87,10 +92,13 @@ def detect_depth_format(path: str | os.PathLike) -> str:
     if not path.exists():
         raise DataFormatError(f"{path}: no such file or directory (expected {_EXPECTED})")
     if path.is_dir():
+        if is_rgbd_folder(path):  # checked first: a user's rgb/ + depth/ folder is never a Make3D tree
+            return "rgbd_folder"
         if is_make3d_root(path):
             return "make3d"
         entries = sorted(p.name for p in path.iterdir())[:8]
-        raise DataFormatError(f"{path}: directory is not a Make3D folder (found {entries}); expected {_EXPECTED}")
+        raise DataFormatError(f"{path}: directory is not a Make3D folder or an rgb/ + depth/ folder "
+                              f"(found {entries}); expected {_EXPECTED}")
     with open(path, "rb") as fh:
         head = fh.read(1024)
     if head[:4] in (b"PK\x03\x04", b"PK\x05\x06") or zipfile.is_zipfile(path):

@@ -52,7 +52,8 @@ def open_dataset(
 
     Args:
         path: a depth file or folder (NYU ``nyu_data.zip`` / ``nyu_test.zip`` /
-            labeled ``.mat``, a Make3D folder, a registered format), an image
+            labeled ``.mat``, a Make3D folder, an ``rgb/`` + ``depth/`` folder,
+            a registered format), an image
             folder (``labeled=False`` only), or ``None`` for the synthetic scenes.
         split: ``"train"`` / ``"test"`` (``"all"`` for the labeled .mat). For
             ``labeled=False``, ``nyu_test.zip`` is read as ``"test"`` (with a
@@ -87,8 +88,10 @@ def _synthetic(split: str, labeled: bool, kwargs: dict[str, Any]) -> Dataset:
 def _unlabeled(p: Path, split: str, format: str | None, kwargs: dict[str, Any]) -> Dataset:  # noqa: A002
     from grmc_plugin.data.depth_datasets import detect_depth_format, open_format
     from grmc_plugin.data.make3d import is_make3d_root
+    from grmc_plugin.data.rgbd_folder import is_rgbd_folder
 
-    if format is None and p.is_dir() and not is_make3d_root(p):
+    # an rgb/ + depth/ folder is read RGB only: a recursive image folder would take the depth PNGs for photos
+    if format is None and p.is_dir() and not is_make3d_root(p) and not is_rgbd_folder(p):
         from grmc_plugin.data.folder import ImageFolder
 
         return ImageFolder(p, **kwargs)
