@@ -37,7 +37,8 @@ def _add_pretrain(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", help="YAML config file, or the name of a bundled one (grmc_resnet50_nyu, "
                    "grmc_densenet161_nyu); sections: method, model, data, trainer, probe")
     p.add_argument("--method", help="registered method name (see `grmc methods`)")
-    p.add_argument("--data", help="image folder (recursive) or NYU Depth v2 file; default: embedded synthetic scenes")
+    p.add_argument("--data", help="image folder (recursive), NYU Depth v2 file, or an rgb/ + depth/ folder (its RGB "
+                   "images); default: embedded synthetic scenes")
     p.add_argument("--arch", help="timm model name, e.g. resnet50, densenet161")
     p.add_argument("--input-size", nargs=2, type=int, metavar=("H", "W"), help="training crop size")
     p.add_argument("--batch-size", type=int, help="images per device and step (global batch = this x --devices)")
@@ -157,7 +158,9 @@ def _add_finetune(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--encoder", help="random | imagenet:FILE | exported encoder file or directory")
     p.add_argument("--arch", help="timm encoder for random / imagenet: (an export carries its own)")
     p.add_argument("--head", help="depth head: densedepth | fcrn (or a registered head)")
-    p.add_argument("--data", help="NYU Depth v2 file (nyu_data.zip, nyu_depth_v2_labeled.mat); default: synthetic")
+    p.add_argument("--data", help="NYU Depth v2 file (nyu_data.zip, nyu_depth_v2_labeled.mat), a Make3D folder, or "
+                   "your own rgb/ + depth/ folder (files paired by stem); default: synthetic")
+    _add_depth_encoding_flags(p)
     fraction = p.add_mutually_exclusive_group()
     fraction.add_argument("--label-fraction", type=float, help="use this fraction (0, 1] of the labeled training set")
     fraction.add_argument("--num-labels", type=int, help="use this many labeled training samples")
@@ -167,6 +170,14 @@ def _add_finetune(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lr", type=float)
     _add_trainer_flags(p)
     p.set_defaults(func=cmd_finetune)
+
+
+def _add_depth_encoding_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--depth-scale", type=float, metavar="S",
+                   help="rgb/ + depth/ folder: 16-bit PNG value / S = metres (1000 = millimetres, the default; "
+                        "256 KITTI; 5000 TUM)")
+    p.add_argument("--invalid-value", type=float, metavar="V",
+                   help="rgb/ + depth/ folder: the stored depth value of missing pixels (default 0)")
 
 
 def _add_trainer_flags(p: argparse.ArgumentParser) -> None:
@@ -199,7 +210,8 @@ def resolve_finetune_config(args: argparse.Namespace):
     for flag in ("encoder", "arch", "head", "lr"):
         if getattr(args, flag) is not None:
             model[flag] = getattr(args, flag)
-    for flag in ("label_fraction", "num_labels", "subset_seed", "batch_size", "num_workers"):
+    for flag in ("label_fraction", "num_labels", "subset_seed", "batch_size", "num_workers", "depth_scale",
+                 "invalid_value"):
         if getattr(args, flag) is not None:
             data[flag] = getattr(args, flag)
     if args.data is not None:
@@ -229,12 +241,18 @@ def cmd_finetune(args: argparse.Namespace) -> int:
 def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("evaluate", help="evaluate a fine-tuned depth checkpoint (prints the paper's table row)")
     p.add_argument("--model", required=True, help="checkpoint written by grmc finetune (RUN/checkpoints/last.ckpt)")
-    p.add_argument("--data", help="nyu_test.zip, nyu_data.zip, nyu_depth_v2_labeled.mat or a Make3D folder; default: synthetic")
+    p.add_argument("--data", help="nyu_test.zip, nyu_data.zip, nyu_depth_v2_labeled.mat, a Make3D folder or an rgb/ + "
+                   "depth/ folder (its test split); default: synthetic")
+    _add_depth_encoding_flags(p)
     p.add_argument("--protocol", choices=["auto", "nyu", "make3d"], default="auto")
+    p.add_argument("--max-depth", type=float, metavar="M",
+                   help="score ground truth below M metres and clip predictions to M (default: the protocol's, "
+                        "10 m NYU-style, 70 m Make3D)")
     p.add_argument("--no-flip", action="store_true", help="disable flip test-time augmentation")
-    p.add_argument("--crop", choices=["densedepth", "eigen", "file", "none"], default="densedepth",
+    p.add_argument("--crop", choices=["densedepth", "eigen", "file", "center", "none"], default="densedepth",
                    help="NYU evaluation crop: densedepth [20:460, 24:616] (DenseDepth, the authors' code; default), "
-                        "eigen [45:471, 41:601] (BTS / AdaBins), file (the crop stored in nyu_test.zip), none")
+                        "eigen [45:471, 41:601] (BTS / AdaBins), file (the crop stored in nyu_test.zip), center (the "
+                        "central 90 %% of rows and columns, for your own data), none")
     p.add_argument("--no-eigen-crop", action="store_true", help="score the whole NYU image (same as --crop none)")
     p.add_argument("--clip-min", type=float, metavar="M",
                    help="clip predictions to [M, max depth] before scoring (default: the min depth, 1e-3 m; "
@@ -254,7 +272,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     result = evaluate_checkpoint(
         args.model, args.data, protocol=args.protocol, flip_tta=not args.no_flip, eigen_crop=not args.no_eigen_crop,
         crop=args.crop, clip_min=args.clip_min, mode="pooled" if args.pooled else "per_image", device=args.device,
-        progress=not args.no_progress, limit=args.limit,
+        progress=not args.no_progress, limit=args.limit, max_depth=args.max_depth, depth_scale=args.depth_scale,
+        invalid_value=args.invalid_value,
     )
     columns = MAKE3D_TABLE_ROW if result["protocol"] == "make3d" else PAPER_TABLE_ROW
     print(" | ".join(f"{c:>5s}" for c in columns))
@@ -275,11 +294,14 @@ def scoring_note(result: dict[str, Any]) -> str:
 
 
 def _add_predict(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("predict", help="predict depth maps for images (16-bit PNG in mm + colourized PNG)")
+    p = sub.add_parser("predict", help="predict depth maps for images (16-bit PNG, mm by default, + colourized PNG)")
     p.add_argument("--model", required=True, help="checkpoint written by grmc finetune")
     p.add_argument("images", nargs="+", help="image files")
     p.add_argument("--out", default="predictions", help="output directory (default: predictions/)")
     p.add_argument("--no-flip", action="store_true", help="disable flip test-time augmentation")
+    p.add_argument("--depth-scale", type=float, default=1000.0, metavar="S",
+                   help="write PNG value = metres x S (1000 = millimetres, the default; use your data's scale, e.g. "
+                        "256 KITTI, 5000 TUM, so predictions read back like your depth/ folder)")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
     p.set_defaults(func=cmd_predict)
 
@@ -287,7 +309,8 @@ def _add_predict(sub: argparse._SubParsersAction) -> None:
 def cmd_predict(args: argparse.Namespace) -> int:
     from grmc_plugin.finetuning import predict_images
 
-    for row in predict_images(args.model, args.images, args.out, flip_tta=not args.no_flip, device=args.device):
+    for row in predict_images(args.model, args.images, args.out, flip_tta=not args.no_flip, device=args.device,
+                              depth_scale=args.depth_scale):
         clipped = row["clipped_fraction"]
         note = f"; {100 * clipped:.1f} % of pixels clipped to the model's {row['range_m'][0]:g}-{row['range_m'][1]:g} m" \
             if clipped else ""

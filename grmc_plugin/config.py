@@ -20,6 +20,7 @@ from __future__ import annotations
 import collections.abc
 import dataclasses
 import inspect
+import math
 import os
 import types
 import typing
@@ -408,6 +409,10 @@ class FinetuneDataConfig:
         the synthetic validation scenes; or a depth file / folder, read at
         ``val_split``), first ``val_images`` samples, every
         ``trainer.val_every_n_steps`` steps; ``None``: no validation.
+    depth_scale / invalid_value: how an ``rgb/`` + ``depth/`` folder stores
+        depth (16-bit PNG value / ``depth_scale`` = metres; 1000 = mm, 256 KITTI,
+        5000 TUM; pixels equal to ``invalid_value`` are missing). Other formats
+        carry their own units, so non-default values are an error for them.
     """
 
     path: str | None = None
@@ -424,9 +429,16 @@ class FinetuneDataConfig:
     val_data: str | None = None
     val_split: str = "test"
     val_images: int = 64
+    depth_scale: float = 1000.0
+    invalid_value: float = 0.0
 
     def validate(self) -> None:
         _labeled_source("data.val_data", self.val_data, "data.val_split", self.val_split)
+        if not (math.isfinite(self.depth_scale) and self.depth_scale > 0):
+            raise ConfigError(f"data.depth_scale must be > 0 (stored value / scale = metres; 1000 for mm), "
+                              f"got {self.depth_scale!r}")
+        if not (math.isfinite(self.invalid_value) and self.invalid_value >= 0):
+            raise ConfigError(f"data.invalid_value must be a number >= 0, got {self.invalid_value!r}")
         _pos_int("data.val_images", self.val_images)
         if self.label_fraction is not None and self.num_labels is not None:
             raise ConfigError("give either data.label_fraction or data.num_labels, not both")
@@ -449,6 +461,13 @@ class FinetuneDataConfig:
         for name in ("hflip_p", "channel_swap_p"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ConfigError(f"data.{name} must be in [0, 1], got {getattr(self, name)!r}")
+
+
+    def depth_options(self) -> dict[str, float]:
+        """The depth-encoding options that differ from the defaults (only an ``rgb/`` + ``depth/`` folder takes them)."""
+        defaults = type(self)()
+        return {k: float(getattr(self, k)) for k in ("depth_scale", "invalid_value")
+                if getattr(self, k) != getattr(defaults, k)}
 
 
 FINETUNE_TRAINER_DEFAULTS = {"run_dir": "runs/finetune", "max_epochs": 20}

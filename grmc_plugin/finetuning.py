@@ -48,16 +48,20 @@ class TransformedDataset(Dataset):
         return self.transform(self.dataset[index])
 
 
-def open_labeled(path: str | None, split: str, *, synthetic_images: int = 1000, synthetic_size: Sequence[int] = (96, 128)):
-    """A labeled depth dataset: an NYU / Make3D file, or the synthetic scenes when ``path`` is None.
+def open_labeled(path: str | None, split: str, *, synthetic_images: int = 1000, synthetic_size: Sequence[int] = (96, 128),
+                 **options: Any):
+    """A labeled depth dataset: an NYU / Make3D file, an ``rgb/`` + ``depth/`` folder, or the synthetic scenes when ``path`` is None.
 
-    :func:`grmc_plugin.data.open_dataset` with ``labeled=True``.
+    :func:`grmc_plugin.data.open_dataset` with ``labeled=True``; ``options``
+    go to the format (e.g. ``depth_scale=`` for an ``rgb/`` + ``depth/`` folder).
     """
     from grmc_plugin.data import open_dataset
 
     if path is None:
+        if options:
+            raise ConfigError(f"option(s) {sorted(options)} need a data path; the synthetic scenes are in metres")
         return open_dataset(None, split, num_images=synthetic_images, size=tuple(synthetic_size))
-    return open_dataset(path, split)
+    return open_dataset(path, split, **options)
 
 
 def _describe(dataset: Any) -> str:
@@ -96,7 +100,8 @@ def finetune(cfg: FinetuneConfig, resume: str | None = None, *, dataset: Any = N
     ckpt_path = resolve_resume(resume, run_dir)
     pl.seed_everything(cfg.trainer.seed, workers=True, verbose=False)
     if dataset is None:
-        base = open_labeled(d.path, "train", synthetic_images=d.synthetic_images, synthetic_size=d.synthetic_size)
+        base = open_labeled(d.path, "train", synthetic_images=d.synthetic_images, synthetic_size=d.synthetic_size,
+                            **d.depth_options())
     else:
         base = dataset
     subset_file = run_dir / "labeled_subset.txt"
@@ -192,12 +197,24 @@ def evaluate_checkpoint(
     synthetic_images: int = 200,
     synthetic_size: Sequence[int] = (96, 128),
     limit: int | None = None,
+    max_depth: float | None = None,
+    depth_scale: float | None = None,
+    invalid_value: float | None = None,
 ) -> dict[str, Any]:
-    """Evaluate a fine-tuned checkpoint on a test set (NYU test file, Make3D folder or synthetic)."""
+    """Evaluate a fine-tuned checkpoint on a test set (NYU test file, Make3D folder, ``rgb/`` + ``depth/`` folder or synthetic).
+
+    ``max_depth``: score ``gt < max_depth`` m and clip predictions to it (``None``:
+    the protocol's, 10 m NYU / 70 m Make3D). ``depth_scale`` / ``invalid_value``:
+    how an ``rgb/`` + ``depth/`` folder stores depth (``None``: 1000 = mm, 0).
+    """
     from grmc_plugin.metrics import evaluate
 
+    if max_depth is not None and (isinstance(max_depth, bool) or not isinstance(max_depth, (int, float))
+                                  or not 1e-3 < max_depth < float("inf")):
+        raise ConfigError(f"max_depth must be a number of metres above the minimum depth 1e-3, got {max_depth!r}")
     model = load_depth_model(model_path)
-    dataset = open_labeled(data, "test", synthetic_images=synthetic_images, synthetic_size=synthetic_size)
+    options = {k: v for k, v in (("depth_scale", depth_scale), ("invalid_value", invalid_value)) if v is not None}
+    dataset = open_labeled(data, "test", synthetic_images=synthetic_images, synthetic_size=synthetic_size, **options)
     if protocol == "auto":
         from grmc_plugin.data.make3d import Make3DDataset
 
@@ -207,7 +224,8 @@ def evaluate_checkpoint(
 
         dataset = LabeledSubset(dataset, list(range(min(limit, len(dataset)))))
     result = evaluate(model, dataset, protocol=protocol, flip_tta=flip_tta, eigen_crop=eigen_crop, crop=crop,
-                      clip_min=clip_min, mode=mode, device=resolve_device(device), progress=progress)
+                      clip_min=clip_min, mode=mode, device=resolve_device(device), progress=progress,
+                      max_depth=max_depth)
     result["model"] = str(model_path)
     result["data"] = _describe(dataset)
     result["protocol"] = protocol
@@ -243,8 +261,12 @@ def colorize_depth(depth: np.ndarray, vmin: float | None = None, vmax: float | N
 
 
 def predict_images(model_path: str | os.PathLike, images: Sequence[str], out_dir: str | os.PathLike, *,
-                   flip_tta: bool = True, device: str = "auto") -> list[dict[str, str]]:
-    """Write ``<stem>_depth.png`` (16-bit, millimetres) and ``<stem>_depth_color.png`` per image.
+                   flip_tta: bool = True, device: str = "auto", depth_scale: float = 1000.0) -> list[dict[str, str]]:
+    """Write ``<stem>_depth.png`` (16-bit, metres x ``depth_scale``) and ``<stem>_depth_color.png`` per image.
+
+    ``depth_scale`` 1000 (default) writes millimetres; use your data's scale
+    (e.g. 256 KITTI, 5000 TUM) so the PNG reads back through the ``rgb/`` +
+    ``depth/`` folder reader with the same ``depth_scale``.
 
     Depth is clipped to the model's ``[min_depth, max_depth]``, the range it
     was trained and is evaluated in (an unclipped DenseDepth output reaches
@@ -254,8 +276,11 @@ def predict_images(model_path: str | os.PathLike, images: Sequence[str], out_dir
     import cv2
 
     from grmc_plugin.data.folder import load_rgb
+    from grmc_plugin.data.rgbd_folder import write_depth_png
     from grmc_plugin.depth import predict_depth
 
+    if isinstance(depth_scale, bool) or not isinstance(depth_scale, (int, float)) or not depth_scale > 0:
+        raise ConfigError(f"depth_scale must be > 0 (stored value / scale = metres; 1000 for mm), got {depth_scale!r}")
     model = load_depth_model(model_path).to(resolve_device(device))
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -269,13 +294,12 @@ def predict_images(model_path: str | os.PathLike, images: Sequence[str], out_dir
         lo, hi = float(model.hparams.min_depth), float(model.hparams.max_depth)
         depth = np.clip(raw, lo, hi)
         clipped = float(np.mean((raw < lo) | (raw > hi)))
-        mm = np.clip(np.rint(depth * 1000.0), 0, 65535).astype(np.uint16)
         raw_path, color_path = out / f"{path.stem}_depth.png", out / f"{path.stem}_depth_color.png"
-        _write_png(raw_path, mm)
+        write_depth_png(raw_path, depth, depth_scale)
         _write_png(color_path, cv2.cvtColor(colorize_depth(depth), cv2.COLOR_RGB2BGR))
         written.append({"image": str(path), "depth_png_mm": str(raw_path), "color_png": str(color_path),
                         "min_m": float(depth.min()), "max_m": float(depth.max()), "clipped_fraction": clipped,
-                        "range_m": (lo, hi)})
+                        "range_m": (lo, hi), "depth_scale": float(depth_scale)})
     return written
 
 

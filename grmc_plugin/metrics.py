@@ -378,7 +378,8 @@ def evaluate(
     ``"densedepth"`` (``[20:460, 24:616]``, DenseDepth's and the authors'),
     ``"eigen"`` (``[45:471, 41:601]``, BTS / AdaBins), ``"file"`` (the crop the
     dataset read from its file, e.g. ``nyu_test.zip``'s ``eigen_test_crop.npy``)
-    or ``"none"`` (``eigen_crop=False`` is ``"none"`` too). Predictions are
+    ``"center"`` (the central 90 % of rows and columns, ``CENTER_CROP``: for
+    data without a protocol crop) or ``"none"`` (``eigen_crop=False`` is ``"none"`` too). Predictions are
     clipped to ``[clip_min, max_depth]`` (``clip_min``: ``min_depth`` unless
     given; the authors' code used 0.1). The crop and clip used are returned. ``protocol="make3d"`` (C1): the image's central
     rows (``make3d_crop_rows(H, kind="image")``) are resized to ``input_size``
@@ -444,16 +445,18 @@ def crop_description(result: Mapping[str, Any]) -> str:
         return "Make3D C1 central rows"
     if box is None:
         return "no crop"
+    if result.get("crop") == "center":
+        return "center crop (the central 90 % of rows and columns)"
     return f"{result.get('crop')} crop [{box[0]}:{box[1] + 1}, {box[2]}:{box[3] + 1}]"
 
 
-#: ``evaluate(crop=...)`` choices for NYU
-NYU_CROP_CHOICES = ("densedepth", "eigen", "file", "none")
+#: ``evaluate(crop=...)`` choices for NYU-protocol data (``center``: the central 90 %, for your own data)
+NYU_CROP_CHOICES = ("densedepth", "eigen", "file", "center", "none")
 
 
 def _crop_box(dataset: Any, protocol: str, crop: str) -> tuple[str, tuple[int, ...] | None]:
     """The crop name and inclusive ``[top, bottom, left, right]`` box at 480 x 640 (``None``: no crop)."""
-    from grmc_plugin.data.crops import NYU_CROPS
+    from grmc_plugin.data.crops import CENTER_CROP, NYU_CROPS
 
     if crop not in NYU_CROP_CHOICES:
         raise ValueError(f"evaluate: crop must be one of {', '.join(NYU_CROP_CHOICES)}, got {crop!r}")
@@ -467,6 +470,8 @@ def _crop_box(dataset: Any, protocol: str, crop: str) -> tuple[str, tuple[int, .
             raise DataFormatError(f"evaluate: crop 'file' needs a dataset that reads its crop from its file "
                                   f"(nyu_test.zip), but {type(dataset).__name__} has none")
         return "file", tuple(int(v) for v in box)
+    if crop == "center":
+        return crop, CENTER_CROP
     return crop, NYU_CROPS[crop]
 
 

@@ -25,6 +25,7 @@ __all__ = [
     "EIGEN_CROP",
     "EIGEN_CROP_SIZE",
     "NYU_CROPS",
+    "CENTER_CROP",
     "eigen_crop_slices",
     "eigen_crop_bounds",
     "eigen_crop_mask",
@@ -40,6 +41,10 @@ EIGEN_CROP_SIZE: tuple[int, int] = (480, 640)
 #: ``densedepth`` is DenseDepth's (and the GRMC authors') ``[20:460, 24:616]``; ``eigen`` is
 #: the tighter ``[45:471, 41:601]`` of Eigen et al.'s valid Kinect area, as BTS / AdaBins use it.
 NYU_CROPS: dict[str, tuple[int, int, int, int]] = {"densedepth": EIGEN_CROP, "eigen": (45, 470, 41, 600)}
+#: ``evaluate(crop="center")``, for data without a protocol crop (your own camera's): the central 90 %
+#: of rows and of columns, i.e. 5 % off each border; ``[24:456, 32:608]`` at 480 x 640, and at any
+#: other size each bound scales with it (:func:`eigen_crop_bounds`), e.g. rows ``[2:30]`` of 32.
+CENTER_CROP: tuple[int, int, int, int] = (24, 455, 32, 607)
 
 # Make3D C1 (Godard et al.): (reference height, start row, end row) of the image
 # (2272 rows, the central 852) and of the 55-row laser ground-truth grid.

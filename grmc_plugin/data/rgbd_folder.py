@@ -197,7 +197,11 @@ def write_depth_png(path: str | os.PathLike, depth_m: np.ndarray, depth_scale: f
     from grmc_plugin.io import atomic_write_bytes
 
     depth_scale, _ = _check_scale(depth_scale, 0.0)
-    stored = np.clip(np.rint(np.nan_to_num(np.asarray(depth_m, dtype=np.float64)) * depth_scale), 0, 65535)
+    depth_m = np.asarray(depth_m)
+    if not np.issubdtype(depth_m.dtype, np.floating):
+        depth_m = depth_m.astype(np.float32)
+    # computed in the input's float type: for float32 metres and 1000 this is exactly the old millimetre PNG
+    stored = np.clip(np.rint(np.nan_to_num(depth_m) * depth_scale), 0, 65535)
     ok, buf = cv2.imencode(".png", stored.astype(np.uint16))
     if not ok:  # pragma: no cover - OpenCV encodes uint16 PNGs
         raise RuntimeError(f"could not encode {path}")
