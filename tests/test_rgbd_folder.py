@@ -233,3 +233,12 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert "\n" not in err and "0000.png" in err and "8-bit" in err
     assert main(["finetune", "--data", str(root), "--depth-scale", "0", "--run-dir", str(tmp_path / "r"), *FAST]) == 2
     assert "data.depth_scale must be > 0" in capsys.readouterr().err
+
+
+def test_pretrain_reads_only_the_rgb(tmp_path, capsys):
+    root, _ = make_folder(tmp_path / "cam", n=4)
+    cv2.imwrite(str(root / "depth" / "0000.png"), np.full((H, W), 7, np.uint8))  # depth is never decoded
+    run = tmp_path / "pt"
+    assert main(["pretrain", "--data", str(root), "--arch", "resnet18", "--input-size", "32", "32", "--batch-size",
+                 "2", "--queue-size", "8", "--max-steps", "1", "--run-dir", str(run), *FAST]) == 0
+    assert "exported encoder" in capsys.readouterr().out
