@@ -146,16 +146,19 @@ def bench_torch(images: list[np.ndarray], device: torch.device, batch: int, min_
     return _timed(run, min_time, 2)
 
 
-def _check_agreement(images: list[np.ndarray], device: torch.device) -> str:
+def agreement(images: list[np.ndarray], device: torch.device) -> tuple[float, float]:
+    """(fraction of pixels whose Canny masks agree, max |G_torch - G_cv2|) of the two implementations."""
     batch = torch.from_numpy(np.stack([i.transpose(2, 0, 1) for i in images])).to(device)
     out = gf.gradient_field_torch(batch).cpu().numpy()[:, 0]
     ref = np.stack([gf.gradient_field(i) for i in images])
     masks = gf.canny_mask_torch(gf.to_luminance_torch(batch)).cpu().numpy()[:, 0]
     ref_masks = np.stack([gf.canny_mask(gf.to_luminance(i)) for i in images])
-    return (
-        f"{device}: Canny masks agree on {(masks == ref_masks).mean():.4%} of pixels, "
-        f"max |G_torch - G_cv2| = {np.abs(out - ref).max():.3g}"
-    )
+    return float((masks == ref_masks).mean()), float(np.abs(out - ref).max())
+
+
+def _check_agreement(images: list[np.ndarray], device: torch.device) -> str:
+    same, max_diff = agreement(images, device)
+    return f"{device}: Canny masks agree on {same:.4%} of pixels, max |G_torch - G_cv2| = {max_diff:.3g}"
 
 
 def machine_description(devices: list[torch.device]) -> list[str]:
