@@ -266,8 +266,6 @@ def create_encoder(path: str | os.PathLike, arch: str | None = None, **timm_kwar
     # features model does not use are dropped quietly (no timm "Unexpected keys")
     features_only = bool(timm_kwargs.pop("features_only", False))
     taps = timm_kwargs.pop("taps", "timm")  # features_only: which maps (see depth.encoders.features_model)
-    if features_only:
-        timm_kwargs.pop("num_classes")
     return load_timm_weights(arch or exported, weights, features_only=features_only, taps=taps, **timm_kwargs)
 
 

@@ -208,7 +208,7 @@ def test_random_init_is_he():
     enc, arch, info = build_encoder("random", "resnet18")
     w = enc.layer1[0].conv1.weight
     expected = (2.0 / (w.shape[0] * 9)) ** 0.5
-    assert info == {"init": "random", "source": None, "arch": "resnet18"}
+    assert info == {"init": "random", "source": None, "arch": "resnet18", "taps": "timm"}
     assert abs(float(w.std()) - expected) / expected < 0.1
     with pytest.raises(ConfigError, match="unknown timm architecture"):
         build_encoder("random", "not_a_model")

@@ -134,7 +134,13 @@ def load_timm_weights(model_or_arch: nn.Module | str, file: str | os.PathLike, *
         arch = model_or_arch
         # Features models rename or drop modules, so the check runs on the plain model.
         kwargs = {"num_classes": 0, **create_kwargs} if features_only else create_kwargs
-        model = timm.create_model(arch, pretrained=False, **kwargs)
+        if features_only:
+            # The plain model only serves the check: building it must not move the seed stream,
+            # or the head's initialization would depend on how the encoder was loaded.
+            with torch.random.fork_rng(devices=[]):
+                model = timm.create_model(arch, pretrained=False, **kwargs)
+        else:
+            model = timm.create_model(arch, pretrained=False, **kwargs)
     else:
         if features_only or create_kwargs:
             raise TypeError("features_only / timm.create_model arguments apply only when an architecture name is given")
