@@ -367,7 +367,7 @@ def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
                    help="smoke run: tiny settings on synthetic data, every cell in minutes, no verdict")
     p.add_argument("--profile", choices=["cpu"], default=None,
                    help="cpu: Table 2 on the embedded scenes (1/3/5/10 %% labels; random, rotation, moco, grmc; "
-                        "5 fine-tuning seeds on 2 pretraining seeds), ~90 min on 2 cores, resumable")
+                        "5 fine-tuning seeds on 2 pretraining seeds), about 100 min on 2 cores (measured), resumable")
     p.add_argument("--tables", nargs="+", type=int, default=[1, 2, 3], choices=[1, 2, 3])
     p.add_argument("--methods", nargs="+", default=list(TABLE1_METHODS))
     p.add_argument("--heads", nargs="+", default=list(HEADS))
