@@ -541,12 +541,19 @@ def run_command(args: argparse.Namespace, name: str, resume_hint: str = "resume 
         return 130
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
+def _plugins_imported(argv: Sequence[str], prog: str) -> bool:
+    """Run ``--import`` before parsing; a module that fails is one line on stderr (then exit 2)."""
     try:
         _import_plugins(argv)
     except GrmcError as exc:
-        print(f"grmc: error: {exc}", file=sys.stderr)
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return False
+    return True
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not _plugins_imported(argv, "grmc"):
         return 2
     parser = build_parser()
     _add_import_option(parser)
@@ -557,10 +564,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _standalone(add: Callable[[argparse._SubParsersAction], argparse.ArgumentParser], name: str,
                 argv: Sequence[str] | None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    try:
-        _import_plugins(argv)
-    except GrmcError as exc:
-        print(f"grmc {name}: error: {exc}", file=sys.stderr)
+    if not _plugins_imported(argv, f"grmc {name}"):
         return 2
     parser = argparse.ArgumentParser(prog=f"grmc {name}")
     sub = parser.add_subparsers(dest="command")
