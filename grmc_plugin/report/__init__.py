@@ -23,14 +23,7 @@ atomic PNG saving) and :mod:`.arrays` (images and depth maps made displayable).
 matplotlib is an optional extra (``pip install 'grmc-plugin[viz]'``) imported
 only when a figure is drawn; see :mod:`.figure` for why no ``pyplot``.
 
-Example::
-
-    >>> import tempfile, pathlib
-    >>> from grmc_plugin.data.synthetic import render_scene
-    >>> from grmc_plugin.report import plot_gradient_field
-    >>> out = pathlib.Path(tempfile.mkdtemp())
-    >>> plot_gradient_field(render_scene(0, size=(48, 64))["rgb"], out / "fig3.png").name
-    'fig3.png'
+Each figure module's docstring has a runnable example (:mod:`.fields` draws Fig. 3).
 """
 
 from __future__ import annotations
