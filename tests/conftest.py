@@ -13,6 +13,20 @@ def _one_thread():
     torch.set_num_threads(before)
 
 
+@pytest.fixture(scope="module")
+def module_tmp_path(tmp_path_factory, request):
+    """A directory shared by one module's tests, deleted when the module is done.
+
+    pytest keeps ``tmp_path_factory`` directories to the end of the session;
+    a module that trains models leaves 300-400 MB of checkpoints there.
+    """
+    import shutil
+
+    path = tmp_path_factory.mktemp(request.module.__name__.rsplit(".", 1)[-1])
+    yield path
+    shutil.rmtree(path, ignore_errors=True)
+
+
 @pytest.fixture(scope="session")
 def photos() -> list[np.ndarray]:
     """Real photographs (scikit-image's samples), cropped to keep the suite fast."""

@@ -121,8 +121,8 @@ def _env() -> dict[str, str]:
 
 
 @pytest.fixture(scope="module")
-def ddp_run(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("ddp")
+def ddp_run(module_tmp_path):
+    tmp = module_tmp_path
     script = tmp / "ddp_worker.py"
     script.write_text(WORKER)
     proc = subprocess.run([sys.executable, str(script), str(tmp)], cwd=tmp, env=_env(), capture_output=True,

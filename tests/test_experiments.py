@@ -119,8 +119,8 @@ QUICK = dict(quick=True, input_size=(32, 32), synthetic_unlabeled=8, synthetic_t
 
 
 @pytest.fixture(scope="module")
-def quick_run(tmp_path_factory, imagenet_weights):
-    out = tmp_path_factory.mktemp("bench")
+def quick_run(module_tmp_path, imagenet_weights):
+    out = module_tmp_path / "bench"
     settings = BenchmarkSettings(out=str(out), imagenet_weights=str(imagenet_weights), **QUICK)
     return out, settings, run_benchmark(settings)
 
