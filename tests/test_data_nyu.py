@@ -86,14 +86,58 @@ def test_data_zip_rgb_only_never_reads_depth(data_zip, tmp_path):
 def test_data_zip_reopens_per_process_and_pickles(data_zip, monkeypatch):
     ds = NYUDataZip(data_zip[0], split="test")
     ds[0]
-    first = ds._zip._zf
-    assert ds._zip.get() is first  # same process: handle reused
+    first = ds._rgb._fh
+    assert ds._rgb._file() is first  # same process: handle reused
     monkeypatch.setattr(nyu_mod.os, "getpid", lambda: -12345)  # as seen from a forked DataLoader worker
-    assert ds._zip.get() is not first
+    assert ds._rgb._file() is not first
     monkeypatch.undo()
     clone = pickle.loads(pickle.dumps(ds))
-    assert clone._zip._zf is None
+    assert clone._rgb._fh is None
     np.testing.assert_array_equal(clone[1]["depth"], ds[1]["depth"])
+
+
+def test_data_zip_reads_one_item_in_constant_work(tmp_path, monkeypatch):
+    """Reading an item costs one seek + one read of about its own size, whatever the archive holds.
+
+    The index is flat arrays (no per-member Python objects a worker would
+    copy), and no ZipFile is opened after indexing.
+    """
+    import zipfile as zipfile_mod
+
+    small, _ = make_nyu_data_zip(tmp_path / "small.zip", n_train=4, n_test=1, size=SIZE)
+    big, _ = make_nyu_data_zip(tmp_path / "big.zip", n_train=300, n_test=1, size=SIZE)
+    reads: list[int] = []
+
+    class CountingFile:
+        def __init__(self, fh):
+            self.fh = fh
+
+        def seek(self, *a):
+            return self.fh.seek(*a)
+
+        def read(self, n=-1):
+            assert n >= 0, "a member read must never read to the end of the file"
+            data = self.fh.read(n)
+            reads.append(len(data))
+            return data
+
+    costs = {}
+    for path in (small, big):
+        ds = NYUDataZip(path, split="train")
+        assert ds._rgb.offsets.dtype == np.int64 and isinstance(ds._rgb.offsets, np.ndarray)
+        assert not isinstance(ds.names, list) and ds.names[:2] == list(ds.rgb_members[:2])
+        ds._rgb._fh, ds._rgb._pid = CountingFile(open(path, "rb")), nyu_mod.os.getpid()
+        monkeypatch.setattr(zipfile_mod, "ZipFile", None)  # any ZipFile use now fails
+        reads.clear()
+        ds._rgb.read(0)
+        costs[path.name] = (len(reads), sum(reads), int(ds._rgb.compressed[0]))
+        monkeypatch.undo()
+    (n_small, bytes_small, size_small), (n_big, bytes_big, size_big) = costs["small.zip"], costs["big.zip"]
+    assert n_small == n_big == 1
+    assert bytes_small - size_small == bytes_big - size_big  # header + slack, not archive-dependent
+    ds = NYUDataZip(big, split="train")
+    for obj in (ds, ds._rgb, ds._depth):  # no Python object per item anywhere in the index
+        assert not [k for k, v in vars(obj).items() if isinstance(v, (list, tuple, dict, set)) and len(v) >= 300]
 
 
 def test_data_zip_with_forked_workers(data_zip):

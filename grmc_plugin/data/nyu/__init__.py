@@ -37,7 +37,7 @@ from grmc_plugin.data.nyu.common import (
     NYU_EXPECTED_SIZES,
     NYU_MAX_DEPTH,
     # private, but importable from the path they had before the split into modules
-    _LazyZip as _LazyZip,
+    ZipMemberTable as ZipMemberTable,
     _NYUBase as _NYUBase,
     _local_data_offset as _local_data_offset,
     _open_zip as _open_zip,

@@ -18,6 +18,7 @@ import struct
 import warnings
 import zipfile
 import zlib
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -192,29 +193,126 @@ def _local_data_offset(path: Path, info: zipfile.ZipInfo) -> int:
     return info.header_offset + 30 + name_len + extra_len
 
 
-class _LazyZip:
-    """A ZipFile handle opened on first use and re-opened in each process.
+class ZipMemberTable:
+    """Where a list of zip members lies in the file: a few numpy arrays, read with one seek per member.
 
-    DataLoader workers fork: a ZipFile shared across processes shares one file
-    offset, so concurrent reads would interleave and return garbage.
+    ``zipfile.ZipFile`` keeps a Python object per member (~100,000 for
+    ``nyu_data.zip``), and every DataLoader worker that opens the file builds
+    its own set, while the references a forked worker touches un-share the
+    parent's pages. This table holds offsets, sizes, CRCs and names in flat
+    arrays (about 40 bytes per member plus the name), shared by forked
+    workers without copies; each process opens the file once and reads a
+    member with one seek and one read of its local header and data, so
+    reading stays O(1) per item whatever the size of the archive.
+
+        >>> import shutil, tempfile, zipfile
+        >>> tmp = Path(tempfile.mkdtemp()); path = tmp / "m.zip"
+        >>> with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as zf:
+        ...     zf.writestr("a.txt", b"hello " * 10)
+        >>> with zipfile.ZipFile(path) as zf:
+        ...     table = ZipMemberTable(path, zf, ["a.txt"])
+        >>> table.read(0)[:11], table.names[0], len(table)
+        (b'hello hello', 'a.txt', 1)
+        >>> table.close(); shutil.rmtree(tmp)
     """
 
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self._zf: zipfile.ZipFile | None = None
+    # Local file header: signature, versions, flags, method, time, date, CRC, sizes,
+    # name and extra lengths (APPNOTE 4.3.7); its extra field may differ from the central one.
+    _LOCAL = struct.Struct("<4s5H3L2H")
+    _SLACK = 256  # local name + extra read in the same call as the data
+
+    def __init__(self, path: Path, zf: zipfile.ZipFile, members: list[str]) -> None:
+        self.path = Path(path)
+        infos = [zf.getinfo(m) for m in members]
+        for info in infos:
+            if info.flag_bits & 0x1:
+                raise DataFormatError(f"{self.path}: member {info.filename!r} is encrypted")
+            if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
+                raise DataFormatError(f"{self.path}: member {info.filename!r} uses zip compression method "
+                                      f"{info.compress_type}; only stored and deflated members are read")
+        self.offsets = np.array([i.header_offset for i in infos], np.int64)
+        self.compressed = np.array([i.compress_size for i in infos], np.int64)
+        self.sizes = np.array([i.file_size for i in infos], np.int64)
+        self.crcs = np.array([i.CRC for i in infos], np.uint32)
+        self.deflated = np.array([i.compress_type == zipfile.ZIP_DEFLATED for i in infos], bool)
+        encoded = [m.encode("utf-8") for m in members]
+        self._names = np.frombuffer(b"".join(encoded), np.uint8) if encoded else np.zeros(0, np.uint8)
+        self._name_ends = np.cumsum([len(e) for e in encoded], dtype=np.int64)
+        self._fh: Any = None
         self._pid: int | None = None
 
-    def get(self) -> zipfile.ZipFile:
-        pid = os.getpid()
-        if self._zf is None or self._pid != pid:
-            self._zf = _open_zip(self.path)  # the parent's handle (if any) is left to the parent
-            self._pid = pid
-        return self._zf
+    def __len__(self) -> int:
+        return len(self.offsets)
+
+    def name(self, i: int) -> str:
+        start = int(self._name_ends[i - 1]) if i else 0
+        return self._names[start:int(self._name_ends[i])].tobytes().decode("utf-8")
+
+    @property
+    def names(self) -> "MemberNames":
+        """The member names as a read-only sequence (decoded on access, never stored as a list)."""
+        return MemberNames(self)
+
+    def _file(self) -> Any:
+        # One handle per process: forked workers must not share a file offset.
+        if self._fh is None or self._pid != os.getpid():
+            try:
+                self._fh = open(self.path, "rb")
+            except OSError as exc:
+                raise DataFormatError(f"{self.path}: cannot open ({exc})") from None
+            self._pid = os.getpid()
+        return self._fh
+
+    def read(self, i: int) -> bytes:
+        """The uncompressed bytes of member ``i``, CRC-checked."""
+        name, size = self.name(i), int(self.compressed[i])
+        fh = self._file()
+        fh.seek(int(self.offsets[i]))
+        chunk = fh.read(self._LOCAL.size + self._SLACK + size)
+        if len(chunk) < self._LOCAL.size or chunk[:4] != b"PK\x03\x04":
+            raise DataFormatError(f"{self.path}: member {name!r} has a damaged local header (truncated file?)")
+        fields = self._LOCAL.unpack_from(chunk)
+        start = self._LOCAL.size + fields[-2] + fields[-1]
+        if start + size > len(chunk):
+            fh.seek(int(self.offsets[i]) + start)
+            chunk = chunk[:start] + fh.read(size)
+        data = chunk[start:start + size]
+        try:
+            if len(data) != size:
+                raise EOFError(f"{len(data)} of {size} bytes present")
+            if self.deflated[i]:
+                data = zlib.decompress(data, -15)
+        except (zlib.error, EOFError) as exc:
+            raise DataFormatError(f"{self.path}: member {name!r} is corrupt or truncated ({exc})") from None
+        if len(data) != int(self.sizes[i]) or zlib.crc32(data) != int(self.crcs[i]):
+            raise DataFormatError(f"{self.path}: member {name!r} is corrupt or truncated (CRC or size mismatch)")
+        return data
 
     def close(self) -> None:
-        if self._zf is not None and self._pid == os.getpid():
-            self._zf.close()
-        self._zf, self._pid = None, None
+        if self._fh is not None and self._pid == os.getpid():
+            self._fh.close()
+        self._fh, self._pid = None, None
 
     def __getstate__(self) -> dict[str, Any]:
-        return {"path": self.path, "_zf": None, "_pid": None}
+        return {**self.__dict__, "_fh": None, "_pid": None}
+
+
+class MemberNames(Sequence):
+    """``table.names``: a list-like view of a :class:`ZipMemberTable`'s names."""
+
+    def __init__(self, table: ZipMemberTable) -> None:
+        self._table = table
+
+    def __len__(self) -> int:
+        return len(self._table)
+
+    def __getitem__(self, i: Any) -> Any:
+        if isinstance(i, slice):
+            return [self._table.name(j) for j in range(*i.indices(len(self)))]
+        n = len(self)
+        if not -n <= i < n:
+            raise IndexError(f"member index {i} out of range ({n} members)")
+        return self._table.name(i % n)
+
+    def __eq__(self, other: Any) -> bool:
+        return isinstance(other, Sequence) and len(other) == len(self) and all(a == b for a, b in zip(self, other))

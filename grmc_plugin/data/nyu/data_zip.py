@@ -7,11 +7,20 @@ in millimetres; nothing of the ~4 GB archive is extracted.
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
-from grmc_plugin.data.nyu.common import NYU_MAX_DEPTH, _LazyZip, _NYUBase, _open_zip, _read_member, decode_image_bytes, log
+from grmc_plugin.data.nyu.common import (
+    NYU_MAX_DEPTH,
+    ZipMemberTable,
+    _NYUBase,
+    _open_zip,
+    _read_member,
+    decode_image_bytes,
+    log,
+)
 from grmc_plugin.errors import DataFormatError
 
 __all__ = ["NYUDataZip"]
@@ -57,14 +66,25 @@ class NYUDataZip(_NYUBase):
             names = zf.namelist()
             csv_member = self._find_csv(names, split)
             text = _read_member(zf, csv_member, self.path)
+            self.csv_member = csv_member
+            rows = self._parse_csv(text, csv_member)
+            rgb, depth = self._resolve(rows, set(names), csv_member)
+            # Flat tables, not lists of strings: see ZipMemberTable (memory per worker, O(1) reads).
+            self._rgb = ZipMemberTable(self.path, zf, rgb)
+            self._depth = ZipMemberTable(self.path, zf, depth) if self.load_depth else None
         finally:
             zf.close()
-        self.csv_member = csv_member
-        rows = self._parse_csv(text, csv_member)
-        self.rgb_members, self.depth_members = self._resolve(rows, set(names), csv_member)
-        self.names = list(self.rgb_members)
-        self._zip = _LazyZip(self.path)
+        self.names = self._rgb.names
         log.info("%s", self.describe())
+
+    @property
+    def rgb_members(self) -> Sequence[str]:
+        return self._rgb.names
+
+    @property
+    def depth_members(self) -> Sequence[str] | None:
+        """The depth member of each sample (``None`` with ``load_depth=False``: not resolved)."""
+        return self._depth.names if self._depth is not None else None
 
     def _find_csv(self, names: list[str], split: str) -> str:
         wanted = f"data/nyu2_{split}.csv"
@@ -135,14 +155,13 @@ class NYUDataZip(_NYUBase):
 
     def __getitem__(self, index: int) -> dict[str, Any]:
         index = self._check_index(index)
-        zf = self._zip.get()
-        rm = self.rgb_members[index]
-        rgb = decode_image_bytes(_read_member(zf, rm, self.path), f"{self.path} member {rm!r}")
-        if not self.load_depth:
+        rm = self._rgb.name(index)
+        rgb = decode_image_bytes(self._rgb.read(index), f"{self.path} member {rm!r}")
+        if self._depth is None:
             return self._sample(rgb, None, rm, "")
-        dm = self.depth_members[index]
+        dm = self._depth.name(index)
         where = f"{self.path} member {dm!r}"
-        raw = decode_image_bytes(_read_member(zf, dm, self.path), where, depth=True)
+        raw = decode_image_bytes(self._depth.read(index), where, depth=True)
         if raw.dtype == np.uint8:
             depth = raw.astype(np.float32) / 255.0 * 10.0
         elif raw.dtype == np.uint16:
