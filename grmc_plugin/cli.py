@@ -41,16 +41,20 @@ def _add_pretrain(sub: argparse._SubParsersAction) -> None:
                    "images); default: embedded synthetic scenes")
     p.add_argument("--arch", help="timm model name, e.g. resnet50, densenet161")
     p.add_argument("--input-size", nargs=2, type=int, metavar=("H", "W"), help="training crop size")
-    p.add_argument("--batch-size", type=int, help="images per device and step (global batch = this x --devices)")
+    p.add_argument("--batch-size", type=int, help="images per device and step (global batch = this x --devices x --num-nodes)")
     p.add_argument("--global-batch-size", type=int, metavar="N",
-                   help="images per step over all devices; sets --batch-size to N / --devices (keep the lr in "
+                   help="images per step over all devices of all nodes; sets --batch-size to N / (--devices x "
+                        "--num-nodes) (keep the lr in "
                         "proportion: the paper's 0.015 is for 64)")
     p.add_argument("--queue-size", type=int, help="MoCo queue length K")
     p.add_argument("--lr", type=float)
     p.add_argument("--epochs", type=int, dest="max_epochs", help="maximum epochs")
     p.add_argument("--max-steps", type=int, help="stop after this many optimizer steps")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="where to train (default auto)")
-    p.add_argument("--devices", type=int, help="number of devices/processes (>1 uses Lightning DDP)")
+    p.add_argument("--devices", type=int, help="devices (processes) per node; >1 uses Lightning DDP")
+    p.add_argument("--num-nodes", type=int, help="machines; launch with torchrun or srun (see README, Scale)")
+    p.add_argument("--strategy", choices=["auto", "ddp", "fsdp"], help="Lightning strategy (default auto: ddp when "
+                   "devices x num-nodes > 1; fsdp is for fine-tuning)")
     p.add_argument("--precision", help="Lightning precision: 32-true, 16-mixed, bf16-mixed")
     p.add_argument("--num-workers", type=int, help="DataLoader worker processes")
     p.add_argument("--seed", type=int)
@@ -99,15 +103,18 @@ def resolve_pretrain_config(args: argparse.Namespace):
 
 
 def _per_device_batch(args: argparse.Namespace, raw: dict[str, Any]) -> int:
-    """``--global-batch-size`` over the devices (DDP runs one process and one batch per device)."""
-    total, devices = args.global_batch_size, raw.get("trainer", {}).get("devices", 1)
+    """``--global-batch-size`` over the processes (DDP runs one process and one batch per device of each node)."""
+    total, trainer = args.global_batch_size, raw.get("trainer", {})
     if args.batch_size is not None:
         raise ConfigError("give --batch-size (per device) or --global-batch-size (all devices), not both")
-    if isinstance(devices, bool) or not isinstance(devices, int) or devices < 1:
-        raise ConfigError(f"trainer.devices must be a positive integer, got {devices!r}")
-    if total < 1 or total % devices:
-        raise ConfigError(f"--global-batch-size {total} must be a positive multiple of --devices ({devices})")
-    return total // devices
+    counts = {key: trainer.get(key, 1) for key in ("devices", "num_nodes")}
+    for key, n in counts.items():
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ConfigError(f"trainer.{key} must be a positive integer, got {n!r}")
+    world = counts["devices"] * counts["num_nodes"]
+    if total < 1 or total % world:
+        raise ConfigError(f"--global-batch-size {total} must be a positive multiple of --devices x --num-nodes ({world})")
+    return total // world
 
 
 def cmd_pretrain(args: argparse.Namespace) -> int:
@@ -184,7 +191,10 @@ def _add_trainer_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--epochs", type=int, dest="max_epochs", help="maximum epochs")
     p.add_argument("--max-steps", type=int, help="stop after this many optimizer steps")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="where to train (default auto)")
-    p.add_argument("--devices", type=int, help="number of devices/processes (>1 uses Lightning DDP)")
+    p.add_argument("--devices", type=int, help="devices (processes) per node; >1 uses Lightning DDP")
+    p.add_argument("--num-nodes", type=int, help="machines; launch with torchrun or srun (see README, Scale)")
+    p.add_argument("--strategy", choices=["auto", "ddp", "fsdp"], help="Lightning strategy (default auto: ddp when "
+                   "devices x num-nodes > 1); fsdp shards weights and optimizer state over the processes")
     p.add_argument("--precision", help="Lightning precision: 32-true, 16-mixed, bf16-mixed")
     p.add_argument("--num-workers", type=int, help="DataLoader worker processes")
     p.add_argument("--seed", type=int)
@@ -196,7 +206,7 @@ def _add_trainer_flags(p: argparse.ArgumentParser) -> None:
 
 
 def _apply_trainer_flags(args: argparse.Namespace, trainer: dict[str, Any]) -> None:
-    for flag in ("max_epochs", "max_steps", "device", "devices", "precision", "seed", "run_dir"):
+    for flag in ("max_epochs", "max_steps", "device", "devices", "num_nodes", "strategy", "precision", "seed", "run_dir"):
         if getattr(args, flag, None) is not None:
             trainer[flag] = getattr(args, flag)
     if getattr(args, "no_progress", False):

@@ -56,6 +56,9 @@ class DataConfig:
         _pos_int("data.synthetic_images", self.synthetic_images)
 
 
+#: trainer.strategy values (Lightning strategies we set up and test)
+STRATEGIES = ("auto", "ddp", "fsdp")
+
 #: trainer.logger names -> (Lightning logger class, the package it needs beyond ours)
 LOGGERS = {"csv": ("CSVLogger", None), "tensorboard": ("TensorBoardLogger", "tensorboard"),
            "wandb": ("WandbLogger", "wandb"), "mlflow": ("MLFlowLogger", "mlflow"), "none": (None, None)}
@@ -69,7 +72,10 @@ class TrainerConfig:
     max_epochs: int = 200
     max_steps: int = -1
     device: str = "auto"
-    devices: int = 1
+    devices: int = 1  # per node
+    num_nodes: int = 1
+    # auto: DDP when devices x num_nodes > 1; ddp; fsdp (fine-tuning only, see build_trainer)
+    strategy: str = "auto"
     precision: str = "32-true"
     seed: int = 0
     checkpoint_every_n_steps: int = 500
@@ -88,6 +94,9 @@ class TrainerConfig:
         if self.device not in ("auto", "cpu", "cuda", "gpu"):
             raise ConfigError(f"trainer.device must be auto, cpu or cuda, got {self.device!r}")
         _pos_int("trainer.devices", self.devices)
+        _pos_int("trainer.num_nodes", self.num_nodes)
+        if self.strategy not in STRATEGIES:
+            raise ConfigError(f"trainer.strategy must be one of {', '.join(STRATEGIES)}, got {self.strategy!r}")
         _pos_int("trainer.max_epochs", self.max_epochs)
         if not isinstance(self.max_steps, int) or isinstance(self.max_steps, bool) or (self.max_steps < 1 and self.max_steps != -1):
             raise ConfigError(f"trainer.max_steps must be a positive integer or -1 (no limit), got {self.max_steps!r}")
@@ -335,11 +344,17 @@ class PretrainConfig:
 
             if not isinstance(arch, str) or not timm.is_model(arch):
                 raise ConfigError(f"{source}: model.arch {arch!r} is not a timm model name (see timm.list_models())")
+        trainer = _build_dataclass(TrainerConfig, raw.get("trainer"), "trainer", source)
+        if trainer.strategy == "fsdp":
+            # The key encoder follows the query encoder parameter by parameter and the queue is
+            # gathered from every rank: both are built and tested with whole weights on each rank.
+            raise ConfigError(f"{source}: trainer.strategy fsdp applies to fine-tuning only; pretraining runs on ddp "
+                              "(the encoders here fit one device, the momentum copy included)")
         return cls(
             method=method,
             model=model,
             data=_build_dataclass(DataConfig, raw.get("data"), "data", source),
-            trainer=_build_dataclass(TrainerConfig, raw.get("trainer"), "trainer", source),
+            trainer=trainer,
             probe=_build_dataclass(ProbeConfig, raw.get("probe"), "probe", source),
         )
 

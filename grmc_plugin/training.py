@@ -22,6 +22,7 @@ import pytorch_lightning as pl
 import torch
 import yaml
 from lightning_fabric.plugins.io.torch_io import TorchCheckpointIO
+from lightning_fabric.utilities.exceptions import MisconfigurationException
 from torch.utils.data import DataLoader, Dataset
 
 from grmc_plugin.config import PretrainConfig, ProbeConfig, TrainerConfig
@@ -134,9 +135,17 @@ class RunStateCallback(pl.Callback):
         if trainer is not None:
             state["epoch"] = int(trainer.current_epoch)
             state["batches_in_epoch"] = int(trainer.fit_loop.epoch_loop.batch_progress.current.processed)
+            state["world_size"] = int(trainer.world_size)
         return state
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        saved, world = state_dict.get("world_size"), self._trainer.world_size if self._trainer is not None else None
+        if saved is not None and world is not None and saved != world:
+            # Each rank's place in the epoch and the queue's layout depend on the number of processes.
+            raise CheckpointError(
+                f"written by a run on {saved} processes (num_nodes x devices), this run has {world}: resume it "
+                f"with the same --num-nodes and --devices, or start a new run from its exported encoder"
+            )
         if "epoch" in state_dict and self.sampler is not None:
             self.sampler.resume(state_dict["epoch"], state_dict["batches_in_epoch"])
         self._rng = state_dict
@@ -190,16 +199,13 @@ def build_trainer(t: TrainerConfig, run_dir: Path, extra_callbacks: list[pl.Call
         every_n_train_steps=t.checkpoint_every_n_steps,
         save_on_train_epoch_end=True,
     )
-    strategy: Any = "auto"
-    if t.devices > 1:
-        from pytorch_lightning.strategies import DDPStrategy
-
-        strategy = DDPStrategy(find_unused_parameters=False)
-    return pl.Trainer(
+    check_launcher(t)
+    kwargs: dict[str, Any] = dict(
         default_root_dir=run_dir,
         accelerator=accelerator_for(t.device),
         devices=t.devices,
-        strategy=strategy,
+        num_nodes=t.num_nodes,
+        strategy=build_strategy(t),
         precision=t.precision,
         max_epochs=t.max_epochs,
         max_steps=t.max_steps,
@@ -218,6 +224,46 @@ def build_trainer(t: TrainerConfig, run_dir: Path, extra_callbacks: list[pl.Call
         logger=build_loggers(t.logger, run_dir),
         plugins=[AtomicCheckpointIO()],
     )
+    try:
+        return pl.Trainer(**kwargs)
+    except (ValueError, MisconfigurationException) as exc:
+        # Lightning checks devices x num_nodes against what torchrun / SLURM started;
+        # its message is clear, the traceback around it is not.
+        raise ConfigError(f"trainer: {str(exc).strip().splitlines()[0]}") from None
+
+
+def build_strategy(t: TrainerConfig) -> Any:
+    """The Lightning strategy for ``trainer.strategy``: DDP over all processes of all nodes, or FSDP.
+
+    ``auto`` is a single process when ``devices x num_nodes`` is 1 and DDP
+    otherwise. Our sampler shards the data itself (and stays resumable), so
+    Lightning's distributed sampler is off either way.
+    """
+    if t.strategy == "fsdp":
+        from pytorch_lightning.strategies import FSDPStrategy
+
+        return FSDPStrategy()
+    if t.strategy == "ddp" or t.devices * t.num_nodes > 1:
+        from pytorch_lightning.strategies import DDPStrategy
+
+        return DDPStrategy(find_unused_parameters=False)
+    return "auto"
+
+
+def check_launcher(t: TrainerConfig) -> None:
+    """A launcher (torchrun, srun) that started another number of processes than the config asks for is one line.
+
+    Lightning would find the mismatch too, but only after the dataset is
+    indexed; and under torchrun a wrong ``--num-nodes`` can otherwise hang
+    in the rendezvous.
+    """
+    world = t.devices * t.num_nodes
+    launched = os.environ.get("WORLD_SIZE") if "TORCHELASTIC_RUN_ID" in os.environ or "GROUP_RANK" in os.environ else None
+    if launched is not None and int(launched) != world:
+        raise ConfigError(
+            f"torchrun started {launched} processes in all, but --num-nodes {t.num_nodes} x --devices {t.devices} = "
+            f"{world}: give --nnodes / --nproc-per-node and --num-nodes / --devices the same numbers"
+        )
 
 
 def build_loggers(names: str | list[str], run_dir: Path) -> list[Any] | bool:
@@ -373,11 +419,11 @@ def pretrain(cfg: PretrainConfig, resume: str | None = None) -> dict[str, Any]:
         bad_file_log=bad_log,
     )
     dataset = method.prepare_dataset(dataset, seed=cfg.trainer.seed)
-    global_batch = method.batch_size * cfg.trainer.devices
-    if len(dataset) < global_batch:
+    world = cfg.trainer.devices * cfg.trainer.num_nodes
+    if len(dataset) < method.batch_size * world:
         raise DataFormatError(
             f"{getattr(dataset, 'describe', lambda: repr(dataset))()}: {len(dataset)} images, but one step needs "
-            f"batch_size x devices = {global_batch}"
+            f"batch_size x devices x num_nodes = {method.batch_size * world}"
         )
     loader, sampler = resumable_loader(
         dataset,

@@ -122,7 +122,7 @@ def test_bad_arguments_give_one_clear_line(argv, message, capsys, tmp_path):
 def test_too_few_images_for_a_batch(image_folder, tmp_path, capsys):
     rc = main(["pretrain", "--data", str(image_folder), "--arch", "resnet18", "--batch-size", "32", "--queue-size", "64",
                "--run-dir", str(tmp_path / "r"), "--device", "cpu", "--num-workers", "0"])
-    assert rc == 2 and "16 images, but one step needs batch_size x devices = 32" in capsys.readouterr().err
+    assert rc == 2 and "16 images, but one step needs batch_size x devices x num_nodes = 32" in capsys.readouterr().err
 
 
 def test_console_script_is_installed():
@@ -200,7 +200,12 @@ def test_global_batch_size_is_split_over_the_devices(capsys):
     assert resolved["model"]["batch_size"] == 16 and resolved["trainer"]["devices"] == 4
     assert main(["pretrain", "--global-batch-size", "64", "--print-config"]) == 0
     assert yaml.safe_load(capsys.readouterr().out)["model"]["batch_size"] == 64
-    for argv, message in ((["--global-batch-size", "30", "--devices", "4"], "multiple of --devices (4)"),
+    assert main(["pretrain", "--global-batch-size", "64", "--devices", "4", "--num-nodes", "2", "--print-config"]) == 0
+    resolved = yaml.safe_load(capsys.readouterr().out)
+    assert resolved["model"]["batch_size"] == 8 and resolved["trainer"]["num_nodes"] == 2
+    for argv, message in ((["--global-batch-size", "30", "--devices", "4"], "multiple of --devices x --num-nodes (4)"),
+                          (["--global-batch-size", "32", "--devices", "4", "--num-nodes", "3"],
+                           "multiple of --devices x --num-nodes (12)"),
                           (["--global-batch-size", "64", "--batch-size", "8"], "not both")):
         assert main(["pretrain", *argv, "--print-config"]) == 2
         err = capsys.readouterr().err.strip()

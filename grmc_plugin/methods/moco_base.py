@@ -247,7 +247,7 @@ class MoCoBase(PretrainMethod):
         if self.queue_size % (self.batch_size * world) != 0:
             raise ConfigError(
                 f"queue_size ({self.queue_size}) must be a multiple of the global batch "
-                f"({self.batch_size} x {world} devices = {self.batch_size * world})"
+                f"({self.batch_size} x {world} processes = {self.batch_size * world})"
             )
 
     # lightly's memory bank is a non-persistent buffer, so it is not in the
