@@ -158,7 +158,8 @@ def _validation_loader(cfg: FinetuneConfig, dataset: Any = None) -> DataLoader |
         raise ConfigError("data.val_data is set but trainer.val_every_n_steps is not: say how often to validate")
     if dataset is None:
         size = tuple(d.input_size or d.synthetic_size)
-        dataset = open_validation_set(d.val_data, split=d.val_split, num_images=d.val_images, size=size)
+        dataset = open_validation_set(d.val_data, split=d.val_split, num_images=d.val_images, size=size,
+                                      depth_options=d.depth_options())
     # the eval transform resizes to the training input size, so validation sees what training sees
     return DataLoader(TransformedDataset(dataset, DepthEvalTransform(size=d.input_size)),
                       batch_size=min(16, len(dataset)), shuffle=False, num_workers=0)

@@ -242,3 +242,22 @@ def test_pretrain_reads_only_the_rgb(tmp_path, capsys):
     assert main(["pretrain", "--data", str(root), "--arch", "resnet18", "--input-size", "32", "32", "--batch-size",
                  "2", "--queue-size", "8", "--max-steps", "1", "--run-dir", str(run), *FAST]) == 0
     assert "exported encoder" in capsys.readouterr().out
+
+
+def test_validation_folder_is_read_at_the_training_scale(tmp_path):
+    """``data.val_data`` on an rgb/ + depth/ folder uses ``--depth-scale`` / ``--invalid-value`` too."""
+    from grmc_plugin.config import FinetuneConfig
+    from grmc_plugin.finetuning import _validation_loader
+
+    root, truth = make_folder(tmp_path / "tum", scale=5000.0, invalid=7)
+    cfg = FinetuneConfig.from_dict({"data": {"path": str(root), "val_data": str(root), "depth_scale": 5000.0,
+                                             "invalid_value": 7, "num_workers": 0},
+                                    "trainer": {"val_every_n_steps": 1}})
+    batch = next(iter(_validation_loader(cfg)))
+    depth, mask = batch["depth"][0, 0].numpy(), batch["mask"][0, 0].numpy()
+    assert not mask[:3, :3].any() and mask.sum() == H * W - 9
+    np.testing.assert_allclose(depth[mask], truth["0000"][mask], atol=1e-5)
+    # the other formats keep their own units: the options do not reach them
+    from grmc_plugin.data.depth_datasets import open_validation_set
+
+    assert len(open_validation_set("synthetic", num_images=2, size=(16, 16), depth_options={"depth_scale": 5000.0})) == 2

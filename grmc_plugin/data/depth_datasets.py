@@ -25,7 +25,7 @@ import inspect
 import os
 import zipfile
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 from torch.utils.data import Dataset
 
@@ -168,11 +168,14 @@ SYNTHETIC_VALIDATION_SEED = 1
 
 
 def open_validation_set(data: str, *, split: str = "test", num_images: int | None = None,
-                        size: tuple[int, int] = (96, 128)) -> Dataset:
+                        size: tuple[int, int] = (96, 128), depth_options: Mapping[str, float] | None = None) -> Dataset:
     """A labeled set to validate or probe on: ``"synthetic"`` (validation scenes) or any depth file/folder.
 
     ``num_images`` keeps the first N samples (all when ``None``; the synthetic
     scenes need it). ``split`` applies to files (e.g. ``test`` for ``nyu_test.zip``).
+    ``depth_options`` (``depth_scale``, ``invalid_value``) apply when ``data``
+    is an ``rgb/`` + ``depth/`` folder, the one format that stores depth at a
+    scale; other formats know their own units.
     """
     from grmc_plugin.data.sources import open_dataset
 
@@ -181,9 +184,12 @@ def open_validation_set(data: str, *, split: str = "test", num_images: int | Non
             raise DataFormatError("the synthetic validation scenes need a number of images")
         return open_dataset(None, "train", num_images=num_images, size=tuple(size), seed=SYNTHETIC_VALIDATION_SEED,
                             cache=True)
-    dataset = open_dataset(data, split=split)
-    if num_images is not None and num_images < len(dataset):
-        from grmc_plugin.data.labels import LabeledSubset
+    options = dict(depth_options or {}) if is_rgbd_folder(Path(data)) else {}
+    dataset = open_dataset(data, split=split, **options)
+    return dataset if num_images is None or num_images >= len(dataset) else _first(dataset, num_images)
 
-        dataset = LabeledSubset(dataset, list(range(num_images)))
-    return dataset
+
+def _first(dataset: Dataset, n: int) -> Dataset:
+    from grmc_plugin.data.labels import LabeledSubset
+
+    return LabeledSubset(dataset, list(range(n)))
