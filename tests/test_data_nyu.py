@@ -472,3 +472,26 @@ def test_transform_on_real_layout_sample(data_zip):
     expected = np.ascontiguousarray(data_zip[1]["test"][0]["depth"][:, ::-1])
     np.testing.assert_allclose(out["depth"][0].numpy(), expected, atol=1e-6)
     assert out["mask"][0, 0, -1].item() is False  # the hole at (0, 0) moved to (0, W-1)
+
+
+def test_member_table_reads_members_with_long_local_extra_fields(tmp_path):
+    """A local header whose extra field is longer than the read-ahead slack (zipfile reads these fine)."""
+    import struct
+
+    from grmc_plugin.data.nyu import ZipMemberTable
+
+    path = tmp_path / "extra.zip"
+    payloads = {"tiny.bin": b"12345", "big.bin": bytes(range(256)) * 40}
+    with zipfile.ZipFile(path, "w") as zf:
+        for name, data in payloads.items():
+            for method in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
+                info = zipfile.ZipInfo(f"{method}/{name}")
+                info.compress_type = method
+                info.extra = struct.pack("<HH", 0xCAFE, 400) + b"x" * 400  # an unknown, well-formed extra block
+                zf.writestr(info, data)
+    with zipfile.ZipFile(path) as zf:
+        names = zf.namelist()
+        table = ZipMemberTable(path, zf, names)
+        for i, name in enumerate(names):
+            assert table.read(i) == zf.read(name) == payloads[name.split("/")[1]]
+    table.close()

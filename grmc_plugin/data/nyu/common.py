@@ -273,10 +273,11 @@ class ZipMemberTable:
             raise DataFormatError(f"{self.path}: member {name!r} has a damaged local header (truncated file?)")
         fields = self._LOCAL.unpack_from(chunk)
         start = self._LOCAL.size + fields[-2] + fields[-1]
-        if start + size > len(chunk):
+        if start + size <= len(chunk):
+            data = chunk[start:start + size]
+        else:  # a local name + extra field longer than the slack: read the data on its own
             fh.seek(int(self.offsets[i]) + start)
-            chunk = chunk[:start] + fh.read(size)
-        data = chunk[start:start + size]
+            data = fh.read(size)
         try:
             if len(data) != size:
                 raise EOFError(f"{len(data)} of {size} bytes present")
