@@ -89,6 +89,8 @@ def finetune(cfg: FinetuneConfig, resume: str | None = None, *, dataset: Any = N
         RunStateCallback,
         build_checked,
         build_trainer,
+        check_launcher,
+        check_resume_world,
         fit_resuming,
         resolve_resume,
         resumable_loader,
@@ -98,6 +100,8 @@ def finetune(cfg: FinetuneConfig, resume: str | None = None, *, dataset: Any = N
     d = cfg.data
     run_dir = Path(cfg.trainer.run_dir)
     ckpt_path = resolve_resume(resume, run_dir)
+    check_launcher(cfg.trainer)
+    check_resume_world(ckpt_path, cfg.trainer)
     pl.seed_everything(cfg.trainer.seed, workers=True, verbose=False)
     if dataset is None:
         base = open_labeled(d.path, "train", synthetic_images=d.synthetic_images, synthetic_size=d.synthetic_size,

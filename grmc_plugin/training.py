@@ -30,7 +30,8 @@ from grmc_plugin.errors import CheckpointError, ConfigError, DataFormatError, Gr
 from grmc_plugin.io import atomic_write, atomic_write_bytes, atomic_write_json
 from grmc_plugin.runtime import accelerator_for
 
-__all__ = ["AtomicCheckpointIO", "open_unlabeled", "build_trainer", "build_probe", "pretrain", "load_checkpoint", "accelerator_for"]
+__all__ = ["AtomicCheckpointIO", "open_unlabeled", "build_trainer", "build_strategy", "check_launcher", "check_resume_world",
+           "build_probe", "pretrain", "load_checkpoint", "accelerator_for"]
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
@@ -47,13 +48,16 @@ class AtomicCheckpointIO(TorchCheckpointIO):
         return load_checkpoint(path, map_location=map_location or "cpu")
 
 
-def load_checkpoint(path: str | os.PathLike, map_location: Any = "cpu") -> dict[str, Any]:
-    """Read a Lightning checkpoint safely (``weights_only=True``) with errors that name the file."""
+def load_checkpoint(path: str | os.PathLike, map_location: Any = "cpu", *, mmap: bool = False) -> dict[str, Any]:
+    """Read a Lightning checkpoint safely (``weights_only=True``) with errors that name the file.
+
+    ``mmap=True`` maps the tensors instead of reading them: for a look at the metadata.
+    """
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: checkpoint not found")
     try:
-        return torch.load(path, map_location=map_location, weights_only=True)
+        return torch.load(path, map_location=map_location, weights_only=True, mmap=mmap)
     except Exception as exc:  # torch raises UnpicklingError, RuntimeError, EOFError ...
         raise CheckpointError(
             f"{path}: not a loadable grmc_plugin checkpoint ({type(exc).__name__}: {str(exc).splitlines()[0][:200]}); "
@@ -139,13 +143,6 @@ class RunStateCallback(pl.Callback):
         return state
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        saved, world = state_dict.get("world_size"), self._trainer.world_size if self._trainer is not None else None
-        if saved is not None and world is not None and saved != world:
-            # Each rank's place in the epoch and the queue's layout depend on the number of processes.
-            raise CheckpointError(
-                f"written by a run on {saved} processes (num_nodes x devices), this run has {world}: resume it "
-                f"with the same --num-nodes and --devices, or start a new run from its exported encoder"
-            )
         if "epoch" in state_dict and self.sampler is not None:
             self.sampler.resume(state_dict["epoch"], state_dict["batches_in_epoch"])
         self._rng = state_dict
@@ -240,9 +237,15 @@ def build_strategy(t: TrainerConfig) -> Any:
     Lightning's distributed sampler is off either way.
     """
     if t.strategy == "fsdp":
-        from pytorch_lightning.strategies import FSDPStrategy
+        from functools import partial
 
-        return FSDPStrategy()
+        from pytorch_lightning.strategies import FSDPStrategy
+        from torch.distributed.fsdp.wrap import size_based_auto_wrap_policy
+
+        # Without a wrap policy the whole model is one unit, gathered in full for every
+        # forward pass: nothing would be saved. Units of >= 1 M parameters (a few per
+        # encoder stage and decoder level) are gathered one at a time.
+        return FSDPStrategy(auto_wrap_policy=partial(size_based_auto_wrap_policy, min_num_params=1_000_000))
     if t.strategy == "ddp" or t.devices * t.num_nodes > 1:
         from pytorch_lightning.strategies import DDPStrategy
 
@@ -251,18 +254,57 @@ def build_strategy(t: TrainerConfig) -> Any:
 
 
 def check_launcher(t: TrainerConfig) -> None:
-    """A launcher (torchrun, srun) that started another number of processes than the config asks for is one line.
+    """A launcher (torchrun, srun) that started other process counts than the config asks for is one line.
 
-    Lightning would find the mismatch too, but only after the dataset is
-    indexed; and under torchrun a wrong ``--num-nodes`` can otherwise hang
-    in the rendezvous.
+    Lightning finds some mismatches itself, but only once training starts
+    (a traceback after the data is indexed), and some not at all: ``srun``
+    with 4 tasks per node and ``--devices 1`` gives 4 independent runs writing
+    one run directory. ``--num-nodes`` > 1 without any launcher would wait in
+    the rendezvous forever.
     """
+    from lightning_fabric.plugins.environments import SLURMEnvironment
+
     world = t.devices * t.num_nodes
-    launched = os.environ.get("WORLD_SIZE") if "TORCHELASTIC_RUN_ID" in os.environ or "GROUP_RANK" in os.environ else None
-    if launched is not None and int(launched) != world:
+    wanted = f"--num-nodes {t.num_nodes} x --devices {t.devices}"
+    env = os.environ
+    if "TORCHELASTIC_RUN_ID" in env or "GROUP_RANK" in env:
+        per_node, total = env.get("LOCAL_WORLD_SIZE"), env.get("WORLD_SIZE")
+        if (total is not None and int(total) != world) or (per_node is not None and int(per_node) != t.devices):
+            raise ConfigError(
+                f"torchrun started {total} processes in all ({per_node} per node), but {wanted} = {world}: give "
+                "--nnodes / --nproc-per-node and --num-nodes / --devices the same numbers"
+            )
+    elif SLURMEnvironment.detect():
+        per_node, nodes = env.get("SLURM_NTASKS_PER_NODE"), env.get("SLURM_NNODES")
+        total = env.get("SLURM_NTASKS")
+        if (per_node is not None and per_node.isdigit() and int(per_node) != t.devices) or \
+                (nodes is not None and int(nodes) != t.num_nodes) or (total is not None and int(total) != world):
+            raise ConfigError(
+                f"srun started {total} tasks on {nodes} node(s) ({per_node} per node), but {wanted} = {world}: give "
+                "--nodes / --ntasks-per-node and --num-nodes / --devices the same numbers"
+            )
+    elif t.num_nodes > 1 and "NODE_RANK" not in env:
         raise ConfigError(
-            f"torchrun started {launched} processes in all, but --num-nodes {t.num_nodes} x --devices {t.devices} = "
-            f"{world}: give --nnodes / --nproc-per-node and --num-nodes / --devices the same numbers"
+            f"--num-nodes {t.num_nodes}: start the run on every node with torchrun or srun (README, Scale), or set "
+            "NODE_RANK, MASTER_ADDR and MASTER_PORT on each node; without them every machine would wait for the others"
+        )
+
+
+def check_resume_world(ckpt_path: str | None, t: TrainerConfig) -> None:
+    """Refuse, before anything is written, to resume a checkpoint with another number of processes.
+
+    Each rank's place in the epoch and the queue's layout depend on the
+    number of processes, so the run could not continue where it stopped.
+    Checkpoints written before the world size was recorded are not checked.
+    """
+    if not ckpt_path:
+        return
+    state = load_checkpoint(ckpt_path, mmap=True).get("callbacks", {}).get(RunStateCallback.__qualname__, {})
+    saved, world = state.get("world_size"), t.devices * t.num_nodes
+    if saved is not None and saved != world:
+        raise CheckpointError(
+            f"{ckpt_path}: written by a run on {saved} processes (num_nodes x devices), this run has {world}: resume "
+            "it with the same --num-nodes and --devices, or start a new run from its exported encoder"
         )
 
 
@@ -386,7 +428,11 @@ def fit_resuming(trainer: pl.Trainer, model: pl.LightningModule, loader: DataLoa
             raise CheckpointError(f"{ckpt_path}: {exc}") from None
         raise
     last = run_dir / "checkpoints" / "last.ckpt"
-    if not trainer.interrupted and (not last.is_file() or load_checkpoint(last).get("global_step") != trainer.global_step):
+    # Rank 0 decides and tells the others: save_checkpoint is collective, and on a
+    # shared filesystem another node may still see an older last.ckpt.
+    behind = trainer.is_global_zero and not trainer.interrupted and \
+        (not last.is_file() or load_checkpoint(last, mmap=True).get("global_step") != trainer.global_step)
+    if trainer.strategy.broadcast(behind, src=0):
         trainer.save_checkpoint(last)
 
 
@@ -407,6 +453,8 @@ def pretrain(cfg: PretrainConfig, resume: str | None = None) -> dict[str, Any]:
 
     run_dir = Path(cfg.trainer.run_dir)
     ckpt_path = resolve_resume(resume, run_dir)
+    check_launcher(cfg.trainer)
+    check_resume_world(ckpt_path, cfg.trainer)
     pl.seed_everything(cfg.trainer.seed, workers=True, verbose=False)
     method = build_checked(get_method(cfg.method), cfg.model)
     run_dir.mkdir(parents=True, exist_ok=True)

@@ -13,6 +13,7 @@ to resume it on one process and must be refused in one line.
 from __future__ import annotations
 
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -165,6 +166,7 @@ def test_resume_on_the_same_two_nodes_continues_the_run(two_node_run):
 
 def test_resume_with_another_world_size_is_refused_in_one_line(two_node_run):
     tmp, run, _, _ = two_node_run
+    records = {p.name: p.read_bytes() for p in run.glob("config*.yaml")}
     args = _pretrain_args(run, 6)
     args[args.index("--num-nodes") + 1] = "1"
     proc = subprocess.run([sys.executable, "-m", "grmc_plugin.cli", *args, "--resume"], cwd=tmp, env=_env(),
@@ -173,6 +175,8 @@ def test_resume_with_another_world_size_is_refused_in_one_line(two_node_run):
     assert "Traceback" not in proc.stderr, proc.stderr[-3000:]
     err = [line for line in proc.stderr.splitlines() if "error" in line.lower()]
     assert any("last.ckpt" in line and "2 processes" in line and "1" in line for line in err), proc.stderr[-2000:]
+    # refused before the run record was touched
+    assert {p.name: p.read_bytes() for p in run.glob("config*.yaml")} == records
 
 
 def test_slurm_launch_two_nodes(tmp_path):
@@ -201,23 +205,57 @@ def test_slurm_launch_two_nodes(tmp_path):
     assert saved["grmc_queue"]["ptr"] == 2 * BATCH  # one step enqueued the keys of both tasks
 
 
-def test_launcher_and_flags_that_disagree_are_one_line(tmp_path):
+LAUNCHER_VARS = ("TORCHELASTIC_RUN_ID", "GROUP_RANK", "WORLD_SIZE", "LOCAL_WORLD_SIZE", "NODE_RANK", "SLURM_NTASKS",
+                 "SLURM_NTASKS_PER_NODE", "SLURM_NNODES", "SLURM_JOB_NAME", "SLURM_JOB_ID", "SLURM_PROCID")
+
+
+@pytest.mark.parametrize("env, nodes, devices, message", [
+    ({"TORCHELASTIC_RUN_ID": "x", "GROUP_RANK": "0", "WORLD_SIZE": "4", "LOCAL_WORLD_SIZE": "2"}, 2, 1,
+     r"torchrun started 4 processes in all \(2 per node\), but --num-nodes 2 x --devices 1 = 2"),
+    # the same total, split differently over the nodes
+    ({"TORCHELASTIC_RUN_ID": "x", "GROUP_RANK": "0", "WORLD_SIZE": "4", "LOCAL_WORLD_SIZE": "2"}, 4, 1,
+     r"torchrun started 4 processes in all \(2 per node\), but --num-nodes 4 x --devices 1 = 4"),
+    # srun with 4 tasks and the default 1 x 1 would be 4 independent runs in one run directory
+    ({"SLURM_NTASKS": "4", "SLURM_NTASKS_PER_NODE": "4", "SLURM_NNODES": "1", "SLURM_JOB_NAME": "grmc",
+      "SLURM_JOB_ID": "7", "SLURM_PROCID": "0"}, 1, 1,
+     r"srun started 4 tasks on 1 node\(s\) \(4 per node\), but --num-nodes 1 x --devices 1 = 1"),
+    ({}, 2, 1, r"--num-nodes 2: start the run on every node with torchrun or srun"),
+])
+def test_launcher_and_flags_that_disagree_are_one_line(tmp_path, monkeypatch, capsys, env, nodes, devices, message):
+    from grmc_plugin.cli import main
+
+    for name in LAUNCHER_VARS:
+        monkeypatch.delenv(name, raising=False)
+    for name, value in env.items():
+        monkeypatch.setenv(name, value)
+    argv = _pretrain_args(tmp_path / "run", 1)
+    argv[argv.index("--num-nodes") + 1], argv[argv.index("--devices") + 1] = str(nodes), str(devices)
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert re.search(message, err) and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "run" / "config.yaml").exists()  # refused before anything was written
+
+
+def test_agreeing_launchers_pass(monkeypatch):
     from grmc_plugin.config import TrainerConfig
+    from grmc_plugin.training import check_launcher
+
+    for name in LAUNCHER_VARS:
+        monkeypatch.delenv(name, raising=False)
+    check_launcher(TrainerConfig(num_nodes=1, devices=2))  # Lightning starts the processes itself
+    monkeypatch.setenv("NODE_RANK", "1")
+    check_launcher(TrainerConfig(num_nodes=2))  # a manual launch (NODE_RANK, MASTER_ADDR on each node)
+    monkeypatch.delenv("NODE_RANK")
+    for name, value in {"TORCHELASTIC_RUN_ID": "x", "GROUP_RANK": "1", "WORLD_SIZE": "4", "LOCAL_WORLD_SIZE": "2"}.items():
+        monkeypatch.setenv(name, value)
+    check_launcher(TrainerConfig(num_nodes=2, devices=2))
+
+
+def test_config_values_for_nodes_and_strategies():
+    from grmc_plugin.config import PretrainConfig, TrainerConfig
     from grmc_plugin.errors import ConfigError
-    from grmc_plugin.training import build_trainer
 
-    env = {"TORCHELASTIC_RUN_ID": "x", "WORLD_SIZE": "4", "RANK": "0", "LOCAL_RANK": "0", "GROUP_RANK": "0"}
-    old = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
-    try:
-        with pytest.raises(ConfigError, match=r"torchrun started 4 processes in all, but --num-nodes 2 x --devices 1 = 2"):
-            build_trainer(TrainerConfig(device="cpu", num_nodes=2, run_dir=str(tmp_path)), tmp_path)
-    finally:
-        for k, v in old.items():
-            os.environ.pop(k) if v is None else os.environ.__setitem__(k, v)
     with pytest.raises(ConfigError, match="trainer.strategy fsdp applies to fine-tuning only"):
-        from grmc_plugin.config import PretrainConfig
-
         PretrainConfig.from_dict({"trainer": {"strategy": "fsdp"}})
     with pytest.raises(ConfigError, match="trainer.strategy must be one of auto, ddp, fsdp, got 'deepspeed'"):
         TrainerConfig(strategy="deepspeed").validate()
