@@ -120,6 +120,8 @@ class ProbeConfig:
     split: the split of ``data`` to read (e.g. ``test`` for ``nyu_test.zip``).
     every_n_steps, num_train, num_val, input_size: see ``DepthProbe``
         (``input_size`` ``None``: the method's training crop).
+    depth_scale, invalid_value: how an ``rgb/`` + ``depth/`` folder stores
+        depth, as in ``grmc finetune``'s ``data`` section.
     """
 
     data: str | None = None
@@ -128,15 +130,22 @@ class ProbeConfig:
     num_train: int = 64
     num_val: int = 32
     input_size: list[int] | None = None
+    depth_scale: float = 1000.0
+    invalid_value: float = 0.0
 
     def validate(self) -> None:
         _labeled_source("probe.data", self.data, "probe.split", self.split)
+        _check_depth_encoding("probe", self)
         _pos_int("probe.every_n_steps", self.every_n_steps)
         _pos_int("probe.num_val", self.num_val)
         if not isinstance(self.num_train, int) or isinstance(self.num_train, bool) or self.num_train < 4:
             raise ConfigError(f"probe.num_train must be an integer >= 4, got {self.num_train!r}")
         if self.input_size is not None:
             _size_hw("probe.input_size", self.input_size)
+
+    def depth_options(self) -> dict[str, float]:
+        """See :meth:`FinetuneDataConfig.depth_options`."""
+        return _depth_options(self)
 
 
 def _labeled_source(data_key: str, data: Any, split_key: str, split: Any) -> None:
@@ -449,11 +458,7 @@ class FinetuneDataConfig:
 
     def validate(self) -> None:
         _labeled_source("data.val_data", self.val_data, "data.val_split", self.val_split)
-        if not (math.isfinite(self.depth_scale) and self.depth_scale > 0):
-            raise ConfigError(f"data.depth_scale must be > 0 (stored value / scale = metres; 1000 for mm), "
-                              f"got {self.depth_scale!r}")
-        if not (math.isfinite(self.invalid_value) and self.invalid_value >= 0):
-            raise ConfigError(f"data.invalid_value must be a number >= 0, got {self.invalid_value!r}")
+        _check_depth_encoding("data", self)
         _pos_int("data.val_images", self.val_images)
         if self.label_fraction is not None and self.num_labels is not None:
             raise ConfigError("give either data.label_fraction or data.num_labels, not both")
@@ -480,9 +485,20 @@ class FinetuneDataConfig:
 
     def depth_options(self) -> dict[str, float]:
         """The depth-encoding options that differ from the defaults (only an ``rgb/`` + ``depth/`` folder takes them)."""
-        defaults = type(self)()
-        return {k: float(getattr(self, k)) for k in ("depth_scale", "invalid_value")
-                if getattr(self, k) != getattr(defaults, k)}
+        return _depth_options(self)
+
+
+def _check_depth_encoding(section: str, cfg: Any) -> None:
+    if not (math.isfinite(cfg.depth_scale) and cfg.depth_scale > 0):
+        raise ConfigError(f"{section}.depth_scale must be > 0 (stored value / scale = metres; 1000 for mm), "
+                          f"got {cfg.depth_scale!r}")
+    if not (math.isfinite(cfg.invalid_value) and cfg.invalid_value >= 0):
+        raise ConfigError(f"{section}.invalid_value must be a number >= 0, got {cfg.invalid_value!r}")
+
+
+def _depth_options(cfg: Any) -> dict[str, float]:
+    defaults = type(cfg)()
+    return {k: float(getattr(cfg, k)) for k in ("depth_scale", "invalid_value") if getattr(cfg, k) != getattr(defaults, k)}
 
 
 FINETUNE_TRAINER_DEFAULTS = {"run_dir": "runs/finetune", "max_epochs": 20}

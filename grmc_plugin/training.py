@@ -442,7 +442,8 @@ def build_probe(p: ProbeConfig, method: Any) -> pl.Callback:
     from grmc_plugin.probe import DepthProbe
 
     size = tuple(p.input_size or method.input_size)
-    dataset = open_validation_set(p.data, split=p.split, num_images=p.num_train + p.num_val, size=size)
+    dataset = open_validation_set(p.data, split=p.split, num_images=p.num_train + p.num_val, size=size,
+                                  depth_options=p.depth_options())
     return DepthProbe(dataset, every_n_steps=p.every_n_steps, num_train=p.num_train, num_val=p.num_val,
                       input_size=size, mean=method.input_mean, std=method.input_std)
 

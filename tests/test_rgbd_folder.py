@@ -261,3 +261,24 @@ def test_validation_folder_is_read_at_the_training_scale(tmp_path):
     from grmc_plugin.data.depth_datasets import open_validation_set
 
     assert len(open_validation_set("synthetic", num_images=2, size=(16, 16), depth_options={"depth_scale": 5000.0})) == 2
+
+
+def test_probe_folder_is_read_at_its_depth_scale(tmp_path):
+    """``probe.data`` on an rgb/ + depth/ folder takes ``probe.depth_scale`` / ``probe.invalid_value``."""
+    from types import SimpleNamespace
+
+    from grmc_plugin.config import ProbeConfig
+    from grmc_plugin.errors import ConfigError
+    from grmc_plugin.training import build_probe
+
+    root, truth = make_folder(tmp_path / "tum", n=5, scale=5000.0, invalid=7)
+    method = SimpleNamespace(input_size=(H, W), input_mean=(0.5, 0.5, 0.5), input_std=(0.5, 0.5, 0.5))
+    cfg = ProbeConfig(data=str(root), num_train=4, num_val=1, depth_scale=5000.0, invalid_value=7)
+    cfg.validate()
+    probe = build_probe(cfg, method)
+    depth = probe.train_depths[0, 0].numpy()
+    valid = depth > 0
+    assert not valid[:3, :3].any() and valid.sum() == H * W - 9
+    np.testing.assert_allclose(depth[valid], truth["0000"][valid], atol=1e-5)
+    with pytest.raises(ConfigError, match="probe.depth_scale must be > 0"):
+        ProbeConfig(depth_scale=0).validate()
