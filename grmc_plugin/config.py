@@ -86,6 +86,11 @@ class TrainerConfig:
     # Lightning loggers: csv (what the report reads), tensorboard, wandb, mlflow, or none; a name or a list
     logger: str | list[str] = "csv"
 
+    @property
+    def world_size(self) -> int:
+        """Processes in all: ``devices`` on each of ``num_nodes`` machines."""
+        return self.devices * self.num_nodes
+
     def validate(self) -> None:
         names = [self.logger] if isinstance(self.logger, str) else self.logger
         if not isinstance(names, list) or not names or any(n not in LOGGERS for n in names) or \

@@ -196,7 +196,6 @@ def build_trainer(t: TrainerConfig, run_dir: Path, extra_callbacks: list[pl.Call
         every_n_train_steps=t.checkpoint_every_n_steps,
         save_on_train_epoch_end=True,
     )
-    check_launcher(t)
     kwargs: dict[str, Any] = dict(
         default_root_dir=run_dir,
         accelerator=accelerator_for(t.device),
@@ -246,7 +245,7 @@ def build_strategy(t: TrainerConfig) -> Any:
         # forward pass: nothing would be saved. Units of >= 1 M parameters (a few per
         # encoder stage and decoder level) are gathered one at a time.
         return FSDPStrategy(auto_wrap_policy=partial(size_based_auto_wrap_policy, min_num_params=1_000_000))
-    if t.strategy == "ddp" or t.devices * t.num_nodes > 1:
+    if t.strategy == "ddp" or t.world_size > 1:
         from pytorch_lightning.strategies import DDPStrategy
 
         return DDPStrategy(find_unused_parameters=False)
@@ -264,7 +263,7 @@ def check_launcher(t: TrainerConfig) -> None:
     """
     from lightning_fabric.plugins.environments import SLURMEnvironment
 
-    world = t.devices * t.num_nodes
+    world = t.world_size
     wanted = f"--num-nodes {t.num_nodes} x --devices {t.devices}"
     env = os.environ
     if "TORCHELASTIC_RUN_ID" in env or "GROUP_RANK" in env:
@@ -300,7 +299,7 @@ def check_resume_world(ckpt_path: str | None, t: TrainerConfig) -> None:
     if not ckpt_path:
         return
     state = load_checkpoint(ckpt_path, mmap=True).get("callbacks", {}).get(RunStateCallback.__qualname__, {})
-    saved, world = state.get("world_size"), t.devices * t.num_nodes
+    saved, world = state.get("world_size"), t.world_size
     if saved is not None and saved != world:
         raise CheckpointError(
             f"{ckpt_path}: written by a run on {saved} processes (num_nodes x devices), this run has {world}: resume "
@@ -468,7 +467,7 @@ def pretrain(cfg: PretrainConfig, resume: str | None = None) -> dict[str, Any]:
         bad_file_log=bad_log,
     )
     dataset = method.prepare_dataset(dataset, seed=cfg.trainer.seed)
-    world = cfg.trainer.devices * cfg.trainer.num_nodes
+    world = cfg.trainer.world_size
     if len(dataset) < method.batch_size * world:
         raise DataFormatError(
             f"{getattr(dataset, 'describe', lambda: repr(dataset))()}: {len(dataset)} images, but one step needs "

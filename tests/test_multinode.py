@@ -144,7 +144,7 @@ def test_two_nodes_train_one_model_with_one_queue(two_node_run):
     assert (run / "encoder.safetensors").is_file() and (run / "checkpoints" / "last.ckpt").is_file()
     assert "exported encoder" in procs[0].stdout and "exported encoder" not in procs[1].stdout
     saved = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)
-    assert saved["grmc"]["world_size"] == 2 and saved["global_step"] == 2
+    assert saved["callbacks"]["RunStateCallback"]["world_size"] == 2 and saved["global_step"] == 2
 
 
 def test_resume_on_the_same_two_nodes_continues_the_run(two_node_run):
@@ -155,7 +155,7 @@ def test_resume_on_the_same_two_nodes_continues_the_run(two_node_run):
     before = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)
     _ok(_two_nodes([str(grmc), *_pretrain_args(run, 4), "--resume"], tmp))
     after = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)
-    assert after["global_step"] == 4 and after["grmc"]["world_size"] == 2
+    assert after["global_step"] == 4 and after["callbacks"]["RunStateCallback"]["world_size"] == 2
     # the queue went on from where the first leg stopped: its 16 keys are still there, 16 new ones follow
     queue = after["grmc_queue"]
     assert queue["ptr"] == 0  # 4 steps x 8 keys wrapped a 32-long queue exactly
@@ -201,7 +201,7 @@ def test_slurm_launch_two_nodes(tmp_path):
     for rank, (p, (out, err)) in enumerate(zip(procs, outs)):
         assert p.returncode == 0, f"task {rank} failed:\n{out[-3000:]}\n{err[-6000:]}"
     saved = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)
-    assert saved["grmc"]["world_size"] == 2 and saved["global_step"] == 1
+    assert saved["callbacks"]["RunStateCallback"]["world_size"] == 2 and saved["global_step"] == 1
     assert saved["grmc_queue"]["ptr"] == 2 * BATCH  # one step enqueued the keys of both tasks
 
 

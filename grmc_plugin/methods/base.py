@@ -243,9 +243,7 @@ class PretrainMethod(pl.LightningModule):
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         from grmc_plugin._version import __version__
 
-        world = self.trainer.world_size if self._trainer is not None else 1
-        checkpoint["grmc"] = {"method": self.method_name, "plugin_version": __version__, "arch": self.arch,
-                              "world_size": int(world)}
+        checkpoint["grmc"] = {"method": self.method_name, "plugin_version": __version__, "arch": self.arch}
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         # Lightning calls this before loading the weights: a checkpoint of
