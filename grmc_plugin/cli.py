@@ -377,7 +377,7 @@ def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
                    help="smoke run: tiny settings on synthetic data, every cell in minutes, no verdict")
     p.add_argument("--profile", choices=["cpu"], default=None,
                    help="cpu: Table 2 on the embedded scenes (1/3/5/10 %% labels; random, rotation, moco, grmc; "
-                        "5 fine-tuning seeds on 2 pretraining seeds), about 100 min on 2 cores (measured), resumable")
+                        "5 fine-tuning seeds on 2 pretraining seeds), resumable")
     p.add_argument("--tables", nargs="+", type=int, default=[1, 2, 3], choices=[1, 2, 3])
     p.add_argument("--methods", nargs="+", default=list(TABLE1_METHODS))
     p.add_argument("--heads", nargs="+", default=list(HEADS))
@@ -399,6 +399,9 @@ def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--finetune-epochs", type=int)
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
     p.add_argument("--num-workers", type=int)
+    p.add_argument("--jobs", type=int, help="cells run in N processes at once (0: one per core; --profile cpu: 0)")
+    p.add_argument("--threads", type=int, help="torch threads per cell (--profile cpu: 1, so its numbers do not "
+                   "depend on the machine's core count)")
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -418,7 +421,7 @@ def benchmark_settings_from_args(args: argparse.Namespace) -> BenchmarkSettings:
         pretrain_steps=args.pretrain_steps, pretrain_epochs=args.pretrain_epochs,
         finetune_batch_size=args.finetune_batch_size, finetune_steps=args.finetune_steps,
         finetune_epochs=args.finetune_epochs, device=args.device, num_workers=args.num_workers,
-        progress=not args.no_progress,
+        progress=not args.no_progress, jobs=args.jobs, threads=args.threads,
     )
 
 

@@ -174,6 +174,16 @@ def import_plugins(modules: list[str] | tuple[str, ...]) -> None:
             importlib.import_module(name)
         except Exception as err:
             raise ConfigError(f"--import {name}: {type(err).__name__}: {err}") from err
+        if name not in _PLUGINS:
+            _PLUGINS.append(name)
+
+
+_PLUGINS: list[str] = []
+
+
+def imported_plugins() -> list[str]:
+    """The modules :func:`import_plugins` imported, in order (a worker process imports them again)."""
+    return list(_PLUGINS)
 
 
 # ======================================================================================

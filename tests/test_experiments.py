@@ -245,6 +245,51 @@ def test_rerun_skips_finished_cells_and_redoes_only_unfinished_ones(quick_run, m
         run_benchmark(dataclass_replace(settings, finetune_steps=3))
 
 
+_FAILING_METHOD = """
+from grmc_plugin.errors import GrmcError
+from grmc_plugin.methods.rotation import RotNet
+from grmc_plugin.registry import register_method
+
+
+@register_method("failing_pretext")
+class FailingPretext(RotNet):
+    def training_step(self, batch, batch_idx):
+        raise GrmcError("this pretext fails on purpose")
+"""
+
+
+def test_jobs_run_cells_in_one_thread_workers_with_the_same_numbers(quick_run, tmp_path, monkeypatch):
+    import grmc_plugin.registry as registry
+
+    _, settings, serial = quick_run
+    (tmp_path / "failing_plugin.py").write_text(_FAILING_METHOD)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(registry.METHODS, "_entries", dict(registry.METHODS._entries))
+    monkeypatch.setattr(registry, "_PLUGINS", [])
+    registry.import_plugins(["failing_plugin"])  # the workers import it again, or they could not run it
+
+    parallel = dataclass_replace(settings, out=str(tmp_path / "bench"), tables=(2,), label_fractions=(0.05, 0.1),
+                                 methods=("random", "grmc", "failing_pretext"),
+                                 table2_methods=("random", "grmc", "failing_pretext"), jobs=2)
+    result = run_benchmark(parallel)
+    assert result["jobs"] == 2
+    # the failing pretraining is reported once (not retried by the assembling pass), its cells are not run
+    assert result["failed"] == ["pretrain failing_pretext/resnet18/seed 0: this pretext fails on purpose"]
+    broken = [r for r in result["rows"] if r["method"] == "failing_pretext"]
+    assert len(broken) == 2 and {r["status"] for r in broken} == {"not run (pretraining failed)"}
+    assert result["trained"] == 1 + 4 and result["skipped"] == 0  # grmc's pretraining and 4 fine-tunes
+    # every cell ran in a worker with one thread, and its numbers equal the serial run's to the last bit
+    key = ("method", "label_fraction", "seed")
+    ours = {tuple(r[k] for k in key): r for r in result["rows"] if r["method"] != "failing_pretext"}
+    theirs = {tuple(r[k] for k in key): r for r in serial["rows"] if r["table"] == 2 and tuple(r[k] for k in key) in ours}
+    assert len(ours) == len(theirs) == 4
+    for k, row in ours.items():
+        assert [row[m] for m in METRIC_NAMES] == [theirs[k][m] for m in METRIC_NAMES], k
+        assert json.loads((Path(row["run_dir"]) / "cell.json").read_text())["torch_threads"] == 1
+    with pytest.raises(ConfigError, match="--jobs"):
+        BenchmarkSettings(quick=True, jobs=-1).resolved()
+
+
 def dataclass_replace(settings, **changes):
     import dataclasses
 

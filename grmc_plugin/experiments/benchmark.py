@@ -39,6 +39,7 @@ from grmc_plugin.experiments.cells import (
     paired_pretrain_seed,
 )
 from grmc_plugin.experiments.efficiency import _fraction_key
+from grmc_plugin.experiments.parallel import fill_cells, job_count, torch_threads, usable_cores
 from grmc_plugin.experiments.paper import (
     HEADS,
     LABEL_FRACTIONS,
@@ -77,14 +78,14 @@ _PRESETS: dict[str, dict[str, Any]] = {
                 pretrain_lr_schedule="constant", bn_splits=4, proj_batch_norm=True, probe_every=50, pretrain_steps=300,
                 pretrain_epochs=None, finetune_batch_size=8, finetune_steps=200, finetune_epochs=None,
                 finetune_lr=1e-3, synthetic_unlabeled=2400, synthetic_train=1000, synthetic_test=100,
-                num_workers=0, checkpoint_every=500),
+                num_workers=0, checkpoint_every=500, jobs=0, threads=1),
     # Every cell of every table in a few CPU minutes; the numbers mean nothing. 200
     # training scenes make 1 % two labels: at 32x32 the deepest features are 1x1, and
     # BatchNorm cannot train on a batch of one such map.
     "quick": dict(arch="resnet18", input_size=(32, 32), pretrain_batch_size=8, queue_size=16, key_momentum=0.99,
                   pretrain_steps=3, pretrain_epochs=None, finetune_batch_size=4, finetune_steps=3,
                   finetune_epochs=None, finetune_lr=1e-4, synthetic_unlabeled=16, synthetic_train=200, synthetic_test=8,
-                  num_workers=0, checkpoint_every=500, share_pretraining=True, keep_checkpoints=False),
+                  num_workers=0, checkpoint_every=500, share_pretraining=True, keep_checkpoints=False, threads=1),
 }
 
 
@@ -150,6 +151,8 @@ class BenchmarkSettings:
     checkpoint_every: int | None = None
     device: str = "auto"
     progress: bool = True
+    jobs: int | None = None
+    threads: int | None = None
 
     @property
     def preset(self) -> str:
@@ -181,6 +184,7 @@ class BenchmarkSettings:
         values["share_pretraining"] = bool(values["share_pretraining"])
         values["keep_checkpoints"] = True if values["keep_checkpoints"] is None else bool(values["keep_checkpoints"])
         values["input_size"] = tuple(values["input_size"]) if values["input_size"] is not None else None
+        values["jobs"] = 1 if values["jobs"] is None else values["jobs"]
         out = BenchmarkSettings(**values)
         out.validate()
         return out
@@ -224,6 +228,10 @@ class BenchmarkSettings:
                 self.queue_size % self.pretrain_batch_size):
             raise ConfigError(f"--queue-size ({self.queue_size}) must be a multiple of the pretraining batch "
                               f"({self.pretrain_batch_size})")
+        if not isinstance(self.jobs, int) or self.jobs < 0:
+            raise ConfigError(f"--jobs must be an integer >= 0 (0: one per CPU core), got {self.jobs!r}")
+        if self.threads is not None and (not isinstance(self.threads, int) or self.threads < 1):
+            raise ConfigError(f"--threads must be an integer >= 1, got {self.threads!r}")
         for arch, file in self.imagenet_files().items():
             if not Path(file).is_file():
                 raise ConfigError(f"--imagenet-weights {file}: no such file (a local timm weights file for {arch})")
@@ -399,6 +407,8 @@ class _Run:
     cells: _Cells
     failed: list[str] = field(default_factory=list)
     train_sets: _TrainSets = field(default_factory=_TrainSets)
+    failures: dict[str, str] = field(default_factory=dict)  # run dir -> error, of the cells that failed here
+    given_up: dict[str, str] = field(default_factory=dict)  # the same, from worker processes (--jobs)
 
 
 def run_benchmark(settings: BenchmarkSettings) -> dict[str, Any]:
@@ -415,9 +425,16 @@ def run_benchmark(settings: BenchmarkSettings) -> dict[str, Any]:
     evals = _evaluation_sets(s)
     progress = _progress_bar(plan.steps, "benchmark", s.progress)
     run = _Run(s, out, plan, evals, _Cells(out, progress))
+    jobs, ran_in_workers = job_count(s), 0
     try:
-        encoders = _pretrain_encoders(run)
-        rows = _finetune_rows(run, encoders)
+        if jobs > 1:
+            ran_in_workers = fill_cells(run, jobs, s.threads or max(1, usable_cores() // jobs))
+            if progress is not None:
+                progress.close()
+            progress = run.cells.progress = None  # the assembling pass below trains nothing
+        with torch_threads(s.threads):  # the serial pass: every cell here when jobs == 1, else none
+            encoders = _pretrain_encoders(run)
+            rows = _finetune_rows(run, encoders)
     finally:
         if progress is not None:
             progress.close()
@@ -426,37 +443,59 @@ def run_benchmark(settings: BenchmarkSettings) -> dict[str, Any]:
     paths = _write_benchmark_outputs(out, rows, markdown, s)
     cells = run.cells
     return {"rows": rows, "markdown": markdown, "paths": paths, "trained": cells.trained,
-            "skipped": cells.skipped, "evaluated": cells.evaluated, "failed": run.failed}
+            "skipped": cells.skipped - ran_in_workers, "evaluated": cells.evaluated, "failed": run.failed,
+            "jobs": jobs}
+
+
+def _unlabeled_source(run: _Run) -> tuple[str | None, int | None]:
+    """``(data path, number of images)`` the pretraining cells read; renders the synthetic pool once."""
+    s, plan = run.s, run.plan
+    if not plan.pre_methods:
+        return s.nyu, None
+    if not s.nyu:
+        run.cells.note("rendering the unlabeled synthetic images")
+        path = materialize_unlabeled(run.out / "data" / "unlabeled", s.synthetic_unlabeled, s.input_size,
+                                     num_workers=min(2, int(s.num_workers)))
+        return str(path), int(s.synthetic_unlabeled)
+    from grmc_plugin.training import open_unlabeled
+
+    return s.nyu, len(open_unlabeled(s.nyu))
+
+
+def _pretraining_keys(plan: _Plan) -> list[tuple[str, str, int]]:
+    return [(method, arch, seed) for arch in sorted(set(plan.archs.values()))
+            for method in plan.pre_methods for seed in plan.pre_seeds]
+
+
+def _pretrain_one(run: _Run, source: tuple[str | None, int | None], method: str, arch: str,
+                  seed: int) -> str | None:
+    """Pretrain (or skip) one ``(method, arch, seed)`` cell; its encoder, or ``None`` when it failed."""
+    run_dir = run.out / "pretrain" / f"{method}-{arch}-seed{seed}"
+    label = f"pretrain {method}/{arch}/seed {seed}"
+    if str(run_dir) in run.given_up:  # failed in a worker process already: not tried twice
+        run.failed.append(f"{label}: {run.given_up[str(run_dir)]}")
+        return None
+    run.cells.note(f"pretrain {method} / {arch} / seed {seed}")
+    cfg = _pretrain_config(run.s, method, arch, seed, run_dir, *source)
+    try:
+        return _pretrain_cell(run.cells, run_dir, cfg, keep_checkpoint=bool(run.s.keep_checkpoints))["encoder"]
+    except CellSettingsError:
+        raise
+    except GrmcError as exc:
+        run.failed.append(f"{label}: {exc}")
+        run.failures[str(run_dir)] = str(exc)
+        return None
 
 
 def _pretrain_encoders(run: _Run) -> dict[tuple[str, str, int], str]:
     """Pretrain every ``(method, arch, seed)`` the fine-tuning cells start from; returns their encoders."""
-    s, plan, cells = run.s, run.plan, run.cells
-    data_path, num_unlabeled = s.nyu, None
-    if plan.pre_methods and not s.nyu:
-        cells.note("rendering the unlabeled synthetic images")
-        data_path = str(materialize_unlabeled(run.out / "data" / "unlabeled", s.synthetic_unlabeled, s.input_size,
-                                              num_workers=min(2, int(s.num_workers))))
-        num_unlabeled = int(s.synthetic_unlabeled)
-    elif plan.pre_methods:
-        from grmc_plugin.training import open_unlabeled
-
-        num_unlabeled = len(open_unlabeled(s.nyu))
+    source = _unlabeled_source(run)
     encoders: dict[tuple[str, str, int], str] = {}
-    for arch in sorted(set(plan.archs.values())):
-        for method in plan.pre_methods:
-            for seed in plan.pre_seeds:
-                run_dir = run.out / "pretrain" / f"{method}-{arch}-seed{seed}"
-                cells.note(f"pretrain {method} / {arch} / seed {seed}")
-                cfg = _pretrain_config(s, method, arch, seed, run_dir, data_path, num_unlabeled)
-                try:
-                    encoders[(method, arch, seed)] = _pretrain_cell(
-                        cells, run_dir, cfg, keep_checkpoint=bool(s.keep_checkpoints))["encoder"]
-                except CellSettingsError:
-                    raise
-                except GrmcError as exc:
-                    run.failed.append(f"pretrain {method}/{arch}/seed {seed}: {exc}")
-                _advance(cells.progress)
+    for key in _pretraining_keys(run.plan):
+        encoder = _pretrain_one(run, source, *key)
+        if encoder is not None:
+            encoders[key] = encoder
+        _advance(run.cells.progress)
     return encoders
 
 
@@ -500,7 +539,11 @@ def _finetune_cell_rows(run: _Run, cell: Mapping[str, Any], encoders: Mapping[tu
         [run.evals.zero_shot] if 3 in cell["tables"] else [])
     run_dir = run.out / "finetune" / f"{head}-{arch}" / method / _fraction_key(fraction) / f"seed{seed}"
     state = None
+    label = f"fine-tune {head}/{method}/{_fraction_key(fraction)}/seed {seed}"
     encoder, status = _cell_encoder(run, encoders, method, arch, seed)
+    if encoder is not None and str(run_dir) in run.given_up:  # failed in a worker process: not tried twice
+        encoder, status = None, f"failed: {run.given_up[str(run_dir)]}"
+        run.failed.append(f"{label}: {run.given_up[str(run_dir)]}")
     if encoder is not None:
         run.cells.note(f"fine-tune {head} / {method} / {_fraction_key(fraction)} / seed {seed}")
         cfg = _finetune_config(s, encoder, arch, head, seed, run_dir, fraction, n_lab)
@@ -511,7 +554,8 @@ def _finetune_cell_rows(run: _Run, cell: Mapping[str, Any], encoders: Mapping[tu
             raise
         except GrmcError as exc:
             status = f"failed: {exc}"
-            run.failed.append(f"fine-tune {head}/{method}/{_fraction_key(fraction)}/seed {seed}: {exc}")
+            run.failures[str(run_dir)] = str(exc)
+            run.failed.append(f"{label}: {exc}")
     _advance(run.cells.progress)
     rows = []
     for table in cell["tables"]:

@@ -286,7 +286,8 @@ def _pretrain_cell(cells: _Cells, run_dir: Path, cfg_dict: dict, *, keep_checkpo
     with _quiet_lightning():
         result = pretrain(cfg, resume="auto" if last.is_file() else None)
     cells.trained += 1
-    cells.write(run_dir, {"config": cfg_dict, "result": result, "elapsed_s": round(time.time() - start, 2)})
+    cells.write(run_dir, {"config": cfg_dict, "result": result, "elapsed_s": round(time.time() - start, 2),
+                          "torch_threads": _threads()})
     if not keep_checkpoint and last.is_file():
         last.unlink()
     return result
@@ -325,7 +326,8 @@ def _finetune_cell(
         _check_final_checkpoint(Path(result["checkpoint"]), int(result["global_step"]))
         cells.trained += 1
         evals = dict(state.get("evals", {})) if state is not None else {}
-        state = {"config": cfg_dict, "finetune": result, "evals": evals, "elapsed_s": round(time.time() - start, 2)}
+        state = {"config": cfg_dict, "finetune": result, "evals": evals, "elapsed_s": round(time.time() - start, 2),
+                 "torch_threads": _threads()}
         cells.write(run_dir, state)
     for name in missing:
         metrics = evaluations[name](str(ckpt))
@@ -336,6 +338,13 @@ def _finetune_cell(
     if not keep_checkpoint and ckpt.is_file():
         ckpt.unlink()
     return state
+
+
+def _threads() -> int:
+    """The torch threads a cell ran with: its numbers depend on them (the order of float sums)."""
+    import torch
+
+    return torch.get_num_threads()
 
 
 def _check_final_checkpoint(path: Path, global_step: int) -> None:
