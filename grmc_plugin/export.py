@@ -260,7 +260,7 @@ def create_encoder(path: str | os.PathLike, arch: str | None = None, **timm_kwar
         raise EncoderLoadError(f"{path}: encoder was exported for architecture {exported!r}, not {arch!r}")
     weights, _, _ = _resolve(path)
     timm_kwargs.setdefault("num_classes", 0)
-    from grmc_plugin.depth.encoders import load_timm_weights
+    from grmc_plugin.backbones import load_timm_weights
 
     # checked like every other weights file; for features_only the tensors the
     # features model does not use are dropped quietly (no timm "Unexpected keys")

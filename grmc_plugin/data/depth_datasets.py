@@ -35,7 +35,7 @@ from grmc_plugin.data.rgbd_folder import RGBDFolder, is_rgbd_folder
 from grmc_plugin.errors import DataFormatError
 from grmc_plugin.registry import Registry, UnknownNameError
 
-__all__ = ["DEPTH_FORMATS", "register_depth_format", "detect_depth_format", "open_format", "open_depth_dataset", "open_validation_set",
+__all__ = ["DEPTH_FORMATS", "list_depth_formats", "register_depth_format", "detect_depth_format", "open_format", "open_depth_dataset", "open_validation_set",
            "SYNTHETIC_VALIDATION_SEED"]
 
 #: format name -> dataset class; each class takes ``(path, split=..., load_depth=..., **kwargs)``.
@@ -51,6 +51,15 @@ _EXPECTED = (
     "Train400Depth/)"
     ", or your own data as a folder with rgb/ and depth/ (files paired by stem)"
 )
+
+
+def list_depth_formats(pattern: str = "*") -> list[str]:
+    """Registered labeled data format names matching a shell pattern.
+
+        >>> list_depth_formats("nyu_*")
+        ['nyu_data_zip', 'nyu_labeled_mat', 'nyu_test_zip']
+    """
+    return DEPTH_FORMATS.list(pattern)
 
 
 def register_depth_format(name: str) -> Callable[[Callable[..., Dataset]], Callable[..., Dataset]]:
@@ -155,10 +164,8 @@ def open_depth_dataset(
         **kwargs: passed to the dataset class (e.g. ``splits=`` for the
             labeled .mat, ``max_depth=``).
     """
-    from grmc_plugin.data.sources import open_dataset
-
-    # a path is required here (None means the synthetic scenes to open_dataset)
-    return open_dataset(os.fspath(path), split, labeled=True, format=format, load_depth=load_depth, **kwargs)
+    # open_dataset's labeled-file step itself (a path is required: None means the synthetic scenes there)
+    return open_format(os.fspath(path), split, load_depth, format=format, **kwargs)
 
 
 #: Base seed of the synthetic *validation* scenes: the training distribution
@@ -177,15 +184,15 @@ def open_validation_set(data: str, *, split: str = "test", num_images: int | Non
     is an ``rgb/`` + ``depth/`` folder, the one format that stores depth at a
     scale; other formats know their own units.
     """
-    from grmc_plugin.data.sources import open_dataset
-
     if data == "synthetic":
         if num_images is None:
             raise DataFormatError("the synthetic validation scenes need a number of images")
-        return open_dataset(None, "train", num_images=num_images, size=tuple(size), seed=SYNTHETIC_VALIDATION_SEED,
-                            cache=True)
+        from grmc_plugin.data.synthetic import SyntheticRGBD
+
+        return SyntheticRGBD(split="train", num_images=num_images, size=tuple(size), seed=SYNTHETIC_VALIDATION_SEED,
+                             cache=True)
     options = dict(depth_options or {}) if is_rgbd_folder(Path(data)) else {}
-    dataset = open_dataset(data, split=split, **options)
+    dataset = open_depth_dataset(data, split=split, **options)
     return dataset if num_images is None or num_images >= len(dataset) else _first(dataset, num_images)
 
 

@@ -28,7 +28,8 @@ from typing import TYPE_CHECKING, Any, Iterator, NamedTuple
 from grmc_plugin.errors import GrmcError
 
 if TYPE_CHECKING:  # pragma: no cover
-    from grmc_plugin.experiments.benchmark import BenchmarkSettings, _Run
+    from grmc_plugin.experiments.benchmark import BenchmarkSettings
+    from grmc_plugin.experiments.grid import _Run
 
 __all__ = ["usable_cores", "job_count", "torch_threads", "fill_cells"]
 
@@ -79,7 +80,7 @@ _WORKER: dict[str, Any] = {}
 def _worker_start(settings: "BenchmarkSettings", threads: int, plugins: list[str]) -> None:
     import torch
 
-    from grmc_plugin.experiments.benchmark import _evaluation_sets, _plan, _Run
+    from grmc_plugin.experiments.grid import _evaluation_sets, _plan, _Run
     from grmc_plugin.experiments.cells import _Cells, _import_baselines
     from grmc_plugin.registry import import_plugins
 
@@ -98,7 +99,7 @@ def _report(run: "_Run", encoder: str | None, before: tuple[int, int]) -> _Done:
 
 
 def _pretrain_task(source: tuple[str | None, int | None], key: tuple[str, str, int]) -> _Done:
-    from grmc_plugin.experiments.benchmark import _pretrain_one
+    from grmc_plugin.experiments.grid import _pretrain_one
 
     run = _WORKER["run"]
     before = (run.cells.trained, run.cells.evaluated)
@@ -106,7 +107,7 @@ def _pretrain_task(source: tuple[str | None, int | None], key: tuple[str, str, i
 
 
 def _finetune_task(index: int, encoders: dict[tuple[str, str, int], str], num_train: int) -> _Done:
-    from grmc_plugin.experiments.benchmark import _finetune_cell_rows
+    from grmc_plugin.experiments.grid import _finetune_cell_rows
 
     run = _WORKER["run"]
     before = (run.cells.trained, run.cells.evaluated)
@@ -116,7 +117,7 @@ def _finetune_task(index: int, encoders: dict[tuple[str, str, int], str], num_tr
 
 def _needs(run: "_Run", cell: dict[str, Any]) -> tuple[str, str, int] | None:
     """The pretraining ``(method, arch, seed)`` a fine-tuning cell starts from (``None``: none)."""
-    from grmc_plugin.experiments.benchmark import _pretrain_seed_for
+    from grmc_plugin.experiments.grid import _pretrain_seed_for
     from grmc_plugin.registry import get_method
 
     if not get_method(cell["method"]).requires_training:
@@ -131,7 +132,7 @@ def fill_cells(run: "_Run", jobs: int, threads: int) -> int:
     without trying again); an error in the settings of a finished cell, or a
     bug, stops the whole run as it would without ``--jobs``.
     """
-    from grmc_plugin.experiments.benchmark import _num_train, _pretraining_keys, _unlabeled_source
+    from grmc_plugin.experiments.grid import _num_train, _pretraining_keys, _unlabeled_source
     from grmc_plugin.experiments.cells import _advance
     from grmc_plugin.registry import imported_plugins
 

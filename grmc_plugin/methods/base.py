@@ -22,21 +22,14 @@ from lightly.utils.scheduler import cosine_schedule
 from torch import nn
 
 from grmc_plugin.errors import CheckpointError, ConfigError
+from grmc_plugin.checks import check_size
 from grmc_plugin.transforms import backbone_normalization
 
 __all__ = ["PretrainMethod", "method_arguments"]
 
 
 def _input_size(value: int | Sequence[int]) -> tuple[int, int]:
-    if isinstance(value, int):
-        value = (value, value)
-    try:
-        h, w = (int(v) for v in value)
-    except (TypeError, ValueError):
-        raise ConfigError(f"input_size must be an int or [H, W], got {value!r}") from None
-    if h < 16 or w < 16:
-        raise ConfigError(f"input_size must be at least 16x16, got {h}x{w}")
-    return h, w
+    return check_size(value, "input_size", minimum=16, allow_int=True)
 
 
 def method_arguments(cls: type) -> dict[str, Any]:
@@ -129,7 +122,7 @@ class PretrainMethod(pl.LightningModule):
             path = Path(weights)
             if not path.is_file():
                 raise ConfigError(f"backbone_weights: {path} does not exist")
-            from grmc_plugin.depth.encoders import load_timm_weights
+            from grmc_plugin.backbones import load_timm_weights
 
             # checked: an incomplete or foreign file is an EncoderLoadError, never a silent partial start
             return load_timm_weights(arch, path, num_classes=0)

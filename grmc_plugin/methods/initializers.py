@@ -124,7 +124,7 @@ def load_timm_backbone(arch: str, weights: str | Path | None) -> nn.Module:
     path = Path(weights).expanduser()
     if not path.is_file():
         raise ConfigError(f"model.backbone_weights: {path} does not exist (a local timm weights file for {arch!r})")
-    from grmc_plugin.depth.encoders import load_timm_weights
+    from grmc_plugin.backbones import load_timm_weights
 
     return load_timm_weights(arch, path, num_classes=0)
 
