@@ -1,7 +1,8 @@
 """YAML run configs whose keys map one-to-one onto constructor arguments.
 
-A pretraining config has four sections::
+A pretraining config has these sections (all optional)::
 
+    imports: [my_package.my_method]   # plug-in modules, imported before any name is looked up
     method: grmc            # a name from grmc_plugin.list_methods()
     model:                  # keyword arguments of that method's class
       arch: resnet50
@@ -10,6 +11,7 @@ A pretraining config has four sections::
       path: /data/nyu_data.zip
     trainer:                # fields of TrainerConfig
       max_epochs: 200
+    probe:                  # fields of ProbeConfig (the online depth probe)
 
 Unknown keys are errors that list the valid ones, so a typo never silently
 falls back to a default.
@@ -30,6 +32,7 @@ from typing import Any, Mapping
 
 import yaml
 
+from grmc_plugin.checks import check_size
 from grmc_plugin.errors import ConfigError
 
 __all__ = ["DataConfig", "TrainerConfig", "ProbeConfig", "PretrainConfig", "load_yaml", "parse_override",
@@ -109,6 +112,8 @@ class TrainerConfig:
         if str(self.precision) not in valid_precision:
             raise ConfigError(f"trainer.precision must be one of {', '.join(valid_precision)}, got {self.precision!r}")
         _nonneg_int("trainer.seed", self.seed)
+        if self.seed > 2**32 - 1:  # Lightning's seed_everything takes numpy's range and raises a ValueError beyond
+            raise ConfigError(f"trainer.seed must be at most {2**32 - 1} (numpy's seed range), got {self.seed!r}")
         _pos_int("trainer.checkpoint_every_n_steps", self.checkpoint_every_n_steps)
         _pos_int("trainer.log_every_n_steps", self.log_every_n_steps)
         if self.val_every_n_steps is not None:
@@ -162,8 +167,7 @@ def _labeled_source(data_key: str, data: Any, split_key: str, split: Any) -> Non
 
 
 def _size_hw(name: str, value: Any) -> None:
-    if not isinstance(value, (list, tuple)) or len(value) != 2 or not all(isinstance(v, int) and v >= 16 for v in value):
-        raise ConfigError(f"{name} must be [H, W] with H, W >= 16, got {value!r}")
+    check_size(value, name, minimum=16)
 
 
 def _pos_int(name: str, value: Any) -> None:
@@ -321,6 +325,26 @@ def parse_override(text: str) -> tuple[str, str, Any]:
     return section.strip(), key.strip(), value
 
 
+def read_imports(raw: Mapping[str, Any], source: str) -> list[str]:
+    """Import a config's ``imports:`` modules; returns every plug-in module this process imported.
+
+    They are imported before any method, head, loss or data-format name is
+    looked up (their decorators register those names), and the list, which
+    includes ``--import`` modules, is written back into ``config.yaml`` so a run
+    directory names the code it needs.
+    """
+    from grmc_plugin.registry import import_plugins, imported_plugins
+
+    value = raw.get("imports") or []
+    if isinstance(value, str):
+        value = [value]
+    if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) and v.strip() for v in value):
+        raise ConfigError(f"{source}: imports must be a list of module names (e.g. [my_package.my_method]), "
+                          f"got {value!r}")
+    import_plugins([v.strip() for v in value])
+    return imported_plugins()
+
+
 @dataclass
 class PretrainConfig:
     method: str = "grmc"
@@ -328,8 +352,9 @@ class PretrainConfig:
     data: DataConfig = field(default_factory=DataConfig)
     trainer: TrainerConfig = field(default_factory=TrainerConfig)
     probe: ProbeConfig = field(default_factory=ProbeConfig)
+    imports: list[str] = field(default_factory=list)
 
-    SECTIONS = ("method", "model", "data", "trainer", "probe")
+    SECTIONS = ("imports", "method", "model", "data", "trainer", "probe")
 
     @classmethod
     def from_dict(cls, raw: Mapping[str, Any], source: str = "config") -> "PretrainConfig":
@@ -339,6 +364,7 @@ class PretrainConfig:
         from grmc_plugin.methods.base import method_arguments
         from grmc_plugin.registry import get_method, list_methods
 
+        imports = read_imports(raw, source)
         method = raw.get("method", "grmc")
         try:
             method_cls = get_method(method)
@@ -370,6 +396,7 @@ class PretrainConfig:
             data=_build_dataclass(DataConfig, raw.get("data"), "data", source),
             trainer=trainer,
             probe=_build_dataclass(ProbeConfig, raw.get("probe"), "probe", source),
+            imports=imports,
         )
 
     @classmethod
@@ -388,6 +415,7 @@ class PretrainConfig:
         from grmc_plugin.registry import get_method
 
         return {
+            "imports": list(self.imports),
             "method": self.method,
             "model": _with_defaults(method_arguments(get_method(self.method)), self.model),
             "data": dataclasses.asdict(self.data),
@@ -516,8 +544,9 @@ class FinetuneConfig:
     model: dict[str, Any] = field(default_factory=dict)
     data: FinetuneDataConfig = field(default_factory=FinetuneDataConfig)
     trainer: TrainerConfig = field(default_factory=lambda: TrainerConfig(**FINETUNE_TRAINER_DEFAULTS))
+    imports: list[str] = field(default_factory=list)
 
-    SECTIONS = ("model", "data", "trainer")
+    SECTIONS = ("imports", "model", "data", "trainer")
 
     @classmethod
     def from_dict(cls, raw: Mapping[str, Any], source: str = "config") -> "FinetuneConfig":
@@ -528,6 +557,7 @@ class FinetuneConfig:
             raise ConfigError(f"{source}: unknown top-level key(s) {unknown}; valid keys: {', '.join(cls.SECTIONS)}")
         from grmc_plugin.depth import DepthModel
 
+        imports = read_imports(raw, source)
         model = dict(raw.get("model") or {})
         valid = [n for n in inspect.signature(DepthModel.__init__).parameters if n != "self"]
         bad = sorted(set(model) - set(valid))
@@ -540,6 +570,7 @@ class FinetuneConfig:
             model=model,
             data=_build_dataclass(FinetuneDataConfig, raw.get("data"), "data", source),
             trainer=_build_dataclass(TrainerConfig, trainer, "trainer", source),
+            imports=imports,
         )
 
     def to_dict(self) -> dict[str, Any]:
@@ -549,5 +580,5 @@ class FinetuneConfig:
         from grmc_plugin.depth import DepthModel
 
         defaults = {n: p.default for n, p in inspect.signature(DepthModel.__init__).parameters.items() if n != "self"}
-        return {"model": _with_defaults(defaults, self.model), "data": dataclasses.asdict(self.data),
-                "trainer": dataclasses.asdict(self.trainer)}
+        return {"imports": list(self.imports), "model": _with_defaults(defaults, self.model),
+                "data": dataclasses.asdict(self.data), "trainer": dataclasses.asdict(self.trainer)}

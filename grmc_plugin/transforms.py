@@ -30,7 +30,7 @@ from PIL import Image
 from torchvision.transforms import v2 as T
 from torchvision.transforms.v2 import functional as TF
 
-from grmc_plugin.errors import ConfigError
+from grmc_plugin.checks import check_size
 from grmc_plugin.gradient_field import DEFAULT_HIGH, DEFAULT_LOW, gradient_field
 
 __all__ = [
@@ -51,12 +51,7 @@ KEY_STD = 0.10
 
 
 def _size2(size: int | Sequence[int]) -> tuple[int, int]:
-    if isinstance(size, int):
-        size = (size, size)
-    size = tuple(int(s) for s in size)
-    if len(size) != 2 or min(size) < 1:
-        raise ValueError(f"input_size must be an int or (H, W) of positive ints, got {size!r}")
-    return size  # type: ignore[return-value]
+    return check_size(size, "input_size", allow_int=True)
 
 
 # Helpers the baselines' augmentations share (moco, rotation, exemplar, random/imagenet).
@@ -87,23 +82,6 @@ def backbone_normalization(model: Any) -> tuple[tuple[float, ...], tuple[float, 
 def _to_normalized_tensor(pil: Image.Image, mean: Sequence[float], std: Sequence[float]) -> torch.Tensor:
     rgb = TF.pil_to_tensor(pil).float().div_(255.0)
     return TF.normalize(rgb, list(mean), list(std))
-
-
-def _check_range(
-    name: str, value: Sequence[float], lo: float, hi: float, *, positive: bool = False
-) -> tuple[float, float]:
-    try:
-        a, b = (float(v) for v in value)
-    except (TypeError, ValueError):
-        raise ConfigError(f"{name} must be a pair [min, max], got {value!r}") from None
-    if not (lo <= a <= b <= hi) or (positive and a <= 0):
-        raise ConfigError(f"{name} must satisfy {lo} {'<' if positive else '<='} min <= max <= {hi}, got {[a, b]}")
-    return a, b
-
-
-def _check_prob(name: str, value: float) -> None:
-    if not isinstance(value, (int, float)) or not 0 <= value <= 1:
-        raise ConfigError(f"{name} must be a probability in [0, 1], got {value!r}")
 
 
 def to_pil_rgb(image: Any) -> Image.Image:

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 from torch.utils.data import Dataset
 
-from grmc_plugin.data.nyu.common import check_metres, sanitize_depth
+from grmc_plugin.data.nyu.common import check_index, check_metres, sanitize_depth
 from grmc_plugin.errors import DataFormatError
 
 __all__ = [
@@ -222,11 +222,7 @@ class Make3DDataset(Dataset):
     def __getitem__(self, index: int) -> dict[str, Any]:
         import cv2
 
-        n = len(self)
-        if index < 0:
-            index += n
-        if not 0 <= index < n:
-            raise IndexError(f"index {index} out of range for {self.describe()}")
+        index = check_index(index, self)
         path = self.image_files[index]
         bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if bgr is None:

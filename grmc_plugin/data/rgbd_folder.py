@@ -55,7 +55,7 @@ from typing import Any
 import numpy as np
 from torch.utils.data import Dataset
 
-from grmc_plugin.data.nyu.common import check_metres
+from grmc_plugin.data.nyu.common import check_index, check_metres
 from grmc_plugin.errors import DataFormatError
 
 __all__ = [
@@ -336,11 +336,7 @@ class RGBDFolder(Dataset):
         return np.ascontiguousarray(bgr[:, :, ::-1])
 
     def __getitem__(self, index: int) -> dict[str, Any]:
-        n = len(self)
-        if index < 0:
-            index += n
-        if not 0 <= index < n:
-            raise IndexError(f"index {index} out of range for {self.describe()}")
+        index = check_index(index, self)
         rgb = self._read_rgb(self.image_files[index])
         if not self.load_depth:
             return {"rgb": rgb, "name": self.names[index]}

@@ -28,6 +28,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 import torch
 
+from grmc_plugin.checks import check_size
 from grmc_plugin.errors import ConfigError, DataFormatError
 
 __all__ = ["DepthTrainTransform", "DepthEvalTransform", "resize_sample", "sample_to_tensors", "CHANNEL_PERMUTATIONS"]
@@ -37,15 +38,7 @@ CHANNEL_PERMUTATIONS: tuple[tuple[int, int, int], ...] = ((0, 2, 1), (1, 0, 2), 
 
 
 def _check_size(size: Sequence[int] | None) -> tuple[int, int] | None:
-    if size is None:
-        return None
-    try:
-        h, w = (int(v) for v in size)
-    except (TypeError, ValueError):
-        raise ConfigError(f"size must be (height, width) or None, got {size!r}") from None
-    if h < 1 or w < 1:
-        raise ConfigError(f"size must be positive (height, width), got {size!r}")
-    return h, w
+    return None if size is None else check_size(size, "size")
 
 
 def resize_sample(sample: dict[str, Any], size: Sequence[int]) -> dict[str, Any]:

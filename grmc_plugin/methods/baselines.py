@@ -38,7 +38,8 @@ from grmc_plugin.methods.initializers import (  # noqa: F401
 from grmc_plugin.methods.moco import MoCoV2, MoCoV2PairTransform, ViewPairCollate, _crops_following_aspect  # noqa: F401
 from grmc_plugin.methods.moco_base import MoCoBase  # noqa: F401
 from grmc_plugin.methods.rotation import RotationCollate, RotationTransform, RotNet
-from grmc_plugin.transforms import _check_prob, _check_range, _target_ratio, _to_normalized_tensor  # noqa: F401
+from grmc_plugin.checks import check_prob as _check_prob, check_range as _check_range  # noqa: F401
+from grmc_plugin.transforms import _target_ratio, _to_normalized_tensor  # noqa: F401
 
 __all__ = [
     "MoCoV2",

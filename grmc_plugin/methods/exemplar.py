@@ -20,12 +20,11 @@ from torchvision.transforms.v2 import functional as TF
 
 from grmc_plugin.errors import CheckpointError, ConfigError
 from grmc_plugin.methods.classifier import ClassifierPretext, _classifier
+from grmc_plugin.checks import check_prob, check_range
 from grmc_plugin.registry import register_method
 from grmc_plugin.transforms import (
     IMAGENET_MEAN,
     IMAGENET_STD,
-    _check_prob,
-    _check_range,
     _first,
     _size2,
     _target_ratio,
@@ -85,15 +84,15 @@ class ExemplarTransform:
         std: Sequence[float] = IMAGENET_STD,
     ) -> None:
         self.input_size = _size2(input_size)
-        self.scale = _check_range("crop_scale", scale, 0.0, 1.0, positive=True)
+        self.scale = check_range("crop_scale", scale, 0.0, 1.0, positive=True)
         if not isinstance(rotation_degrees, (int, float)) or not 0 <= rotation_degrees <= 180:
             raise ConfigError(f"rotation_degrees must be in [0, 180], got {rotation_degrees!r}")
-        _check_prob("hflip_prob", hflip_prob)
+        check_prob("hflip_prob", hflip_prob)
         self.rotation_degrees = float(rotation_degrees)
         self.hflip_prob = float(hflip_prob)
-        self.hsv_power = _check_range("hsv_power", hsv_power, 0.0, math.inf, positive=True)
-        self.hsv_scale = _check_range("hsv_scale", hsv_scale, 0.0, math.inf)
-        self.hsv_shift = _check_range("hsv_shift", hsv_shift, -1.0, 1.0)
+        self.hsv_power = check_range("hsv_power", hsv_power, 0.0, math.inf, positive=True)
+        self.hsv_scale = check_range("hsv_scale", hsv_scale, 0.0, math.inf)
+        self.hsv_shift = check_range("hsv_shift", hsv_shift, -1.0, 1.0)
         if not isinstance(hue_shift, (int, float)) or not 0 <= hue_shift <= 0.5:
             raise ConfigError(f"hue_shift must be in [0, 0.5] (a fraction of the hue circle), got {hue_shift!r}")
         self.hue_shift = float(hue_shift)

@@ -23,8 +23,9 @@ import torch
 
 from grmc_plugin.errors import ConfigError
 from grmc_plugin.methods.moco_base import MoCoBase  # also importable from here, as before
+from grmc_plugin.checks import check_prob, check_range
 from grmc_plugin.registry import register_method
-from grmc_plugin.transforms import GradientFieldCollate, GradientFieldPairTransform, _check_prob, _check_range
+from grmc_plugin.transforms import GradientFieldCollate, GradientFieldPairTransform
 
 __all__ = ["MoCoBase", "GradMoCo", "GradientFieldMoCo"]
 
@@ -58,8 +59,8 @@ class GradMoCo(MoCoBase):
         if key_field not in ("loader", "device"):
             raise ConfigError(f"key_field must be 'loader' or 'device', got {key_field!r}")
         # checked here, under their config names, before the transform sees them
-        _check_prob("hflip_prob", hflip_prob)
-        crop_scale = _check_range("crop_scale", crop_scale, 0.0, 1.0, positive=True)
+        check_prob("hflip_prob", hflip_prob)
+        crop_scale = check_range("crop_scale", crop_scale, 0.0, 1.0, positive=True)
         for name, value in (("low", low), ("high", high)):
             if not isinstance(value, (int, float)) or isinstance(value, bool) or not 0 <= value < float("inf"):
                 raise ConfigError(f"{name} (Canny threshold) must be a finite number >= 0, got {value!r}")

@@ -22,13 +22,12 @@ from torchvision.transforms import v2 as T
 
 from grmc_plugin.errors import ConfigError
 from grmc_plugin.methods.moco_base import MoCoBase
+from grmc_plugin.checks import check_prob, check_range
 from grmc_plugin.registry import register_method
 from grmc_plugin.transforms import (
     IMAGENET_MEAN,
     IMAGENET_STD,
     GradientFieldCollate,
-    _check_prob,
-    _check_range,
     _size2,
     _target_ratio,
     to_pil_rgb,
@@ -192,14 +191,14 @@ class MoCoV2(MoCoBase):
             cj_prob=cj_prob, random_gray_scale=random_gray_scale, gaussian_blur=gaussian_blur, hflip_prob=hflip_prob
         )
         for name, p in probabilities.items():
-            _check_prob(name, p)
+            check_prob(name, p)
         jitter = dict(cj_strength=cj_strength, cj_bright=cj_bright, cj_contrast=cj_contrast, cj_sat=cj_sat)
         for name, value in jitter.items():
             if not isinstance(value, (int, float)) or isinstance(value, bool) or not 0 <= value < float("inf"):
                 raise ConfigError(f"{name} (colour jitter) must be a finite number >= 0, got {value!r}")
         if not isinstance(cj_hue, (int, float)) or isinstance(cj_hue, bool) or not 0 <= cj_hue <= 0.5:
             raise ConfigError(f"cj_hue must be in [0, 0.5] (a fraction of the hue circle), got {cj_hue!r}")
-        _check_range("sigmas", sigmas, 0.0, math.inf, positive=True)
+        check_range("sigmas", sigmas, 0.0, math.inf, positive=True)
         try:
             self.pair_transform = MoCoV2PairTransform(
                 self.input_size,

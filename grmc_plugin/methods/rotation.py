@@ -26,12 +26,11 @@ from torchvision.transforms import v2 as T
 from torchvision.transforms.v2 import functional as TF
 
 from grmc_plugin.methods.classifier import ClassifierPretext, _classifier
+from grmc_plugin.checks import check_prob, check_range
 from grmc_plugin.registry import register_method
 from grmc_plugin.transforms import (
     IMAGENET_MEAN,
     IMAGENET_STD,
-    _check_prob,
-    _check_range,
     _first,
     _to_normalized_tensor,
     to_pil_rgb,
@@ -57,8 +56,8 @@ class RotationTransform:
         std: Sequence[float] = IMAGENET_STD,
     ) -> None:
         self.side = int(side)
-        self.scale = _check_range("crop_scale", scale, 0.0, 1.0, positive=True)
-        _check_prob("hflip_prob", hflip_prob)
+        self.scale = check_range("crop_scale", scale, 0.0, 1.0, positive=True)
+        check_prob("hflip_prob", hflip_prob)
         self.hflip_prob = float(hflip_prob)
         self.mean, self.std = tuple(mean), tuple(std)
         self._crop = T.RandomResizedCrop((self.side, self.side), scale=self.scale, ratio=(3 / 4, 4 / 3), antialias=True)

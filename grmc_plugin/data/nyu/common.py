@@ -36,6 +36,7 @@ __all__ = [
     "eigen_crop_slices",
     "sanitize_depth",
     "check_metres",
+    "check_index",
     "decode_image_bytes",
 ]
 
@@ -58,6 +59,16 @@ NYU_EXPECTED_SIZES: dict[str, dict[str, int]] = {
 
 
 # --------------------------------------------------------------------------- helpers
+
+
+def check_index(index: int, dataset: Any) -> int:
+    """``index`` of a map-style dataset with Python's negative indexing; an IndexError that names the data."""
+    n = len(dataset)
+    if index < 0:
+        index += n
+    if not 0 <= index < n:
+        raise IndexError(f"index {index} out of range for {dataset.describe()}")
+    return index
 
 
 def check_metres(depth: np.ndarray, where: str, *, limit: float = MILLIMETRE_THRESHOLD) -> None:
@@ -138,12 +149,7 @@ class _NYUBase(Dataset):
         return len(self.names)
 
     def _check_index(self, index: int) -> int:
-        n = len(self)
-        if index < 0:
-            index += n
-        if not 0 <= index < n:
-            raise IndexError(f"index {index} out of range for {self.describe()}")
-        return index
+        return check_index(index, self)
 
     def _sample(self, rgb: np.ndarray, depth: np.ndarray | None, name: str, where: str) -> dict[str, Any]:
         if depth is None:

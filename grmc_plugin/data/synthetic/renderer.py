@@ -16,6 +16,7 @@ from typing import Any, Dict, Optional, Sequence, Tuple
 
 import numpy as np
 
+from ...checks import check_size
 from ...errors import ConfigError
 from .primitives import _INF, Primitive, _safe_inv
 from .textures import texture
@@ -94,15 +95,7 @@ def _check_inside(scene: Scene) -> None:
 
 
 def _check_size(size: Any, arg: str = "size") -> Tuple[int, int]:
-    try:
-        h, w = (int(s) for s in size)
-        ok = all(float(s) == int(s) for s in size)
-    except (TypeError, ValueError):
-        raise ConfigError(f"{arg} must be a pair (H, W) of integers, got {size!r}") from None
-    if not ok or h < 8 or w < 8 or h > 4096 or w > 4096:
-        raise ConfigError(f"{arg} must be (H, W) with 8 <= H, W <= 4096, got {size!r}")
-    return h, w
-
+    return check_size(size, arg, minimum=8, maximum=4096)
 
 
 def render(

@@ -1,0 +1,66 @@
+"""Value checks shared by constructors and configs: a bad value is one line that names its key.
+
+They raise :class:`~grmc_plugin.errors.ConfigError` under the name the user
+wrote (``model.input_size``, ``crop_scale``), and never round a value into
+range: 32.5 is not a size, and 2 is not a probability.
+
+    >>> check_size([48, 64], "input_size"), check_size(32, "input_size", allow_int=True)
+    ((48, 64), (32, 32))
+    >>> check_size([48, 64.5], "input_size")
+    Traceback (most recent call last):
+    ...
+    grmc_plugin.errors.ConfigError: input_size must be [H, W] of integers, got [48, 64.5]
+"""
+
+from __future__ import annotations
+
+import numbers
+from typing import Any, Sequence
+
+from grmc_plugin.errors import ConfigError
+
+__all__ = ["check_size", "check_range", "check_prob"]
+
+
+def _integral(v: Any) -> bool:
+    if isinstance(v, bool) or not isinstance(v, numbers.Real):
+        return False
+    return float(v).is_integer()
+
+
+def check_size(value: Any, name: str, *, minimum: int = 1, maximum: int | None = None,
+               allow_int: bool = False) -> tuple[int, int]:
+    """``(H, W)`` from a pair of integers (or one integer for a square, with ``allow_int``), within bounds."""
+    if allow_int and _integral(value):
+        value = (value, value)
+    if isinstance(value, (str, bytes)) or not isinstance(value, Sequence) or len(value) != 2 or not all(
+            _integral(v) for v in value):
+        shape = "an int or [H, W]" if allow_int else "[H, W]"
+        raise ConfigError(f"{name} must be {shape} of integers, got {_shown(value)}")
+    h, w = int(value[0]), int(value[1])
+    if h < minimum or w < minimum or (maximum is not None and (h > maximum or w > maximum)):
+        bounds = f"{minimum} <= H, W" + (f" <= {maximum}" if maximum is not None else "")
+        raise ConfigError(f"{name} must be [H, W] with {bounds}, got {[h, w]}")
+    return h, w
+
+
+def _shown(value: Any) -> str:
+    return repr(list(value)) if isinstance(value, tuple) else repr(value)
+
+
+def check_range(name: str, value: Sequence[float], lo: float, hi: float, *,
+                positive: bool = False) -> tuple[float, float]:
+    """A ``[min, max]`` pair with ``lo <= min <= max <= hi`` (``min > 0`` too when ``positive``)."""
+    try:
+        a, b = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name} must be a pair [min, max], got {value!r}") from None
+    if not (lo <= a <= b <= hi) or (positive and a <= 0):
+        raise ConfigError(f"{name} must satisfy {lo} {'<' if positive else '<='} min <= max <= {hi}, got {[a, b]}")
+    return a, b
+
+
+def check_prob(name: str, value: Any) -> None:
+    """A probability in [0, 1]."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= 1:
+        raise ConfigError(f"{name} must be a probability in [0, 1], got {value!r}")
