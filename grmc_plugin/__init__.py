@@ -45,6 +45,8 @@ def __getattr__(name: str):
         "DepthNet": "grmc_plugin.depth",
         "register_head": "grmc_plugin.depth",
         "list_heads": "grmc_plugin.depth",
+        "list_losses": "grmc_plugin.losses",
+        "list_depth_formats": "grmc_plugin.data.depth_datasets",
         "predict_depth": "grmc_plugin.depth",
         "evaluate": "grmc_plugin.metrics",
         "compute_depth_metrics": "grmc_plugin.metrics",

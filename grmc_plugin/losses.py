@@ -43,6 +43,7 @@ __all__ = [
     "LOSS_DOMAINS",
     "register_loss",
     "get_loss",
+    "list_losses",
 ]
 
 # DenseDepth's target: y = max_depth_cm / depth_cm, depth clamped to [10, 1000] cm,
@@ -223,8 +224,9 @@ def berhu_loss(
 LossFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 LOSS_DOMAIN_KINDS = ("metric", "inverse")
 
-#: Depth losses by name; ``register_loss`` adds one (built-ins: ``densedepth``, ``berhu``).
-LOSSES: Registry[LossFn] = Registry("depth loss")
+#: Depth losses by name; ``register_loss`` adds one (built-ins: ``densedepth``, ``densedepth_no_grad``,
+#: ``berhu``), as does a module named by an entry point in the ``grmc_plugin.losses`` group.
+LOSSES: Registry[LossFn] = Registry("depth loss", entry_point_group="grmc_plugin.losses")
 # What each loss expects as ``pred``: "inverse" (DenseDepth's y) or "metric" (metres).
 LOSS_DOMAINS: dict[str, str] = {}
 
@@ -261,6 +263,15 @@ def densedepth_no_grad_loss(pred_y: torch.Tensor, target_depth_m: torch.Tensor,
 register_loss("densedepth", domain="inverse")(densedepth_loss)
 register_loss("densedepth_no_grad", domain="inverse")(densedepth_no_grad_loss)
 register_loss("berhu", domain="metric")(berhu_loss)
+
+
+def list_losses(pattern: str = "*") -> list[str]:
+    """Registered depth loss names matching a shell pattern.
+
+        >>> list_losses("densedepth*")
+        ['densedepth', 'densedepth_no_grad']
+    """
+    return LOSSES.list(pattern)
 
 
 def get_loss(name: str) -> tuple[LossFn, str]:

@@ -447,8 +447,15 @@ def build_probe(p: ProbeConfig, method: Any) -> pl.Callback:
                       input_size=size, mean=method.input_mean, std=method.input_std)
 
 
-def pretrain(cfg: PretrainConfig, resume: str | None = None) -> dict[str, Any]:
-    """Pretrain ``cfg.method`` and export its query encoder. Returns paths and final metrics."""
+def pretrain(cfg: PretrainConfig, resume: str | None = None, *, dataset: Any = None) -> dict[str, Any]:
+    """Pretrain ``cfg.method`` and export its query encoder. Returns paths and final metrics.
+
+    ``dataset``: unlabeled images to use as they are instead of opening
+    ``cfg.data.path`` (or rendering the synthetic scenes): any map-style
+    dataset whose items the method's collate takes, i.e. what
+    :func:`open_unlabeled` returns (sample dicts with ``rgb``), PIL images, or
+    lightly's ``(image, target, filename)`` triples.
+    """
     from grmc_plugin.registry import get_method
 
     run_dir = Path(cfg.trainer.run_dir)
@@ -459,13 +466,14 @@ def pretrain(cfg: PretrainConfig, resume: str | None = None) -> dict[str, Any]:
     method = build_checked(get_method(cfg.method), cfg.model)
     run_dir.mkdir(parents=True, exist_ok=True)
     bad_log = run_dir / "skipped_images.tsv"
-    dataset = open_unlabeled(
-        cfg.data.path,
-        on_bad_image=cfg.data.on_bad_image,
-        synthetic_images=cfg.data.synthetic_images,
-        size=method.input_size,
-        bad_file_log=bad_log,
-    )
+    if dataset is None:
+        dataset = open_unlabeled(
+            cfg.data.path,
+            on_bad_image=cfg.data.on_bad_image,
+            synthetic_images=cfg.data.synthetic_images,
+            size=method.input_size,
+            bad_file_log=bad_log,
+        )
     dataset = method.prepare_dataset(dataset, seed=cfg.trainer.seed)
     world = cfg.trainer.world_size
     if len(dataset) < method.batch_size * world:

@@ -210,3 +210,28 @@ def test_global_batch_size_is_split_over_the_devices(capsys):
         assert main(["pretrain", *argv, "--print-config"]) == 2
         err = capsys.readouterr().err.strip()
         assert message in err and len(err.splitlines()) == 1
+    # fine-tuning too: its batch is data.batch_size
+    assert main(["finetune", "--global-batch-size", "8", "--devices", "2", "--print-config"]) == 0
+    resolved = yaml.safe_load(capsys.readouterr().out)
+    assert resolved["data"]["batch_size"] == 4 and resolved["trainer"]["devices"] == 2
+    assert main(["finetune", "--global-batch-size", "9", "--devices", "2", "--print-config"]) == 2
+    assert "multiple of --devices x --num-nodes (2)" in capsys.readouterr().err
+
+
+def test_pretrain_takes_a_dataset_object_as_it_is(image_folder, tmp_path):
+    """``pretrain(cfg, dataset=...)``: lightly's own dataset of a folder, no path in the config at all."""
+    from lightly.data import LightlyDataset
+
+    from grmc_plugin.config import PretrainConfig
+    from grmc_plugin.training import pretrain
+
+    lightly_set = LightlyDataset(input_dir=str(image_folder))
+    cfg = PretrainConfig.from_dict({
+        "model": {"arch": "resnet18", "input_size": [32, 32], "batch_size": 4, "queue_size": 8},
+        "data": {"num_workers": 0},
+        "trainer": {"max_steps": 2, "run_dir": str(tmp_path / "run"), "device": "cpu", "progress_bar": False}})
+    result = pretrain(cfg, dataset=lightly_set)
+    assert result["global_step"] == 2
+    meta = read_export_metadata(result["encoder"])
+    # the export says what it was trained on: the object given, not the synthetic default
+    assert "LightlyDataset" in meta["dataset"] and "Synthetic" not in meta["dataset"]

@@ -20,6 +20,24 @@ def _load(name: str):
     return module
 
 
+def test_lightning_example_fits_gradmoco_on_a_lightly_dataset(tmp_path):
+    rng = np.random.default_rng(1)
+    for i in range(8):
+        Image.fromarray(rng.integers(0, 255, (40, 48, 3), dtype=np.uint8)).save(tmp_path / f"{i}.jpg")
+    example = _load("lightning_grmc")
+    out = example.main(["--data", str(tmp_path), "--size", "32", "32", "--batch-size", "4", "--queue-size", "8",
+                        "--steps", "2", "--num-workers", "0", "--out", str(tmp_path / "enc.safetensors")])
+    from safetensors.torch import load_file
+
+    saved = load_file(out)
+    model = timm.create_model("resnet18", pretrained=True, pretrained_cfg_overlay=dict(file=out, num_classes=0))
+    assert all(torch.equal(model.state_dict()[k], v) for k, v in saved.items())
+    from grmc_plugin.export import read_export_metadata
+
+    meta = read_export_metadata(out)  # written from the Trainer that fitted it
+    assert meta["method"] == "grmc" and meta["architecture"] == "resnet18" and meta["global_step"] == 2
+
+
 def test_lightly_style_example_trains_and_saves_a_timm_loadable_encoder(tmp_path, capsys):
     rng = np.random.default_rng(0)
     for i in range(8):  # a folder, read through lightly's own LightlyDataset
