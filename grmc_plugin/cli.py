@@ -35,35 +35,17 @@ def _add_pretrain(sub: argparse._SubParsersAction) -> None:
         "Precedence: defaults < --config YAML < explicit flags < --set overrides.",
     )
     p.add_argument("--config", help="YAML config file, or the name of a bundled one (grmc_resnet50_nyu, "
-                   "grmc_densenet161_nyu); sections: method, model, data, trainer, probe")
+                   "grmc_densenet161_nyu, ...); sections: imports, method, model, data, trainer, probe")
     p.add_argument("--method", help="registered method name (see `grmc methods`)")
     p.add_argument("--data", help="image folder (recursive), NYU Depth v2 file, or an rgb/ + depth/ folder (its RGB "
                    "images); default: embedded synthetic scenes")
     p.add_argument("--arch", help="timm model name, e.g. resnet50, densenet161")
     p.add_argument("--input-size", nargs=2, type=int, metavar=("H", "W"), help="training crop size")
     p.add_argument("--batch-size", type=int, help="images per device and step (global batch = this x --devices x --num-nodes)")
-    p.add_argument("--global-batch-size", type=int, metavar="N",
-                   help="images per step over all devices of all nodes; sets --batch-size to N / (--devices x "
-                        "--num-nodes) (keep the lr in "
-                        "proportion: the paper's 0.015 is for 64)")
     p.add_argument("--queue-size", type=int, help="MoCo queue length K")
     p.add_argument("--lr", type=float)
-    p.add_argument("--epochs", type=int, dest="max_epochs", help="maximum epochs")
-    p.add_argument("--max-steps", type=int, help="stop after this many optimizer steps")
-    p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="where to train (default auto)")
-    p.add_argument("--devices", type=int, help="devices (processes) per node; >1 uses Lightning DDP")
-    p.add_argument("--num-nodes", type=int, help="machines; launch with torchrun or srun (see README, Scale)")
-    p.add_argument("--strategy", choices=["auto", "ddp", "fsdp"], help="Lightning strategy (default auto: ddp when "
-                   "devices x num-nodes > 1; fsdp is for fine-tuning)")
-    p.add_argument("--precision", help="Lightning precision: 32-true, 16-mixed, bf16-mixed")
-    p.add_argument("--num-workers", type=int, help="DataLoader worker processes")
-    p.add_argument("--seed", type=int)
-    p.add_argument("--run-dir", help="where checkpoints, logs and the exported encoder go")
     p.add_argument("--on-bad-image", choices=["skip", "error"])
-    p.add_argument("--resume", nargs="?", const="auto", help="resume from PATH, or from RUN_DIR/checkpoints/last.ckpt")
-    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override any config key")
-    p.add_argument("--no-progress", action="store_true", help="disable the progress bar")
-    p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
+    _add_trainer_flags(p, pretraining=True)
     p.set_defaults(func=cmd_pretrain)
 
 
@@ -161,7 +143,7 @@ def _add_finetune(sub: argparse._SubParsersAction) -> None:
         help="fine-tune a depth network (DenseDepth or FCRN head) from an encoder initialization",
         description="Precedence: defaults < --config YAML < explicit flags < --set overrides.",
     )
-    p.add_argument("--config", help="YAML config file, or the name of a bundled one; sections: model, data, trainer")
+    p.add_argument("--config", help="YAML config file, or the name of a bundled one; sections: imports, model, data, trainer")
     p.add_argument("--encoder", help="random | imagenet:FILE | exported encoder file or directory")
     p.add_argument("--arch", help="timm encoder for random / imagenet: (an export carries its own)")
     p.add_argument("--head", help="depth head: densedepth | fcrn (or a registered head)")
@@ -187,18 +169,24 @@ def _add_depth_encoding_flags(p: argparse.ArgumentParser) -> None:
                    help="rgb/ + depth/ folder: the stored depth value of missing pixels (default 0)")
 
 
-def _add_trainer_flags(p: argparse.ArgumentParser) -> None:
+def _add_trainer_flags(p: argparse.ArgumentParser, pretraining: bool = False) -> None:
     p.add_argument("--epochs", type=int, dest="max_epochs", help="maximum epochs")
     p.add_argument("--max-steps", type=int, help="stop after this many optimizer steps")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="where to train (default auto)")
     p.add_argument("--devices", type=int, help="devices (processes) per node; >1 uses Lightning DDP")
     p.add_argument("--num-nodes", type=int, help="machines; launch with torchrun or srun (see README, Scale)")
     p.add_argument("--strategy", choices=["auto", "ddp", "fsdp"], help="Lightning strategy (default auto: ddp when "
-                   "devices x num-nodes > 1); fsdp shards weights and optimizer state over the processes")
+                   "devices x num-nodes > 1); " + ("fsdp is for fine-tuning" if pretraining else
+                                                   "fsdp shards weights and optimizer state over the processes"))
+    p.add_argument("--global-batch-size", type=int, metavar="N",
+                   help="images per step over all devices of all nodes; sets --batch-size to N / (--devices x "
+                        "--num-nodes) (keep the lr in proportion" + (": the paper's 0.015 is for 64)" if pretraining
+                                                                     else ")"))
     p.add_argument("--precision", help="Lightning precision: 32-true, 16-mixed, bf16-mixed")
     p.add_argument("--num-workers", type=int, help="DataLoader worker processes")
     p.add_argument("--seed", type=int)
-    p.add_argument("--run-dir", help="where checkpoints and logs go")
+    p.add_argument("--run-dir", help="where checkpoints, logs" + (" and the exported encoder go" if pretraining else
+                                                                   " and results go"))
     p.add_argument("--resume", nargs="?", const="auto", help="resume from PATH, or from RUN_DIR/checkpoints/last.ckpt")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="override any config key")
     p.add_argument("--no-progress", action="store_true", help="disable the progress bar")
@@ -230,6 +218,8 @@ def resolve_finetune_config(args: argparse.Namespace):
         data["input_size"] = list(args.input_size)
     _apply_trainer_flags(args, trainer)
     raw = apply_overrides(raw, args.set)
+    if args.global_batch_size is not None:
+        raw["data"]["batch_size"] = _per_device_batch(args, raw)
     return FinetuneConfig.from_dict(raw, source=args.config or "command line")
 
 
@@ -276,9 +266,10 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from grmc_plugin.finetuning import evaluate_checkpoint, write_metrics
+    from grmc_plugin.finetuning import check_flag_paths, evaluate_checkpoint, write_metrics
     from grmc_plugin.metrics import MAKE3D_TABLE_ROW, PAPER_TABLE_ROW, format_table_row
 
+    check_flag_paths(args.model, args.out, args.data)
     result = evaluate_checkpoint(
         args.model, args.data, protocol=args.protocol, flip_tta=not args.no_flip, eigen_crop=not args.no_eigen_crop,
         crop=args.crop, clip_min=args.clip_min, mode="pooled" if args.pooled else "per_image", device=args.device,
@@ -317,8 +308,9 @@ def _add_predict(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_predict(args: argparse.Namespace) -> int:
-    from grmc_plugin.finetuning import predict_images
+    from grmc_plugin.finetuning import check_flag_paths, predict_images
 
+    check_flag_paths(args.model, args.out)
     for row in predict_images(args.model, args.images, args.out, flip_tta=not args.no_flip, device=args.device,
                               depth_scale=args.depth_scale):
         clipped = row["clipped_fraction"]
@@ -378,6 +370,8 @@ def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--profile", choices=["cpu"], default=None,
                    help="cpu: Table 2 on the embedded scenes (1/3/5/10 %% labels; random, rotation, moco, grmc; "
                         "5 fine-tuning seeds on 2 pretraining seeds), resumable")
+    p.add_argument("--protocol", choices=["ours", "paper"], default="ours", help="paper: the paper's and its "
+                   "authors' choices where ours differ, for every method (README, The paper's protocol)")
     p.add_argument("--tables", nargs="+", type=int, default=[1, 2, 3], choices=[1, 2, 3])
     p.add_argument("--methods", nargs="+", default=list(TABLE1_METHODS))
     p.add_argument("--heads", nargs="+", default=list(HEADS))
@@ -421,7 +415,7 @@ def benchmark_settings_from_args(args: argparse.Namespace) -> BenchmarkSettings:
         pretrain_steps=args.pretrain_steps, pretrain_epochs=args.pretrain_epochs,
         finetune_batch_size=args.finetune_batch_size, finetune_steps=args.finetune_steps,
         finetune_epochs=args.finetune_epochs, device=args.device, num_workers=args.num_workers,
-        progress=not args.no_progress, jobs=args.jobs, threads=args.threads,
+        progress=not args.no_progress, jobs=args.jobs, threads=args.threads, protocol=args.protocol,
     )
 
 
@@ -478,7 +472,7 @@ def demo_settings_from_args(args: argparse.Namespace) -> DemoSettings:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     result = run_demo(demo_settings_from_args(args))
-    print(result["table"])
+    print(result["markdown"])  # the table with its scoring line (crop and clip) under it
     print()
     print(result["verdict"]["text"])
     t = result["timing"]

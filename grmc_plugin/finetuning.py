@@ -187,6 +187,20 @@ def load_depth_model(path: str | os.PathLike, map_location: str = "cpu"):
     return model
 
 
+def check_flag_paths(model: str, out: str | None, data: str | None = None) -> None:
+    """``grmc evaluate`` / ``grmc predict``: the files their flags name, checked before anything loads.
+
+    One line naming the flag, where a missing file was reported by its path alone and an ``--out``
+    that is a file was a ``FileExistsError`` traceback (from ``mkdir``).
+    """
+    if not Path(model).exists():
+        raise ConfigError(f"--model {model}: no such checkpoint file")
+    if data is not None and not Path(data).exists():
+        raise ConfigError(f"--data {data}: no such file or directory")
+    if out and Path(out).exists() and not Path(out).is_dir():
+        raise ConfigError(f"--out {out}: exists and is not a directory")
+
+
 def evaluate_checkpoint(
     model_path: str | os.PathLike,
     data: str | None,
@@ -217,6 +231,8 @@ def evaluate_checkpoint(
     if max_depth is not None and (isinstance(max_depth, bool) or not isinstance(max_depth, (int, float))
                                   or not 1e-3 < max_depth < float("inf")):
         raise ConfigError(f"max_depth must be a number of metres above the minimum depth 1e-3, got {max_depth!r}")
+    if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int) or limit < 1):
+        raise ConfigError(f"limit must be a positive number of images, got {limit!r}")
     model = load_depth_model(model_path)
     options = {k: v for k, v in (("depth_scale", depth_scale), ("invalid_value", invalid_value)) if v is not None}
     dataset = open_labeled(data, "test", synthetic_images=synthetic_images, synthetic_size=synthetic_size, **options)
@@ -224,6 +240,12 @@ def evaluate_checkpoint(
         from grmc_plugin.data.make3d import Make3DDataset
 
         protocol = "make3d" if isinstance(dataset, Make3DDataset) else "nyu"
+    if clip_min is not None:  # checked here, not in metrics' scoring loop, where it is a ValueError traceback
+        from grmc_plugin.data.make3d import MAKE3D_MAX_DEPTH
+
+        top = max_depth if max_depth is not None else (MAKE3D_MAX_DEPTH if protocol == "make3d" else 10.0)
+        if isinstance(clip_min, bool) or not isinstance(clip_min, (int, float)) or not 0 < clip_min < top:
+            raise ConfigError(f"clip_min must be a depth in (0, {top:g}) m (below the max depth), got {clip_min!r}")
     if limit is not None:
         from grmc_plugin.data.labels import LabeledSubset
 

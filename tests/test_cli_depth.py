@@ -138,7 +138,7 @@ def test_finetune_validation_curve_and_frozen_encoder(nyu, tmp_path):
         (["finetune", "--set", "model.bogus=1"], "unknown key(s) ['bogus'] in 'model'"),
         (["finetune", "--encoder", "/no/such/encoder.safetensors", "--max-steps", "1"], "/no/such/encoder.safetensors"),
         (["finetune", "--data", "/no/such/nyu_data.zip", "--max-steps", "1"], "/no/such/nyu_data.zip"),
-        (["evaluate", "--model", "/no/such.ckpt"], "/no/such.ckpt: checkpoint not found"),
+        (["evaluate", "--model", "/no/such.ckpt"], "--model /no/such.ckpt: no such checkpoint file"),
         (["finetune", "--set", "trainer.val_every_n_steps=5", "--max-steps", "1"], "needs data.val_data"),
         (["finetune", "--set", "data.val_data=synthetic", "--max-steps", "1"], "trainer.val_every_n_steps is not"),
         (["finetune", "--set", "data.val_split=dev"], "data.val_split must be"),

@@ -1,24 +1,98 @@
 """Every config key of every method and command: a wrong type or an out-of-range value is one line, exit 2.
 
-The values are derived from each key's default (and annotation), so a key added later is walked too.
+The values are derived from each key's default (and annotation), so a key added later is walked too:
+a wrong type, -5 (or an inverted pair), and, where a constructor or config check gives a key an upper
+bound, a value above it (``UPPER``). A numeric key without an upper bound must be listed in ``NO_UPPER``
+with the reason, so a new key cannot be skipped silently. Then the flags of ``grmc evaluate``,
+``grmc predict``, ``grmc benchmark`` and ``grmc demo``, and ``grmc benchmark --pretrain-batch-size``.
 """
 
+import collections.abc
 import inspect
+import typing
 
 import pytest
 
 from grmc_plugin.cli import main
-from grmc_plugin.config import DataConfig, FinetuneDataConfig, ProbeConfig, TrainerConfig
+from grmc_plugin.config import (
+    FINETUNE_TRAINER_DEFAULTS,
+    DataConfig,
+    FinetuneDataConfig,
+    ProbeConfig,
+    TrainerConfig,
+    argument_types,
+)
 from grmc_plugin.methods.base import method_arguments
 from grmc_plugin.registry import get_method, list_methods
 
 BUILTIN_METHODS = ["exemplar", "grmc", "imagenet", "moco", "random", "rotation"]
 SMALL = ["--arch", "resnet18", "--input-size", "32", "32", "--batch-size", "4", "--max-steps", "1", "--device", "cpu",
          "--no-progress", "--num-workers", "0"]
+SYNTHETIC_IMAGES = 8  # data.synthetic_images of every walked run
 # Keys whose "bad" value is not derivable from the default, or which take any value of their type.
 NO_RANGE = {"arch", "backbone_weights", "channels_last", "shuffle_bn", "proj_batch_norm", "key_standardize",
             "on_bad_image", "path", "run_dir", "progress_bar", "deterministic", "encoder_source", "val_data", "data",
-            "logger", "freeze_encoder", "split", "val_split"}
+            "logger", "freeze_encoder", "split", "val_split", "input_standardize", "keep_aspect"}
+
+# A value just above each key's upper bound, read off the check that enforces it. A name means the
+# same in every method / section that has it (hflip_prob is a probability in all four methods).
+UPPER = {
+    "momentum": "1",  # PretrainMethod: SGD momentum in [0, 1)
+    "lr_step_gamma": "2",  # PretrainMethod: in (0, 1]
+    "key_momentum": "1.5",  # MoCoBase: in [0, 1]
+    "bn_splits": "8",  # MoCoBase: must divide batch_size (4 in SMALL)
+    "hflip_prob": "2",  # transforms._check_prob: a probability
+    "cj_prob": "2",
+    "random_gray_scale": "2",
+    "gaussian_blur": "2",
+    "min_scale": "2",  # MoCoV2: a fraction of the image area, in (0, 1]
+    "cj_hue": "0.6",  # MoCoV2: a fraction of the hue circle, in [0, 0.5]
+    "crop_scale": "[0.5, 2]",  # _check_range(crop_scale, 0, 1): fractions of the image area
+    "rotation_degrees": "181",  # ExemplarTransform: in [0, 180]
+    "hue_shift": "0.6",  # ExemplarTransform: in [0, 0.5]
+    "hsv_shift": "[0, 2]",  # ExemplarTransform: _check_range(hsv_shift, -1, 1)
+    "low": "201",  # GradMoCo: low <= high (default 200), Canny's hysteresis pair
+    "decoder_width": "9",  # DepthModel: in (0, 8]
+    "min_depth": "11",  # DepthModel: min_depth < max_depth (default 10 m)
+    "label_fraction": "2",  # FinetuneDataConfig: in (0, 1]
+    "hflip_p": "2",  # FinetuneDataConfig: probabilities in [0, 1]
+    "channel_swap_p": "2",
+    "num_labels": str(SYNTHETIC_IMAGES + 1),  # labeled_subset: at most the training set (8 synthetic scenes here)
+    # Lightning's seed_everything: numpy's range [0, 2**32 - 1]. (*) Until TrainerConfig.validate checks it
+    # (config.py patch of this change's report) it is a ValueError traceback once the run starts.
+    "seed": str(2**32),
+}
+NO_UPPER = {
+    "a count, size or interval: any larger value is valid (memory or time are the limit)": {
+        "batch_size", "queue_size", "proj_hidden_dim", "proj_out_dim", "lr_step_epochs", "head_hidden_dim",
+        "input_size", "max_epochs", "max_steps", "checkpoint_every_n_steps", "log_every_n_steps",
+        "val_every_n_steps", "num_workers", "synthetic_images", "synthetic_size", "every_n_steps", "val_images"},
+    "devices / nodes: the launcher, not the config, knows how many there are (checked when the run starts)": {
+        "devices", "num_nodes"},
+    "capped by the data at run time, not by the config (num_exemplars: ExemplarSubset; the probe: its set)": {
+        "num_exemplars", "num_train", "num_val"},
+    "subset_seed is hashed with each sample name (data.labels), so any integer orders the samples": {"subset_seed"},
+    "a rate, scale or strength with no natural maximum": {
+        "lr", "weight_decay", "temperature", "cj_strength", "cj_bright", "cj_contrast", "cj_sat", "sigmas",
+        "hsv_power", "hsv_scale"},
+    "high: Canny compares it with Sobel gradient magnitudes (up to 2040 for 8-bit images), not the 0-255 range": {
+        "high"},
+    "metres or stored depth units: any positive value is a valid unit or range": {
+        "max_depth", "depth_scale", "invalid_value"},
+}
+_SAMPLES = {str: "x", float: 0.5, int: 1, bool: True}
+
+
+def _example(default, hint):
+    """``default``, or for a ``None`` default a value of the annotation's type (so the key is walked too)."""
+    if default is not None:
+        return default
+    for arg in typing.get_args(hint):
+        if typing.get_origin(arg) in (list, tuple, collections.abc.Sequence):
+            return [32, 32]
+        if arg in _SAMPLES:
+            return _SAMPLES[arg]
+    return None
 
 
 def _wrong_type(default):
@@ -45,32 +119,52 @@ def _out_of_range(key, default):
     return None
 
 
-def _cases():
+def _bad_values(key, default):
+    """``(kind, value)`` of every bad value of a key: a wrong type, below its range, above its upper bound."""
+    for kind, value in (("type", _wrong_type(default)), ("range", _out_of_range(key, default)),
+                        ("upper", UPPER.get(key))):
+        if value is not None:
+            yield kind, value
+
+
+def _dataclass_keys(cls, defaults=None):
+    hints = argument_types(cls)
+    for name in cls.__dataclass_fields__:
+        yield name, _example((defaults or {}).get(name, getattr(cls(), name)), hints.get(name))
+
+
+def _keys():
+    """``(command, method, section, key, example value)`` of every walked key."""
     for method in BUILTIN_METHODS:
         for key, default in method_arguments(get_method(method)).items():
-            if default is inspect.Parameter.empty:
-                continue
-            for kind, value in (("type", _wrong_type(default)), ("range", _out_of_range(key, default))):
-                if value is not None:
-                    yield pytest.param("pretrain", method, "model", key, value, id=f"{method}-{key}-{kind}")
+            if default is not inspect.Parameter.empty and default is not None:
+                yield "pretrain", method, "model", key, default
     for section, cls in (("data", DataConfig), ("trainer", TrainerConfig), ("probe", ProbeConfig)):
-        for key, default in ((f, getattr(cls(), f)) for f in cls.__dataclass_fields__):
-            for kind, value in (("type", _wrong_type(default)), ("range", _out_of_range(key, default))):
-                if value is not None:
-                    yield pytest.param("pretrain", "grmc", section, key, value, id=f"pretrain-{section}-{key}-{kind}")
+        for key, value in _dataclass_keys(cls):
+            yield "pretrain", "grmc", section, key, value
     from grmc_plugin.depth import DepthModel
 
-    depth_defaults = {n: p.default for n, p in inspect.signature(DepthModel.__init__).parameters.items()
-                      if n not in ("self", "encoder", "arch")}
-    depth_defaults.update(loss="berhu", encoder_source="x")  # None defaults: the type to test comes from these
-    for key, default in depth_defaults.items():
-        for kind, value in (("type", _wrong_type(default)), ("range", _out_of_range(key, default))):
-            if value is not None:
-                yield pytest.param("finetune", None, "model", key, value, id=f"finetune-model-{key}-{kind}")
-    for key, default in ((f, getattr(FinetuneDataConfig(), f)) for f in FinetuneDataConfig.__dataclass_fields__):
-        for kind, value in (("type", _wrong_type(default)), ("range", _out_of_range(key, default))):
-            if value is not None:
-                yield pytest.param("finetune", None, "data", key, value, id=f"finetune-data-{key}-{kind}")
+    hints = argument_types(DepthModel)
+    for name, p in inspect.signature(DepthModel.__init__).parameters.items():
+        if name not in ("self", "encoder", "arch"):
+            yield "finetune", None, "model", name, _example(p.default, hints.get(name))
+    for key, value in _dataclass_keys(FinetuneDataConfig):
+        yield "finetune", None, "data", key, value
+    for key, value in _dataclass_keys(TrainerConfig, FINETUNE_TRAINER_DEFAULTS):
+        yield "finetune", None, "trainer", key, value
+
+
+def _cases():
+    for command, method, section, key, default in _keys():
+        for kind, value in _bad_values(key, default):
+            where = f"{method}-{section}" if method else section
+            yield pytest.param(command, method, section, key, value, id=f"{command}-{where}-{key}-{kind}")
+
+
+def _numeric(value):
+    if isinstance(value, (list, tuple)):
+        return bool(value) and all(_numeric(v) for v in value)
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
 @pytest.fixture(scope="module")
@@ -87,11 +181,21 @@ def test_the_walk_covers_every_builtin_method():
     assert set(BUILTIN_METHODS) <= set(list_methods())
 
 
+def test_every_numeric_key_has_an_upper_bound_or_a_reason_for_none():
+    walked = {key for *_, key, value in _keys() if key not in NO_RANGE and _numeric(value)}
+    reasons = set().union(*NO_UPPER.values())
+    assert not set(UPPER) & reasons, "a key is listed as bounded and as unbounded"
+    assert walked - set(UPPER) - reasons == set(), "classify these keys in UPPER or NO_UPPER"
+    assert set(UPPER) | reasons <= walked, "UPPER / NO_UPPER name a key that is not walked (renamed?)"
+    # the walk includes grmc finetune's trainer section, with the fine-tuning defaults
+    assert ("finetune", None, "trainer", "max_epochs", FINETUNE_TRAINER_DEFAULTS["max_epochs"]) in list(_keys())
+
+
 @pytest.mark.parametrize("command, method, section, key, value", list(_cases()))
 def test_bad_value_is_one_line_naming_the_key(command, method, section, key, value, tmp_path, capsys, resnet18_weights):
     if command == "pretrain":
         argv = ["pretrain", "--method", method, *SMALL, "--run-dir", str(tmp_path / "run"),
-                "--set", "data.synthetic_images=8", "--set", f"{section}.{key}={value}"]
+                "--set", f"data.synthetic_images={SYNTHETIC_IMAGES}", "--set", f"{section}.{key}={value}"]
         if method in ("grmc", "moco") and key != "queue_size":
             argv += ["--queue-size", "8"]
         if method == "exemplar" and key != "num_exemplars":
@@ -100,11 +204,214 @@ def test_bad_value_is_one_line_naming_the_key(command, method, section, key, val
             argv += ["--set", f"model.backbone_weights={resnet18_weights}"]
     else:
         argv = ["finetune", "--arch", "resnet18", "--head", "fcrn", "--max-steps", "1", "--device", "cpu",
-                "--no-progress", "--run-dir", str(tmp_path / "run"), "--set", "data.synthetic_images=8",
-                "--set", "data.num_workers=0", "--set", f"{section}.{key}={value}"]
+                "--no-progress", "--run-dir", str(tmp_path / "run"), "--set",
+                f"data.synthetic_images={SYNTHETIC_IMAGES}", "--set", "data.num_workers=0",
+                "--set", f"{section}.{key}={value}"]
     rc = main(argv)
     err = capsys.readouterr().err.strip()
     assert rc == 2, f"{section}.{key}={value} was accepted (exit {rc})"
     assert len(err.splitlines()) == 1 and "Traceback" not in err, err
     assert key in err, err
     assert not (tmp_path / "run" / "checkpoints").exists()  # nothing ran
+
+
+# --------------------------------------------------------------------------------------
+# the flags of grmc evaluate / predict / benchmark / demo
+# --------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def cli_files(tmp_path_factory):
+    """An untrained depth checkpoint (saved, not trained), an image, an rgb/ + depth/ folder and a plain file."""
+    import cv2
+    import numpy as np
+    import pytorch_lightning as pl
+
+    from grmc_plugin.depth import DepthModel
+
+    root = tmp_path_factory.mktemp("cli")
+    model = DepthModel(encoder="random", arch="resnet18", head="fcrn")
+    trainer = pl.Trainer(max_steps=0, logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                         enable_model_summary=False, accelerator="cpu")
+    trainer.strategy.connect(model)
+    trainer.save_checkpoint(root / "model.ckpt")
+    (root / "rgbd" / "rgb").mkdir(parents=True)
+    (root / "rgbd" / "depth").mkdir()
+    cv2.imwrite(str(root / "image.png"), np.zeros((32, 32, 3), np.uint8))
+    cv2.imwrite(str(root / "rgbd" / "rgb" / "a.png"), np.zeros((32, 32, 3), np.uint8))
+    cv2.imwrite(str(root / "rgbd" / "depth" / "a.png"), np.full((32, 32), 1500, np.uint16))
+    return {"model": str(root / "model.ckpt"), "image": str(root / "image.png"), "rgbd": str(root / "rgbd"),
+            "file": str(root / "image.png"), "missing": str(root / "missing.zip")}
+
+
+EVAL = ["evaluate", "--model", "{model}", "--device", "cpu", "--no-progress", "--limit", "1", "--out", "{tmp}/eval"]
+PREDICT = ["predict", "--model", "{model}", "--device", "cpu", "--out", "{tmp}/pred"]
+QUICK = ["benchmark", "--quick", "--no-progress", "--out", "{tmp}/bench"]
+DEMO = ["demo", "--no-progress", "--out", "{tmp}/demo"]
+# (id, argv, what the one line must name): the flag, or the name the flag's value has where it is checked
+# (evaluate / predict check function arguments: max_depth; the demo checks DemoSettings fields: labels).
+# Marked (*): fails until the patches of this change's report are applied (cli.py, finetuning.py, benchmark.py).
+BAD_FLAGS = [
+    ("evaluate-model-missing", [*EVAL, "--model", "{missing}"], "--model"),  # (*) cli.py
+    ("evaluate-data-missing", [*EVAL, "--data", "{missing}"], "--data"),  # (*) cli.py
+    ("evaluate-max-depth-0", [*EVAL, "--max-depth", "0"], "max_depth"),
+    ("evaluate-max-depth-negative", [*EVAL, "--max-depth", "-1"], "max_depth"),
+    ("evaluate-limit-0", [*EVAL, "--limit", "0"], "limit"),  # (*) finetuning.py
+    ("evaluate-limit-negative", [*EVAL, "--limit", "-1"], "limit"),  # (*) finetuning.py
+    ("evaluate-clip-min-negative", [*EVAL, "--clip-min", "-1"], "clip_min"),  # (*) finetuning.py: a traceback
+    ("evaluate-clip-min-above-max-depth", [*EVAL, "--clip-min", "20"], "clip_min"),  # (*) the same
+    ("evaluate-depth-scale-0", [*EVAL, "--data", "{rgbd}", "--depth-scale", "0"], "depth_scale"),
+    ("evaluate-invalid-value-negative", [*EVAL, "--data", "{rgbd}", "--invalid-value", "-1"], "invalid_value"),
+    ("evaluate-out-is-a-file", [*EVAL, "--out", "{file}"], "--out"),  # (*) cli.py: FileExistsError traceback
+    ("predict-model-missing", [*PREDICT, "--model", "{missing}", "{image}"], "--model"),  # (*) cli.py
+    ("predict-image-missing", [*PREDICT, "{missing}"], "{missing}"),
+    ("predict-depth-scale-0", [*PREDICT, "--depth-scale", "0", "{image}"], "depth_scale"),
+    ("predict-depth-scale-negative", [*PREDICT, "--depth-scale", "-5", "{image}"], "depth_scale"),
+    ("predict-out-is-a-file", [*PREDICT, "--out", "{file}", "{image}"], "--out"),  # (*) cli.py: FileExistsError
+    ("benchmark-seeds-negative", [*QUICK, "--seeds", "-1"], "--seeds"),
+    ("benchmark-seeds-repeated", [*QUICK, "--seeds", "0", "0"], "--seeds"),
+    ("benchmark-seeds-above-numpy", [*QUICK, "--seeds", str(2**32)], "--seeds"),  # (*) benchmark.py
+    ("benchmark-pretrain-seeds-negative", [*QUICK, "--pretrain-seeds", "-2"], "--pretrain-seeds"),
+    ("benchmark-methods-unknown", [*QUICK, "--methods", "nosuch"], "--methods"),
+    ("benchmark-heads-unknown", [*QUICK, "--heads", "nosuch"], "--heads"),
+    ("benchmark-arch-unknown", [*QUICK, "--arch", "nosuch"], "--arch"),
+    ("benchmark-label-fractions-0", [*QUICK, "--label-fractions", "0"], "--label-fractions"),
+    ("benchmark-label-fractions-above-1", [*QUICK, "--label-fractions", "1.5"], "--label-fractions"),
+    ("benchmark-nyu-missing", ["benchmark", "--no-progress", "--out", "{tmp}/b", "--nyu", "{missing}"], "--nyu"),
+    ("benchmark-nyu-test-missing", [*QUICK, "--nyu-test", "{missing}"], "--nyu-test"),
+    ("benchmark-make3d-missing", [*QUICK, "--make3d", "{missing}"], "--make3d"),
+    ("benchmark-imagenet-weights-missing", [*QUICK, "--imagenet-weights", "{missing}"], "--imagenet-weights"),
+    ("benchmark-jobs-negative", [*QUICK, "--jobs", "-1"], "--jobs"),
+    ("benchmark-threads-0", [*QUICK, "--threads", "0"], "--threads"),
+    # (*) benchmark.py BenchmarkSettings.validate: today these start the grid (or blame --queue-size)
+    ("benchmark-pretrain-batch-size-0", [*QUICK, "--pretrain-batch-size", "0"], "--pretrain-batch-size"),
+    ("benchmark-batch-size-alias-negative", [*QUICK, "--batch-size", "-3"], "--pretrain-batch-size"),
+    ("benchmark-finetune-batch-size-0", [*QUICK, "--finetune-batch-size", "0"], "--finetune-batch-size"),
+    ("benchmark-queue-size-0", [*QUICK, "--queue-size", "0"], "--queue-size"),
+    ("benchmark-pretrain-steps-0", [*QUICK, "--pretrain-steps", "0"], "--pretrain-steps"),
+    ("benchmark-pretrain-epochs-negative", [*QUICK, "--pretrain-epochs", "-1"], "--pretrain-epochs"),
+    ("benchmark-finetune-steps-negative", [*QUICK, "--finetune-steps", "-1"], "--finetune-steps"),
+    ("benchmark-finetune-epochs-0", [*QUICK, "--finetune-epochs", "0"], "--finetune-epochs"),
+    ("benchmark-num-workers-negative", [*QUICK, "--num-workers", "-1"], "--num-workers"),
+    ("benchmark-input-size-too-small", [*QUICK, "--input-size", "8", "8"], "--input-size"),
+    ("demo-labels-0", [*DEMO, "--labels", "0"], "labels"),
+    ("demo-labels-above-the-training-scenes", [*DEMO, "--labels", "5000"], "labels"),
+    ("demo-tiny-labels-0", [*DEMO, "--tiny", "--labels", "0"], "labels"),
+    ("demo-tiny-labels-above-its-scenes", [*DEMO, "--tiny", "--labels", "50"], "labels"),
+    ("demo-seeds-repeated", [*DEMO, "--seeds", "0", "0"], "seeds"),
+    ("demo-seeds-negative", [*DEMO, "--seeds", "-1"], "seeds"),
+    ("demo-seeds-above-numpy", [*DEMO, "--seeds", str(2**32)], "seeds"),
+    ("demo-pretrain-seeds-negative", [*DEMO, "--pretrain-seeds", "-1"], "pretrain_seeds"),
+    ("demo-pretrain-steps-0", [*DEMO, "--pretrain-steps", "0"], "pretrain_steps"),
+    ("demo-tiny-pretrain-steps-0", [*DEMO, "--tiny", "--pretrain-steps", "0"], "pretrain_steps"),
+    ("demo-finetune-steps-negative", [*DEMO, "--finetune-steps", "-1"], "finetune_steps"),
+    ("demo-input-size-too-small", [*DEMO, "--input-size", "8", "8"], "input_size"),
+    ("demo-num-workers-negative", [*DEMO, "--num-workers", "-1"], "num_workers"),
+    ("demo-arch-unknown", [*DEMO, "--arch", "nosuch"], "arch"),
+]
+
+
+def _started(*args, **kwargs):
+    raise AssertionError("the bad flag was accepted: the run started")
+
+
+@pytest.mark.parametrize("argv, names", [pytest.param(a, n, id=i) for i, a, n in BAD_FLAGS])
+def test_bad_flag_is_one_line_naming_it(argv, names, cli_files, tmp_path, capsys, monkeypatch):
+    import grmc_plugin.experiments.benchmark as benchmark
+    import grmc_plugin.experiments.demo as demo
+
+    # the first heavy step of each grid: a flag that gets past validation fails here, before any work
+    monkeypatch.setattr(benchmark, "_plan", _started)
+    monkeypatch.setattr(demo, "materialize_unlabeled", _started)
+    values = {**cli_files, "tmp": str(tmp_path)}
+    argv, names = [a.format(**values) for a in argv], names.format(**values)
+    rc = main(argv)
+    err = capsys.readouterr().err.strip()
+    assert rc == 2, f"{argv} exited {rc}"
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    assert names in err, err
+    assert not [p for p in tmp_path.rglob("*") if p.is_file()]  # nothing written (evaluate's metrics, predict's PNGs)
+
+
+# --------------------------------------------------------------------------------------
+# grmc benchmark --pretrain-batch-size (alias --batch-size): the pretraining batch only
+# --------------------------------------------------------------------------------------
+def _benchmark_settings(*flags):
+    from grmc_plugin.cli import benchmark_settings_from_args, build_parser
+
+    return benchmark_settings_from_args(build_parser().parse_args(["benchmark", "--quick", *flags])).resolved()
+
+
+@pytest.mark.parametrize("flag", ["--pretrain-batch-size", "--batch-size"])
+def test_benchmark_pretrain_batch_size_sets_the_pretraining_batch_only(flag, tmp_path):
+    from grmc_plugin.experiments.benchmark import _finetune_config, _pretrain_config
+
+    default, s = _benchmark_settings(), _benchmark_settings(flag, "16")
+    assert s.pretrain_batch_size == 16 != default.pretrain_batch_size
+    assert s.finetune_batch_size == default.finetune_batch_size != 16
+    for method in ("grmc", "moco", "rotation", "exemplar"):  # with and without a queue
+        ours, theirs = (_pretrain_config(x, method, "resnet18", 0, tmp_path / "p", "data", 64) for x in (s, default))
+        assert ours["model"]["batch_size"] == 16
+        theirs["model"]["batch_size"] = 16
+        assert ours == theirs  # nothing else of pretraining changes
+    ours, theirs = (_finetune_config(x, "random", "resnet18", "densedepth", 0, tmp_path / "f", 0.5, 100)
+                    for x in (s, default))
+    assert ours == theirs and ours["data"]["batch_size"] == default.finetune_batch_size  # fine-tuning is untouched
+
+
+def test_benchmark_negative_pretrain_batch_size_blames_that_flag(tmp_path, capsys, monkeypatch):
+    # Needs the BenchmarkSettings.validate patch of this change's report: today the queue check blames
+    # --queue-size ("must be a multiple of the pretraining batch (-3)").
+    import grmc_plugin.experiments.benchmark as benchmark
+
+    monkeypatch.setattr(benchmark, "_plan", _started)
+    assert main(["benchmark", "--quick", "--pretrain-batch-size", "-3", "--no-progress", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--pretrain-batch-size" in err and "--queue-size" not in err, err
+
+
+# --------------------------------------------------------------------------------------
+# grmc demo --tiny: explicit values win over the preset and are validated (resolve only, nothing runs)
+# --------------------------------------------------------------------------------------
+def _demo_settings(*flags):
+    from grmc_plugin.cli import build_parser, demo_settings_from_args
+
+    return demo_settings_from_args(build_parser().parse_args(["demo", *flags]))
+
+
+def test_demo_tiny_keeps_explicit_values_and_fills_the_rest():
+    from grmc_plugin.experiments.demo import _TINY, DemoSettings
+
+    tiny = _demo_settings("--tiny").resolved()
+    assert {k: getattr(tiny, k) for k in _TINY} == _TINY  # nothing given: the whole preset
+    s = _demo_settings("--tiny", "--labels", "3", "5", "--seeds", "7", "--pretrain-steps", "3").resolved()
+    assert (s.labels, s.seeds, s.pretrain_steps) == ((3, 5), (7,), 3)
+    assert (s.input_size, s.train_images, s.finetune_steps) == ((32, 32), 20, 2)  # the rest from the preset
+    assert DemoSettings(labels=(4, 2)).resolved().labels == (2, 4)  # sorted, as before
+    assert DemoSettings(tiny=True).resolved().input_size == (32, 32)
+
+
+@pytest.mark.parametrize("flags, key", [
+    (["--tiny", "--labels", "0"], "labels"),
+    (["--tiny", "--labels", "21"], "labels"),  # more than the preset's 20 training scenes
+    (["--tiny", "--seeds", "1", "1"], "seeds"),
+    (["--tiny", "--finetune-steps", "0"], "finetune_steps"),
+    (["--tiny", "--input-size", "8", "8"], "input_size"),
+])
+def test_demo_tiny_validates_explicit_values(flags, key):
+    from grmc_plugin.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=key) as info:
+        _demo_settings(*flags).resolved()
+    assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("field, value", [
+    ("labels", "abc"), ("labels", [1.5]), ("seeds", 3), ("input_size", [32.0, 32]), ("pretrain_batch_size", 0),
+    ("queue_size", 0), ("bn_splits", 0), ("num_workers", -1), ("arch", "nosuch")])
+def test_demo_settings_refuse_bad_values_in_one_line(field, value):
+    from grmc_plugin.errors import ConfigError
+    from grmc_plugin.experiments.demo import DemoSettings
+
+    # programmatic callers get the same one-line errors (no ZeroDivisionError / TypeError from the checks)
+    with pytest.raises(ConfigError, match=field) as info:
+        DemoSettings(**{field: value}).resolved()
+    assert "\n" not in str(info.value)

@@ -61,3 +61,139 @@ def test_input_standardize_must_be_a_boolean(value):
 
     with pytest.raises(ConfigError, match="input_standardize"):
         GradMoCo(arch="resnet18", input_size=(32, 32), batch_size=2, queue_size=4, input_standardize=value)
+
+
+# --------------------------------------------------------------------------------------
+# lr x0.1 every 30 epochs (lr_schedule: step), as the reference code did
+# --------------------------------------------------------------------------------------
+def test_step_schedule_multiplies_the_lr_by_gamma_every_30_epochs():
+    model = GradMoCo(arch="resnet18", input_size=(32, 32), batch_size=2, queue_size=4, lr=0.015, lr_schedule="step")
+    config = model.configure_optimizers()  # the step schedule needs no trainer: it counts epochs, not steps
+    optimizer, scheduler = config["optimizer"], config["lr_scheduler"]["scheduler"]
+    # Lightning steps an "epoch" scheduler once at the end of every epoch
+    assert config["lr_scheduler"]["interval"] == "epoch"
+    lrs = {}
+    for epoch in range(91):  # lr of epoch e, then the end-of-epoch step
+        lrs[epoch] = optimizer.param_groups[0]["lr"]
+        optimizer.step()  # no gradients: nothing moves, but torch wants optimizer.step() before scheduler.step()
+        scheduler.step()
+    assert lrs[0] == lrs[29] == pytest.approx(0.015)
+    assert lrs[30] == lrs[59] == pytest.approx(0.0015)
+    assert lrs[60] == lrs[89] == pytest.approx(0.00015)
+    assert lrs[90] == pytest.approx(0.000015)
+    assert len({round(v, 12) for v in lrs.values()}) == 4  # constant within each 30-epoch block
+
+
+def test_paper_config_gives_the_step_schedule_its_own_numbers(capsys):
+    # the bundled paper config's lr_step_epochs / lr_step_gamma reach the scheduler unchanged
+    assert main(["pretrain", "--config", "grmc_resnet50_nyu_paper", "--print-config"]) == 0
+    model = yaml.safe_load(capsys.readouterr().out)["model"]
+    method = GradMoCo(arch="resnet18", input_size=(32, 32), batch_size=2, queue_size=4, lr=model["lr"],
+                      lr_schedule=model["lr_schedule"], lr_step_epochs=model["lr_step_epochs"],
+                      lr_step_gamma=model["lr_step_gamma"])
+    scheduler = method.configure_optimizers()["lr_scheduler"]["scheduler"]
+    assert isinstance(scheduler, torch.optim.lr_scheduler.StepLR)
+    assert (scheduler.step_size, scheduler.gamma, scheduler.base_lrs[0]) == (30, 0.1, model["lr"])
+
+
+# --------------------------------------------------------------------------------------
+# the scoring line (crop + clip) next to every table of the benchmark and the demo
+# --------------------------------------------------------------------------------------
+def _lines_after_tables(md: str) -> list[str]:
+    """For each Markdown table in ``md`` (a run of lines starting with ``|``), the first non-blank line after it."""
+    lines = md.splitlines()
+    after = []
+    for i, line in enumerate(lines):
+        if line.startswith("|") and not (i + 1 < len(lines) and lines[i + 1].startswith("|")):
+            rest = [x for x in lines[i + 1:] if x.strip()]
+            after.append(rest[0] if rest else "")
+    return after
+
+
+def _benchmark_rows(s):
+    metrics = dict(d1=0.8, d2=0.9, d3=0.95, rel=0.15, rms=0.5, log10=0.06)
+    rows = [dict(table=1, head=h, arch="resnet18", method=m, label_fraction=None, num_labeled=100, seed=k,
+                 eval_set="test", status="ok", **metrics) for h in s.heads for m in s.methods for k in s.seeds]
+    rows += [dict(table=2, head="densedepth", arch="resnet18", method=m, label_fraction=f, num_labeled=int(f * 100),
+                  seed=k, eval_set="test", status="ok", **{**metrics, "d1": 0.5 + f + 0.01 * k})
+             for m in s.methods for f in s.label_fractions for k in s.seeds]
+    rows += [dict(table=3, head="densedepth", arch="resnet18", method=m, label_fraction=None, num_labeled=100, seed=k,
+                  eval_set="shift", status="ok", **metrics) for m in s.methods for k in s.seeds]
+    return rows
+
+
+@pytest.mark.parametrize("quick", [False, True], ids=["full", "smoke"])
+@pytest.mark.parametrize("zero_shot", ["shift", "make3d"])
+def test_every_benchmark_table_is_followed_by_its_scoring_line(quick, zero_shot):
+    from grmc_plugin.experiments import BenchmarkSettings
+    from grmc_plugin.experiments.cells import scoring_text
+    from grmc_plugin.experiments.tables import benchmark_markdown
+
+    s = BenchmarkSettings(quick=quick, methods=("random", "rotation", "moco", "grmc"), seeds=(0, 1, 2)).resolved()
+    md = benchmark_markdown(_benchmark_rows(s), s, {"test": "synthetic test", zero_shot: "zero-shot set"}, zero_shot)
+    after = _lines_after_tables(md)
+    # Table 1, Table 2 (+ its paired differences unless --quick), Table 3
+    assert len(after) == (3 if quick else 4) and md.count("## Table ") == 3
+    nyu_line = f"Scored: {scoring_text()}."
+    make3d_line = ("Scored: Make3D C1 central rows (gt < 70 m), predictions clipped to [0.001, 70] m, flip TTA, "
+                   "per-image mean.")
+    expected = [nyu_line] * (len(after) - 1) + [make3d_line if zero_shot == "make3d" else nyu_line]
+    assert after == expected
+    # once per table and nowhere else (the header no longer has a copy that could disagree)
+    assert md.count(scoring_text()) == expected.count(nyu_line)
+    assert "crop [20:460, 24:616]" in scoring_text() and "clipped to [0.001, 10] m" in scoring_text()
+
+
+def test_the_demo_report_prints_the_scoring_line_under_its_table(tmp_path):
+    from grmc_plugin.experiments.cells import scoring_text
+    from grmc_plugin.experiments.demo import DemoSettings, _demo_runs, _write_demo_index, demo_verdict
+    from grmc_plugin.experiments.tables import _demo_notes, demo_markdown
+
+    s = DemoSettings(tiny=True, frozen_readout=True).resolved()
+    results = [dict(protocol=p, method=m, labels=n, fraction=n / s.train_images, seed=k, d1=0.5 + 0.01 * k, d2=0.8,
+                    d3=0.9, rel=0.2, rms=0.6, log10=0.08) for p, m, n, k in _demo_runs(s)]
+    markdown = demo_markdown(results, s)
+    timing = dict(wall_s=1.0, load_avg_start=None, load_avg_end=None, cpu_count=2, torch_threads=1, trained_runs=0,
+                  skipped_runs=0, compute_s_of_all_runs=0.0)
+    notes = _demo_notes(s, timing, demo_verdict(results, s), "synthetic test split")
+    index = _write_demo_index(tmp_path, markdown, {}, notes).read_text()
+    for md in (markdown, index):
+        after = _lines_after_tables(md)
+        assert after == [f"Scored: {scoring_text()}."]  # the demo has one table
+        assert md.count(scoring_text()) == len(after)
+
+
+def test_benchmark_protocol_paper_switches_every_method_and_the_scoring(tmp_path):
+    """``grmc benchmark --protocol paper``: the same switches for every method, and the tables say so."""
+    from pathlib import Path
+
+    from grmc_plugin.config import FinetuneConfig, PretrainConfig
+    from grmc_plugin.errors import ConfigError
+    from grmc_plugin.experiments import BenchmarkSettings
+    from grmc_plugin.experiments.grid import _evaluation_sets, _finetune_config, _pretrain_config
+    from grmc_plugin.experiments.tables import benchmark_markdown
+
+    ours = BenchmarkSettings(quick=True, out=str(tmp_path)).resolved()
+    paper = BenchmarkSettings(quick=True, out=str(tmp_path), protocol="paper").resolved()
+    for method in ("grmc", "moco", "rotation", "exemplar"):
+        base = _pretrain_config(ours, method, "resnet18", 0, Path("r"), "data", 16)
+        cfg = _pretrain_config(paper, method, "resnet18", 0, Path("r"), "data", 16)
+        changed = {k: v for k, v in cfg["model"].items() if base["model"].get(k) != v}
+        assert changed == {"input_standardize": False, "lr_schedule": "step", "lr_step_epochs": 30,
+                           "lr_step_gamma": 0.1}, method
+        PretrainConfig.from_dict(cfg)  # every method takes them (checked, not built)
+    dd = _finetune_config(paper, "random", "resnet18", "densedepth", 0, Path("f"), 0.1, 20)
+    fcrn = _finetune_config(paper, "random", "resnet18", "fcrn", 0, Path("f"), 0.1, 20)
+    assert dd["model"]["loss"] == "densedepth_no_grad" and "loss" not in fcrn["model"]
+    FinetuneConfig.from_dict(dd)
+    assert "loss" not in _finetune_config(ours, "random", "resnet18", "densedepth", 0, Path("f"), 0.1, 20)["model"]
+    # the evaluators clip at 0.1 m, and every table says so
+    evals = _evaluation_sets(paper)
+    md = benchmark_markdown([], paper, evals.descriptions, evals.zero_shot)
+    assert md.count("predictions clipped to [0.1, 10] m") == 3 and "[0.001" not in md
+    assert "Protocol: the paper's" in md
+    assert "predictions clipped to [0.001, 10] m" in benchmark_markdown([], ours, evals.descriptions, "shift")
+    with pytest.raises(ConfigError, match="--protocol paper pretrains with the step schedule"):
+        BenchmarkSettings(profile="cpu", protocol="paper").resolved()
+    with pytest.raises(ConfigError, match="--protocol must be one of ours, paper"):
+        BenchmarkSettings(quick=True, protocol="theirs").resolved()

@@ -39,8 +39,8 @@ def _jsonable(obj: Any) -> Any:
 SCORING_CROP = "densedepth"
 
 
-def scoring_text() -> str:
-    """The scoring line printed next to every demo / benchmark table.
+def scoring_text(clip_min: float = 1e-3) -> str:
+    """The scoring line printed next to every demo / benchmark table (``clip_min``: the paper protocol's 0.1).
 
         >>> scoring_text()
         'densedepth crop [20:460, 24:616] (at 480 x 640, scaled to the image), predictions clipped to [0.001, 10] m, flip TTA, per-image mean'
@@ -49,7 +49,7 @@ def scoring_text() -> str:
     from grmc_plugin.metrics import crop_description
 
     crop = crop_description({"crop": SCORING_CROP, "crop_box": NYU_CROPS[SCORING_CROP], "protocol": "nyu"})
-    return f"{crop} (at 480 x 640, scaled to the image), predictions clipped to [0.001, 10] m, flip TTA, per-image mean"
+    return f"{crop} (at 480 x 640, scaled to the image), predictions clipped to [{clip_min:g}, 10] m, flip TTA, per-image mean"
 
 
 def _steps_multiple(steps: int, every: int) -> tuple[int, int]:
@@ -361,7 +361,8 @@ def _check_final_checkpoint(path: Path, global_step: int) -> None:
 # ======================================================================================
 # evaluation sets
 # ======================================================================================
-def _synthetic_evaluator(dataset: Any, device: str, batch_size: int = 16) -> Callable[[str], dict]:
+def _synthetic_evaluator(dataset: Any, device: str, batch_size: int = 16,
+                         clip_min: float | None = None) -> Callable[[str], dict]:
     def run(ckpt: str) -> dict:
         from grmc_plugin.finetuning import load_depth_model
         from grmc_plugin.runtime import resolve_device as _device
@@ -369,7 +370,7 @@ def _synthetic_evaluator(dataset: Any, device: str, batch_size: int = 16) -> Cal
 
         model = load_depth_model(ckpt)
         result = evaluate(model, dataset, protocol="nyu", flip_tta=True, crop=SCORING_CROP, batch_size=batch_size,
-                          device=_device(device))
+                          device=_device(device), clip_min=clip_min)
         result["model"] = ckpt
         result["data"] = repr(dataset)
         return result
@@ -377,11 +378,11 @@ def _synthetic_evaluator(dataset: Any, device: str, batch_size: int = 16) -> Cal
     return run
 
 
-def _file_evaluator(path: str, device: str) -> Callable[[str], dict]:
+def _file_evaluator(path: str, device: str, clip_min: float | None = None) -> Callable[[str], dict]:
     def run(ckpt: str) -> dict:
         from grmc_plugin.finetuning import evaluate_checkpoint
 
-        return evaluate_checkpoint(ckpt, path, device=device, progress=False)
+        return evaluate_checkpoint(ckpt, path, device=device, progress=False, clip_min=clip_min)
 
     return run
 

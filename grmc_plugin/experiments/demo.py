@@ -22,7 +22,6 @@ import numpy as np
 
 from grmc_plugin.errors import ConfigError
 from grmc_plugin.experiments.cells import (
-    scoring_text,
     _advance,
     _all_metrics,
     _Cells,
@@ -40,13 +39,44 @@ from grmc_plugin.experiments.cells import (
     materialize_unlabeled,
     paired_pretrain_seed,
 )
-from grmc_plugin.experiments.efficiency import _fmt, _pct, label_efficiency
+from grmc_plugin.experiments.efficiency import label_efficiency
 from grmc_plugin.experiments.stats import paired_difference
-from grmc_plugin.experiments.paper import ROW_METRICS, VALIDATION_SPLIT
+from grmc_plugin.experiments.paper import VALIDATION_SPLIT
+from grmc_plugin.experiments.tables import _demo_notes, demo_markdown, demo_table
 from grmc_plugin.io import atomic_write_json
 from grmc_plugin.registry import get_method
 
-__all__ = ["DemoSettings", "run_demo", "demo_table", "demo_verdict"]
+__all__ = ["DemoSettings", "run_demo", "demo_markdown", "demo_table", "demo_verdict"]
+
+
+#: ``--tiny``: a seconds-long smoke run (its numbers mean nothing); explicit values win (``resolved``)
+_TINY: dict[str, Any] = dict(
+    input_size=(32, 32), unlabeled_images=8, pretrain_steps=2, pretrain_batch_size=4, queue_size=8, bn_splits=2,
+    probe_every=1, train_images=20, labels=(2, 4), finetune_steps=2, finetune_batch_size=2, val_every=1,
+    val_images=4, seeds=(0, 1), pretrain_seeds=(0,), test_images=4)
+#: counts that must be >= 1 (checked before the modulo checks that would divide by them)
+_POSITIVE_INTS = ("unlabeled_images", "pretrain_steps", "pretrain_batch_size", "queue_size", "bn_splits",
+                  "probe_every", "train_images", "finetune_steps", "finetune_batch_size", "val_every", "val_images",
+                  "test_images")
+_MAX_SEED = 2**32 - 1
+
+
+def _same(value: Any, default: Any) -> bool:
+    """Whether a field still holds its default (lists and tuples compare by their items)."""
+    return tuple(value) == tuple(default) if isinstance(value, (list, tuple)) else value == default
+
+
+def _check_int(name: str, value: Any, low: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        raise ConfigError(f"{name} must be an integer >= {low}, got {value!r}")
+
+
+def _int_tuple(name: str, values: Any) -> tuple[int, ...]:
+    """``values`` as a tuple of ints; a string, a float or a non-sequence is a one-line error, not a traceback."""
+    if isinstance(values, (str, bytes)) or not isinstance(values, Sequence) or any(
+            isinstance(v, bool) or not isinstance(v, (int, np.integer)) for v in values):
+        raise ConfigError(f"{name} must be a list of integers, got {values!r}")
+    return tuple(int(v) for v in values)
 
 
 @dataclass
@@ -127,22 +157,34 @@ class DemoSettings:
     tiny: bool = False
 
     def resolved(self) -> "DemoSettings":
+        """The settings to run: ``tiny``'s preset filled in, integer sequences as tuples, validated.
+
+        A field the caller set to a value other than its default wins over the
+        ``tiny`` preset (``--tiny --labels 0`` is refused, not silently run with
+        the preset's labels); a field left at its default takes the preset's value.
+        """
         values = dataclasses.asdict(self)
         if self.tiny:
-            values.update(input_size=(32, 32), unlabeled_images=8, pretrain_steps=2, pretrain_batch_size=4,
-                          queue_size=8, bn_splits=2, probe_every=1, train_images=20, labels=(2, 4),
-                          finetune_steps=2, finetune_batch_size=2, val_every=1, val_images=4,
-                          seeds=tuple(self.seeds[:2]) if len(self.seeds) >= 2 else tuple(self.seeds),
-                          pretrain_seeds=tuple(self.pretrain_seeds[:1]), test_images=4)
-        values["input_size"] = tuple(int(v) for v in values["input_size"])
-        values["labels"] = tuple(sorted(int(v) for v in values["labels"]))
-        values["seeds"] = tuple(int(v) for v in values["seeds"])
-        values["pretrain_seeds"] = tuple(int(v) for v in values["pretrain_seeds"])
+            defaults = DemoSettings()
+            values.update({k: v for k, v in _TINY.items() if _same(values[k], getattr(defaults, k))})
+        for key in ("input_size", "labels", "seeds", "pretrain_seeds"):
+            values[key] = _int_tuple(key, values[key])
+        values["labels"] = tuple(sorted(values["labels"]))
         out = DemoSettings(**values)
         out.validate()
         return out
 
     def validate(self) -> None:
+        """A one-line :class:`ConfigError` for the first bad value, before anything is rendered or trained."""
+        for name in _POSITIVE_INTS:
+            _check_int(name, getattr(self, name), 1)
+        _check_int("num_workers", self.num_workers, 0)
+        if len(self.input_size) != 2 or min(self.input_size) < 16:
+            raise ConfigError(f"input_size must be H W with H, W >= 16, got {list(self.input_size)}")
+        import timm
+
+        if not isinstance(self.arch, str) or not timm.is_model(self.arch):
+            raise ConfigError(f"arch {self.arch!r} is not a timm model name")
         if self.eval_split not in ("test", "validation"):
             raise ConfigError(f"eval_split must be 'test' or 'validation', got {self.eval_split!r}")
         if not self.labels or self.labels[0] < 1 or self.labels[-1] > self.train_images:
@@ -150,8 +192,9 @@ class DemoSettings:
                               f"got {list(self.labels)}")
         for name in ("seeds", "pretrain_seeds"):
             seeds = getattr(self, name)
-            if not seeds or len(set(seeds)) != len(seeds):
-                raise ConfigError(f"{name} must be distinct, got {list(seeds)}")
+            # the upper bound is numpy's, which Lightning's seed_everything enforces with a traceback
+            if not seeds or len(set(seeds)) != len(seeds) or not all(0 <= v <= _MAX_SEED for v in seeds):
+                raise ConfigError(f"{name} must be distinct integers in [0, {_MAX_SEED}], got {list(seeds)}")
         if self.keep_checkpoints not in ("all", "figures"):
             raise ConfigError(f"keep_checkpoints must be 'all' or 'figures', got {self.keep_checkpoints!r}")
         if self.queue_size % self.pretrain_batch_size:
@@ -223,15 +266,16 @@ def run_demo(settings: DemoSettings | None = None) -> dict[str, Any]:
 
     timing = _demo_timing(s, cells, out, report, started, load_start)
     verdict = demo_verdict(results, s)
-    table = demo_table(results, s)
+    table, markdown = demo_table(results, s), demo_markdown(results, s)
     notes = _demo_notes(s, timing, verdict, eval_name)
-    index = _write_demo_index(report, s, table, figures, notes)
+    index = _write_demo_index(report, markdown, figures, notes)
     _write_csv(report / "results.csv", results,
                ("protocol", "method", "labels", "fraction", "seed", "pretrain_seed", *_all_metrics(), "run_dir"))
     atomic_write_json(report / "results.json", {"settings": _jsonable(dataclasses.asdict(s)),
                                                 "results": results, "verdict": verdict, "timing": timing})
-    return {"table": table, "verdict": verdict, "timing": timing, "results": results, "figures": figures,
-            "index": str(index), "report_dir": str(report), "trained": cells.trained, "skipped": cells.skipped}
+    return {"table": table, "markdown": markdown, "verdict": verdict, "timing": timing, "results": results,
+            "figures": figures, "index": str(index), "report_dir": str(report), "trained": cells.trained,
+            "skipped": cells.skipped}
 
 
 def _demo_eval_set(s: DemoSettings) -> tuple[Any, str]:
@@ -371,22 +415,6 @@ def _demo_compute_seconds(out: Path) -> float:
 # ======================================================================================
 # the report
 # ======================================================================================
-def demo_table(results: Sequence[Mapping[str, Any]], s: DemoSettings) -> str:
-    """The demo's Markdown table: one row per (protocol, init, label budget), mean ± std over seeds."""
-    lines = ["| protocol | init | labels | seeds | d1 ↑ | d2 ↑ | d3 ↑ | rel ↓ | rms ↓ | log10 ↓ |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
-    for protocol in s.protocols:
-        for labels in s.labels:
-            for method in dict.fromkeys((*s.curve_methods, *s.smallest_only_methods)):
-                group = [r for r in results if r["method"] == method and r["labels"] == labels
-                         and r.get("protocol", "finetune") == protocol]
-                if not group:
-                    continue
-                lines.append(f"| {protocol} | {method} | {labels} ({_pct(labels / s.train_images)}) | {len(group)} | "
-                             + " | ".join(_fmt([r[m] for r in group]) for m in ROW_METRICS) + " |")
-    return "\n".join(lines)
-
-
 #: the comparisons the demo decides, method first
 COMPARISONS = (("grmc", "random"), ("grmc", "moco"), ("moco", "random"))
 
@@ -444,66 +472,11 @@ def _demo_efficiency(results: Sequence[Mapping[str, Any]], s: DemoSettings,
     return eff.describe("random", "grmc", unit=lambda n: f"{n:.0f} labels")
 
 
-def _demo_notes(s: DemoSettings, timing: Mapping[str, Any], verdict: Mapping[str, Any], eval_name: str) -> str:
-    lines = [
-        "Synthetic indoor scenes (`grmc_plugin.data.synthetic`), not NYU Depth v2: the numbers are not comparable "
-        "with the paper's.",
-        "",
-        "## Verdict",
-        "",
-        verdict["text"],
-        "",
-        "## Settings",
-        "",
-        f"- encoder `{s.arch}`, head `{s.head}`, input {s.input_size[0]}x{s.input_size[1]}",
-        f"- pretraining ({', '.join(s.pretrain_methods)}; identical MoCo settings): {s.unlabeled_images} unlabeled "
-        f"images, {s.pretrain_steps} steps, batch {s.pretrain_batch_size}, queue {s.queue_size}, key momentum "
-        f"{s.key_momentum}, SGD lr {s.pretrain_lr} ({s.pretrain_lr_schedule}), shuffle-BN as {s.bn_splits} groups, "
-        f"projection head {'with' if s.proj_batch_norm else 'without'} BatchNorm; "
-        f"pretraining seeds {', '.join(map(str, s.pretrain_seeds))}; online depth probe every {s.probe_every} steps "
-        "on the synthetic validation scenes",
-        f"- fine-tuning (every init alike): labels {', '.join(map(str, s.labels))} of {s.train_images} training "
-        f"scenes (the same labeled subset for every init of a seed), {s.finetune_steps} steps, batch "
-        f"{s.finetune_batch_size}, Adam lr {s.finetune_lr:g}; seeds {', '.join(map(str, s.seeds))}; "
-        f"validation d1 every {s.val_every} steps on {s.val_images} validation scenes"
-        + ("; the frozen readout trains the head alone with the same settings" if s.frozen_readout else ""),
-        f"- evaluation: {eval_name}, {s.test_images} images, {scoring_text()}",
-        "",
-        *_timing_lines(timing),
-        "",
-        "The defaults were chosen on the synthetic validation scenes (`grmc demo --validation`, the probe and "
-        "the fine-tuning validation curves), never on the test split.",
-    ]
-    return "\n".join(lines)
-
-
-def _timing_lines(timing: Mapping[str, Any]) -> list[str]:
-    load = timing.get("load_avg_start"), timing.get("load_avg_end")
-    resumed = timing["skipped_runs"] > 0
-    lines = [
-        "## Timing",
-        "",
-        f"- wall time of this invocation: {timing['wall_s']:.0f} s ({timing['wall_s'] / 60:.1f} min)"
-        + (" -- resumed: finished runs were skipped" if resumed else ""),
-        f"- load average (1, 5, 15 min) at start {load[0]}, at end {load[1]}; {timing['cpu_count']} CPUs, "
-        f"{timing['torch_threads']} torch threads",
-        f"- pretraining and fine-tuning runs, summed: {timing['compute_s_of_all_runs']:.0f} s (evaluation, "
-        "rendering and figures excluded)",
-    ]
-    full = timing.get("full_run")
-    if resumed and full:
-        lines.append(f"- the invocation that ran every cell took {full['wall_s']:.0f} s "
-                     f"({full['wall_s'] / 60:.1f} min), load average {full['load_avg_start']} -> "
-                     f"{full['load_avg_end']}")
-    return lines
-
-
-def _write_demo_index(report: Path, s: DemoSettings, table: str, figures: Mapping[str, Path], notes: str) -> Path:
+def _write_demo_index(report: Path, markdown: str, figures: Mapping[str, Path], notes: str) -> Path:
     from grmc_plugin.report import write_report_index
 
-    tables = "## Results (mean ± sample std over fine-tuning seeds)\n\n" + table
     return write_report_index(report, title="grmc demo: gradient-field MoCo vs MoCo vs random initialisation",
-                              tables_markdown=tables, figures=figures, notes=notes)
+                              tables_markdown=markdown, figures=figures, notes=notes)
 
 
 def _latest_metrics(run_dir: Path) -> Path | None:

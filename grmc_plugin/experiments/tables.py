@@ -1,8 +1,9 @@
-"""``results.md`` of ``grmc benchmark``: the paper's Tables I-III laid out with a run's numbers.
+"""The Markdown of the reports: ``results.md`` of ``grmc benchmark`` (the paper's Tables I-III) and ``grmc demo``'s.
 
 Each table cell is the mean ± sample std over seeds; the paper's own numbers
 are shown next to them only when the data is NYU Depth v2 (and the encoder is
-the paper's).
+the paper's). Every table is followed by the line saying how it was scored
+(crop and prediction clip), so a table copied out of the file keeps it.
 """
 
 from __future__ import annotations
@@ -28,8 +29,9 @@ from grmc_plugin.experiments.paper import (
 
 if TYPE_CHECKING:
     from grmc_plugin.experiments.benchmark import BenchmarkSettings
+    from grmc_plugin.experiments.demo import DemoSettings
 
-__all__ = ["benchmark_markdown"]
+__all__ = ["benchmark_markdown", "demo_markdown", "demo_table"]
 
 Rows = Sequence[Mapping[str, Any]]
 
@@ -80,10 +82,27 @@ def _header_lines(s: BenchmarkSettings, eval_desc: Mapping[str, str]) -> list[st
         + (f", online depth probe every {s.probe_every} steps" if s.probe_every else "") + ".",
         f"Fine-tuning: Adam lr {s.finetune_lr:g}, batch {s.finetune_batch_size}, " +
         (f"{s.finetune_steps} steps" if s.finetune_steps else f"{s.finetune_epochs} epochs") + ".",
-        f"Test set: {eval_desc.get('test', '-')}; scored: {scoring_text()}.",
+        "Protocol: " + ("the paper's (RGB query in [0, 1], lr x0.1 every 30 epochs, DenseDepth loss without its "
+                        "gradient term, predictions clipped at 0.1 m), for every method alike."
+                        if s.protocol == "paper" else "ours (README, \"The paper's protocol\", lists where it differs)."),
+        f"Test set: {eval_desc.get('test', '-')}.",
         "",
     ]
     return lines
+
+
+def _scored_line(zero_shot: str | None = None, clip_min: float = 1e-3) -> str:
+    """How the table above was scored: the NYU-protocol crop and clip, or Make3D's C1 protocol for its column."""
+    if zero_shot == "make3d":
+        from grmc_plugin.data.make3d import MAKE3D_MAX_DEPTH
+        from grmc_plugin.metrics import crop_description
+
+        # what _file_evaluator -> evaluate_checkpoint does on a Make3D folder with its defaults
+        text = (f"{crop_description({'protocol': 'make3d'})} (gt < {MAKE3D_MAX_DEPTH:g} m), predictions clipped to "
+                f"[{clip_min:g}, {MAKE3D_MAX_DEPTH:g}] m, flip TTA, per-image mean")
+    else:
+        text = scoring_text(clip_min)
+    return f"Scored: {text}."
 
 
 def _table1_lines(rows: Rows, s: BenchmarkSettings) -> list[str]:
@@ -112,7 +131,7 @@ def _table1_lines(rows: Rows, s: BenchmarkSettings) -> list[str]:
             paper = PAPER_TABLE1.get((head, method))
             if s.on_nyu and paper and arch == DEFAULT_ARCH.get(head):
                 lines.append("| | | *paper* | " + " | ".join(f"*{paper[m]:.3f}*" for m in ROW_METRICS) + " |")
-    lines.append("")
+    lines += ["", _scored_line(clip_min=s.clip_min), ""]
     return lines
 
 
@@ -135,12 +154,14 @@ def _table2_lines(rows: Rows, s: BenchmarkSettings) -> list[str]:
             if s.on_nyu and paper and arch == DEFAULT_ARCH["densedepth"]:
                 lines.append(f"| *paper* {method} | {metric} | " + " | ".join(
                     f"*{paper[f][metric]:.3f}*" if f in paper else "" for f in fractions) + " |")
+    lines += ["", _scored_line(clip_min=s.clip_min)]
     if s.smoke:
         return lines + ["", "Smoke run (`--quick`): a few steps on tiny images; the numbers mean nothing, so no "
                         "comparison, verdict or label-efficiency factor is given.", ""]
     diffs = _table2_differences(t2, methods, fractions)
     lines += ["", "Paired differences in d1 (same fine-tuning seed, labels and steps), mean and 95 % t interval "
-              "over seeds:", "", "| comparison " + header, "|---|" + "---|" * len(fractions), *diffs["lines"], ""]
+              "over seeds:", "", "| comparison " + header, "|---|" + "---|" * len(fractions), *diffs["lines"], "",
+              _scored_line(clip_min=s.clip_min), ""]
     lines += [f"Verdict at the smallest budget: {diffs['verdict']}"]
     eff = _table2_efficiency(t2, fractions) if diffs["grmc_better"] else (
         "not given: grmc is not significantly better than random at the smallest budget")
@@ -202,7 +223,7 @@ def _table3_lines(rows: Rows, s: BenchmarkSettings, eval_desc: Mapping[str, str]
         if s.on_nyu and zero_shot == "make3d" and paper and arch == DEFAULT_ARCH["densedepth"]:
             lines.append("| | *paper* | " + " | ".join(
                 f"*{paper[m]:.3f}*" if m != "rms" else f"*{paper[m]:.2f}*" for m in ZERO_SHOT_METRICS) + " |")
-    lines.append("")
+    lines += ["", _scored_line(zero_shot, s.clip_min), ""]
     return lines
 
 
@@ -243,3 +264,84 @@ def _table2_efficiency(t2: Rows, fractions: Sequence[float]) -> str:
         return "not computed (random and grmc both need a result at the smallest fraction)"
     eff = label_efficiency(base, ours[at], at)
     return f"{eff.text}: {eff.describe()}"
+
+
+# ======================================================================================
+# grmc demo
+# ======================================================================================
+def demo_table(results: Rows, s: DemoSettings) -> str:
+    """The demo's Markdown table: one row per (protocol, init, label budget), mean ± std over seeds."""
+    lines = ["| protocol | init | labels | seeds | d1 ↑ | d2 ↑ | d3 ↑ | rel ↓ | rms ↓ | log10 ↓ |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for protocol in s.protocols:
+        for labels in s.labels:
+            for method in dict.fromkeys((*s.curve_methods, *s.smallest_only_methods)):
+                group = [r for r in results if r["method"] == method and r["labels"] == labels
+                         and r.get("protocol", "finetune") == protocol]
+                if not group:
+                    continue
+                lines.append(f"| {protocol} | {method} | {labels} ({_pct(labels / s.train_images)}) | {len(group)} | "
+                             + " | ".join(_fmt([r[m] for r in group]) for m in ROW_METRICS) + " |")
+    return "\n".join(lines)
+
+
+def demo_markdown(results: Rows, s: DemoSettings) -> str:
+    """The results section of the demo's report: the table and, under it, how it was scored (crop and clip)."""
+    # the demo scores every split with the synthetic evaluator, i.e. with scoring_text()'s crop and clip
+    return ("## Results (mean ± sample std over fine-tuning seeds)\n\n" + demo_table(results, s)
+            + f"\n\n{_scored_line()}\n")
+
+
+def _demo_notes(s: DemoSettings, timing: Mapping[str, Any], verdict: Mapping[str, Any], eval_name: str) -> str:
+    """The text above the demo's table: data, verdict, settings and timing."""
+    lines = [
+        "Synthetic indoor scenes (`grmc_plugin.data.synthetic`), not NYU Depth v2: the numbers are not comparable "
+        "with the paper's.",
+        "",
+        "## Verdict",
+        "",
+        verdict["text"],
+        "",
+        "## Settings",
+        "",
+        f"- encoder `{s.arch}`, head `{s.head}`, input {s.input_size[0]}x{s.input_size[1]}",
+        f"- pretraining ({', '.join(s.pretrain_methods)}; identical MoCo settings): {s.unlabeled_images} unlabeled "
+        f"images, {s.pretrain_steps} steps, batch {s.pretrain_batch_size}, queue {s.queue_size}, key momentum "
+        f"{s.key_momentum}, SGD lr {s.pretrain_lr} ({s.pretrain_lr_schedule}), shuffle-BN as {s.bn_splits} groups, "
+        f"projection head {'with' if s.proj_batch_norm else 'without'} BatchNorm; "
+        f"pretraining seeds {', '.join(map(str, s.pretrain_seeds))}; online depth probe every {s.probe_every} steps "
+        "on the synthetic validation scenes",
+        f"- fine-tuning (every init alike): labels {', '.join(map(str, s.labels))} of {s.train_images} training "
+        f"scenes (the same labeled subset for every init of a seed), {s.finetune_steps} steps, batch "
+        f"{s.finetune_batch_size}, Adam lr {s.finetune_lr:g}; seeds {', '.join(map(str, s.seeds))}; "
+        f"validation d1 every {s.val_every} steps on {s.val_images} validation scenes"
+        + ("; the frozen readout trains the head alone with the same settings" if s.frozen_readout else ""),
+        f"- evaluation: {eval_name}, {s.test_images} images (how they were scored: under the table)",
+        "",
+        *_timing_lines(timing),
+        "",
+        "The defaults were chosen on the synthetic validation scenes (`grmc demo --validation`, the probe and "
+        "the fine-tuning validation curves), never on the test split.",
+    ]
+    return "\n".join(lines)
+
+
+def _timing_lines(timing: Mapping[str, Any]) -> list[str]:
+    load = timing.get("load_avg_start"), timing.get("load_avg_end")
+    resumed = timing["skipped_runs"] > 0
+    lines = [
+        "## Timing",
+        "",
+        f"- wall time of this invocation: {timing['wall_s']:.0f} s ({timing['wall_s'] / 60:.1f} min)"
+        + (" -- resumed: finished runs were skipped" if resumed else ""),
+        f"- load average (1, 5, 15 min) at start {load[0]}, at end {load[1]}; {timing['cpu_count']} CPUs, "
+        f"{timing['torch_threads']} torch threads",
+        f"- pretraining and fine-tuning runs, summed: {timing['compute_s_of_all_runs']:.0f} s (evaluation, "
+        "rendering and figures excluded)",
+    ]
+    full = timing.get("full_run")
+    if resumed and full:
+        lines.append(f"- the invocation that ran every cell took {full['wall_s']:.0f} s "
+                     f"({full['wall_s'] / 60:.1f} min), load average {full['load_avg_start']} -> "
+                     f"{full['load_avg_end']}")
+    return lines
