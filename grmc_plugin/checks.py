@@ -31,6 +31,8 @@ def _integral(v: Any) -> bool:
 def check_size(value: Any, name: str, *, minimum: int = 1, maximum: int | None = None,
                allow_int: bool = False) -> tuple[int, int]:
     """``(H, W)`` from a pair of integers (or one integer for a square, with ``allow_int``), within bounds."""
+    if hasattr(value, "tolist") and not isinstance(value, (list, tuple)):
+        value = value.tolist()  # a numpy array or tensor of two sizes (or one, for a square)
     if allow_int and _integral(value):
         value = (value, value)
     if isinstance(value, (str, bytes)) or not isinstance(value, Sequence) or len(value) != 2 or not all(

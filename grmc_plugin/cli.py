@@ -57,6 +57,9 @@ def _config_sections(args: argparse.Namespace) -> tuple[dict[str, Any], dict, di
     raw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in raw.items()}
     for section in ("model", "data", "trainer"):
         raw[section] = dict(raw.get(section) or {})
+    if _CLI_IMPORTS:  # recorded in config.yaml with the config's own imports: the run needs them
+        own = raw.get("imports") or []
+        raw["imports"] = list(dict.fromkeys([*(own if isinstance(own, list) else [own]), *_CLI_IMPORTS]))
     return raw, raw["model"], raw["data"], raw["trainer"]
 
 
@@ -99,12 +102,19 @@ def _per_device_batch(args: argparse.Namespace, raw: dict[str, Any]) -> int:
     return total // world
 
 
+def _printed(cfg: Any, args: argparse.Namespace) -> bool:
+    """``--print-config``: the resolved config, every default included, instead of a run."""
+    if args.print_config:
+        import yaml
+
+        print(yaml.safe_dump(cfg.to_dict(), sort_keys=False), end="")
+    return bool(args.print_config)
+
+
 def cmd_pretrain(args: argparse.Namespace) -> int:
-    import yaml
 
     cfg = resolve_pretrain_config(args)
-    if args.print_config:
-        print(yaml.safe_dump(cfg.to_dict(), sort_keys=False), end="")
+    if _printed(cfg, args):
         return 0
     from grmc_plugin.training import pretrain
 
@@ -224,11 +234,9 @@ def resolve_finetune_config(args: argparse.Namespace):
 
 
 def cmd_finetune(args: argparse.Namespace) -> int:
-    import yaml
 
     cfg = resolve_finetune_config(args)
-    if args.print_config:
-        print(yaml.safe_dump(cfg.to_dict(), sort_keys=False), end="")
+    if _printed(cfg, args):
         return 0
     from grmc_plugin.finetuning import finetune
 
@@ -267,7 +275,7 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from grmc_plugin.finetuning import check_flag_paths, evaluate_checkpoint, write_metrics
-    from grmc_plugin.metrics import MAKE3D_TABLE_ROW, PAPER_TABLE_ROW, format_table_row
+    from grmc_plugin.metrics import MAKE3D_TABLE_ROW, PAPER_TABLE_ROW, format_table_row, scoring_note
 
     check_flag_paths(args.model, args.out, args.data)
     result = evaluate_checkpoint(
@@ -284,14 +292,6 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     paths = write_metrics(result, out)
     print(f"{result['num_scored']} of {result['num_images']} images scored; metrics written to {paths['json']} and {paths['csv']}")
     return 0
-
-
-def scoring_note(result: dict[str, Any]) -> str:
-    """How a table was scored, printed under it: the crop and the prediction clip."""
-    from grmc_plugin.metrics import crop_description
-
-    lo, hi = result["clip"]
-    return f"scored: {crop_description(result)}; predictions clipped to [{lo:g}, {hi:g}] m"
 
 
 def _add_predict(sub: argparse._SubParsersAction) -> None:
@@ -519,11 +519,15 @@ def _add_import_option(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--import", dest="plugins", action="append", default=[], metavar="MODULE", help=_IMPORT_HELP)
 
 
+_CLI_IMPORTS: list[str] = []  # this command's --import modules
+
+
 def _import_plugins(argv: Sequence[str]) -> None:
     """Import every ``--import MODULE`` before parsing: the parsers and configs look names up."""
     from grmc_plugin.registry import import_plugins
 
-    modules: list[str] = []
+    modules: list[str] = _CLI_IMPORTS
+    modules.clear()  # main() may run several commands in one process
     it = iter(argv)
     for arg in it:
         if arg == "--import":

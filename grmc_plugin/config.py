@@ -28,7 +28,7 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import yaml
 
@@ -326,14 +326,13 @@ def parse_override(text: str) -> tuple[str, str, Any]:
 
 
 def read_imports(raw: Mapping[str, Any], source: str) -> list[str]:
-    """Import a config's ``imports:`` modules; returns every plug-in module this process imported.
+    """Import a config's ``imports:`` modules; returns them (``grmc`` adds its ``--import`` ones first).
 
     They are imported before any method, head, loss or data-format name is
-    looked up (their decorators register those names), and the list, which
-    includes ``--import`` modules, is written back into ``config.yaml`` so a run
-    directory names the code it needs.
+    looked up (their decorators register those names) and written back into
+    ``config.yaml``, so a run directory names the code it needs.
     """
-    from grmc_plugin.registry import import_plugins, imported_plugins
+    from grmc_plugin.registry import import_plugins
 
     value = raw.get("imports") or []
     if isinstance(value, str):
@@ -341,8 +340,21 @@ def read_imports(raw: Mapping[str, Any], source: str) -> list[str]:
     if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) and v.strip() for v in value):
         raise ConfigError(f"{source}: imports must be a list of module names (e.g. [my_package.my_method]), "
                           f"got {value!r}")
-    import_plugins([v.strip() for v in value])
-    return imported_plugins()
+    modules = list(dict.fromkeys(v.strip() for v in value))
+    for name in modules:
+        try:
+            import_plugins([name])
+        except ConfigError as err:
+            raise ConfigError(f"{source}: imports: {name}: {str(err).split(': ', 1)[1]}") from None
+    return modules
+
+
+def _top_level(raw: Mapping[str, Any], sections: Sequence[str], source: str) -> list[str]:
+    """Check the top-level keys, then import the config's ``imports:`` (before any name is looked up)."""
+    unknown = sorted(set(raw) - set(sections))
+    if unknown:
+        raise ConfigError(f"{source}: unknown top-level key(s) {unknown}; valid keys: {', '.join(sections)}")
+    return read_imports(raw, source)
 
 
 @dataclass
@@ -358,13 +370,10 @@ class PretrainConfig:
 
     @classmethod
     def from_dict(cls, raw: Mapping[str, Any], source: str = "config") -> "PretrainConfig":
-        unknown = sorted(set(raw) - set(cls.SECTIONS))
-        if unknown:
-            raise ConfigError(f"{source}: unknown top-level key(s) {unknown}; valid keys: {', '.join(cls.SECTIONS)}")
+        imports = _top_level(raw, cls.SECTIONS, source)
         from grmc_plugin.methods.base import method_arguments
         from grmc_plugin.registry import get_method, list_methods
 
-        imports = read_imports(raw, source)
         method = raw.get("method", "grmc")
         try:
             method_cls = get_method(method)
@@ -552,12 +561,9 @@ class FinetuneConfig:
     def from_dict(cls, raw: Mapping[str, Any], source: str = "config") -> "FinetuneConfig":
         import inspect
 
-        unknown = sorted(set(raw) - set(cls.SECTIONS))
-        if unknown:
-            raise ConfigError(f"{source}: unknown top-level key(s) {unknown}; valid keys: {', '.join(cls.SECTIONS)}")
+        imports = _top_level(raw, cls.SECTIONS, source)
         from grmc_plugin.depth import DepthModel
 
-        imports = read_imports(raw, source)
         model = dict(raw.get("model") or {})
         valid = [n for n in inspect.signature(DepthModel.__init__).parameters if n != "self"]
         bad = sorted(set(model) - set(valid))

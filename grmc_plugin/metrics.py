@@ -434,6 +434,12 @@ def evaluate(
     )
 
 
+def scoring_note(result: Mapping[str, Any]) -> str:
+    """How an evaluation was scored, printed under its table: the crop and the prediction clip."""
+    lo, hi = result["clip"]
+    return f"scored: {crop_description(result)}; predictions clipped to [{lo:g}, {hi:g}] m"
+
+
 def crop_description(result: Mapping[str, Any]) -> str:
     """``"densedepth crop [20:460, 24:616]"`` for an ``evaluate`` result (rows / cols at 480 x 640).
 

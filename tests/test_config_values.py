@@ -41,7 +41,7 @@ UPPER = {
     "lr_step_gamma": "2",  # PretrainMethod: in (0, 1]
     "key_momentum": "1.5",  # MoCoBase: in [0, 1]
     "bn_splits": "8",  # MoCoBase: must divide batch_size (4 in SMALL)
-    "hflip_prob": "2",  # transforms._check_prob: a probability
+    "hflip_prob": "2",  # checks.check_prob: a probability
     "cj_prob": "2",
     "random_gray_scale": "2",
     "gaussian_blur": "2",
@@ -58,7 +58,7 @@ UPPER = {
     "hflip_p": "2",  # FinetuneDataConfig: probabilities in [0, 1]
     "channel_swap_p": "2",
     "num_labels": str(SYNTHETIC_IMAGES + 1),  # labeled_subset: at most the training set (8 synthetic scenes here)
-    # Lightning's seed_everything: numpy's range [0, 2**32 - 1]. (*) Until TrainerConfig.validate checks it
+    # Lightning's seed_everything: numpy's range [0, 2**32 - 1], checked by TrainerConfig.validate
     # (config.py patch of this change's report) it is a ValueError traceback once the run starts.
     "seed": str(2**32),
 }
@@ -248,7 +248,7 @@ QUICK = ["benchmark", "--quick", "--no-progress", "--out", "{tmp}/bench"]
 DEMO = ["demo", "--no-progress", "--out", "{tmp}/demo"]
 # (id, argv, what the one line must name): the flag, or the name the flag's value has where it is checked
 # (evaluate / predict check function arguments: max_depth; the demo checks DemoSettings fields: labels).
-# Marked (*): fails until the patches of this change's report are applied (cli.py, finetuning.py, benchmark.py).
+# Marked (*): these used to be tracebacks or to start a run (see CHANGELOG, Fixed).
 BAD_FLAGS = [
     ("evaluate-model-missing", [*EVAL, "--model", "{missing}"], "--model"),  # (*) cli.py
     ("evaluate-data-missing", [*EVAL, "--data", "{missing}"], "--data"),  # (*) cli.py
@@ -281,7 +281,7 @@ BAD_FLAGS = [
     ("benchmark-imagenet-weights-missing", [*QUICK, "--imagenet-weights", "{missing}"], "--imagenet-weights"),
     ("benchmark-jobs-negative", [*QUICK, "--jobs", "-1"], "--jobs"),
     ("benchmark-threads-0", [*QUICK, "--threads", "0"], "--threads"),
-    # (*) benchmark.py BenchmarkSettings.validate: today these start the grid (or blame --queue-size)
+    # (*) benchmark.py BenchmarkSettings.validate: these used to start the grid (or blame --queue-size)
     ("benchmark-pretrain-batch-size-0", [*QUICK, "--pretrain-batch-size", "0"], "--pretrain-batch-size"),
     ("benchmark-batch-size-alias-negative", [*QUICK, "--batch-size", "-3"], "--pretrain-batch-size"),
     ("benchmark-finetune-batch-size-0", [*QUICK, "--finetune-batch-size", "0"], "--finetune-batch-size"),
@@ -358,8 +358,7 @@ def test_benchmark_pretrain_batch_size_sets_the_pretraining_batch_only(flag, tmp
 
 
 def test_benchmark_negative_pretrain_batch_size_blames_that_flag(tmp_path, capsys, monkeypatch):
-    # Needs the BenchmarkSettings.validate patch of this change's report: today the queue check blames
-    # --queue-size ("must be a multiple of the pretraining batch (-3)").
+    # The queue check used to blame --queue-size ("must be a multiple of the pretraining batch (-3)").
     import grmc_plugin.experiments.benchmark as benchmark
 
     monkeypatch.setattr(benchmark, "_plan", _started)

@@ -182,13 +182,30 @@ def test_benchmark_protocol_paper_switches_every_method_and_the_scoring(tmp_path
         assert changed == {"input_standardize": False, "lr_schedule": "step", "lr_step_epochs": 30,
                            "lr_step_gamma": 0.1}, method
         PretrainConfig.from_dict(cfg)  # every method takes them (checked, not built)
+    # Exemplar's epochs are over its 8000 seed images: 30 epochs of NYU's 50,688 images are 190 of them
+    exemplar = _pretrain_config(paper, "exemplar", "resnet18", 0, Path("r"), "data", 50688)["model"]
+    assert exemplar["num_exemplars"] == 8000 and exemplar["lr_step_epochs"] == 190
+    assert _pretrain_config(paper, "grmc", "resnet18", 0, Path("r"), "data", 50688)["model"]["lr_step_epochs"] == 30
     dd = _finetune_config(paper, "random", "resnet18", "densedepth", 0, Path("f"), 0.1, 20)
     fcrn = _finetune_config(paper, "random", "resnet18", "fcrn", 0, Path("f"), 0.1, 20)
     assert dd["model"]["loss"] == "densedepth_no_grad" and "loss" not in fcrn["model"]
     FinetuneConfig.from_dict(dd)
     assert "loss" not in _finetune_config(ours, "random", "resnet18", "densedepth", 0, Path("f"), 0.1, 20)["model"]
-    # the evaluators clip at 0.1 m, and every table says so
+    # the evaluators clip at 0.1 m (the Make3D one too), and every table says so
     evals = _evaluation_sets(paper)
+    assert [fn.clip_min for fn in evals.evaluators.values()] == [0.1, 0.1]
+    make3d = tmp_path / "make3d"
+    (make3d / "Test134").mkdir(parents=True)
+    (make3d / "Gridlaserdata").mkdir()
+    from dataclasses import replace
+
+    assert _evaluation_sets(replace(paper, make3d=str(make3d))).evaluators["make3d"].clip_min == 0.1
+    # a stored evaluation scored at another clip is scored again, not reused under the new label
+    from grmc_plugin.experiments.cells import _same_scoring
+
+    test = evals.evaluators["test"]
+    assert _same_scoring({"clip": [0.1, 10.0]}, test) and not _same_scoring({"clip": [0.001, 10.0]}, test)
+    assert not _same_scoring(None, test) and _same_scoring({"d1": 0.5}, test)  # stored before clips were
     md = benchmark_markdown([], paper, evals.descriptions, evals.zero_shot)
     assert md.count("predictions clipped to [0.1, 10] m") == 3 and "[0.001" not in md
     assert "Protocol: the paper's" in md

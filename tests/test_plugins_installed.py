@@ -135,8 +135,13 @@ def test_an_installed_package_registers_a_method_a_head_and_a_loss_through_entry
 
 
 def test_a_config_names_its_plugin_modules_under_imports(tmp_path, monkeypatch, capsys):
+    import grmc_plugin.registry as registry
+
     (tmp_path / "their_config_method.py").write_text(_METHOD.format(name="their_config_method"))
     monkeypatch.chdir(tmp_path)  # import_plugins searches the working directory, like python -m
+    monkeypatch.setattr(sys, "path", list(sys.path))  # its cwd entry does not outlive the test
+    monkeypatch.setattr(registry.METHODS, "_entries", dict(registry.METHODS._entries))
+    monkeypatch.setattr(registry, "_PLUGINS", [])
     config = tmp_path / "run.yaml"
     config.write_text(yaml.safe_dump({
         "imports": ["their_config_method"], "method": "their_config_method",
@@ -146,7 +151,7 @@ def test_a_config_names_its_plugin_modules_under_imports(tmp_path, monkeypatch, 
     rc = main(["pretrain", "--config", str(config), "--run-dir", str(run), *FAST])
     assert rc == 0, capsys.readouterr().err
     written = yaml.safe_load((run / "config.yaml").read_text())
-    assert "their_config_method" in written["imports"] and written["method"] == "their_config_method"
+    assert written["imports"] == ["their_config_method"] and written["method"] == "their_config_method"
     # the written config runs again as it is: it names the module its method needs
     rc = main(["pretrain", "--config", str(run / "config.yaml"), "--run-dir", str(tmp_path / "again"),
                "--print-config"])

@@ -20,12 +20,11 @@ Where things live:
 
 Example::
 
-    >>> import torch
-    >>> from grmc_plugin.depth import DepthNet, build_encoder
-    >>> encoder, arch, info = build_encoder("random", "resnet18")
-    >>> net = DepthNet(encoder, head="fcrn").eval()
-    >>> net(torch.rand(1, 3, 64, 96)).shape
-    torch.Size([1, 1, 32, 48])
+    >>> from grmc_plugin.depth import DepthModel, list_heads
+    >>> list_heads("dense*"), list_heads("fcrn")
+    (['densedepth'], ['fcrn'])
+    >>> DepthModel(encoder="random", arch="resnet18", head="densedepth").hparams.head
+    'densedepth'
 """
 
 from __future__ import annotations

@@ -311,7 +311,8 @@ def _finetune_cell(
 
     state = cells.read(run_dir, cfg_dict)
     ckpt = run_dir / "checkpoints" / "last.ckpt"
-    missing = [name for name in evaluations if state is None or name not in state.get("evals", {})]
+    missing = [name for name in evaluations
+               if state is None or not _same_scoring(state.get("evals", {}).get(name), evaluations[name])]
     if state is not None and not missing:
         cells.skipped += 1
         return state
@@ -338,6 +339,15 @@ def _finetune_cell(
     if not keep_checkpoint and ckpt.is_file():
         ckpt.unlink()
     return state
+
+
+def _same_scoring(saved: Mapping[str, Any] | None, evaluator: Callable[[str], dict]) -> bool:
+    """Whether a stored evaluation was scored as ``evaluator`` scores (its prediction clip); ``None``: not stored."""
+    if saved is None:
+        return False
+    clip = getattr(evaluator, "clip_min", None)
+    stored = saved.get("clip")
+    return clip is None or not stored or abs(float(stored[0]) - float(clip)) < 1e-12
 
 
 def _threads() -> int:
@@ -375,6 +385,7 @@ def _synthetic_evaluator(dataset: Any, device: str, batch_size: int = 16,
         result["data"] = repr(dataset)
         return result
 
+    run.clip_min = clip_min  # type: ignore[attr-defined] - _finetune_cell compares it with a stored evaluation
     return run
 
 
@@ -384,6 +395,7 @@ def _file_evaluator(path: str, device: str, clip_min: float | None = None) -> Ca
 
         return evaluate_checkpoint(ckpt, path, device=device, progress=False, clip_min=clip_min)
 
+    run.clip_min = clip_min  # type: ignore[attr-defined]
     return run
 
 

@@ -54,7 +54,7 @@ def _pretrain_config(s: BenchmarkSettings, method: str, arch: str, seed: int, ru
             model["proj_batch_norm"] = bool(s.proj_batch_norm)
     if s.pretrain_lr_schedule:
         model["lr_schedule"] = s.pretrain_lr_schedule
-    model.update(s.protocol_switches["pretrain"])  # the same for every method
+    model.update(_protocol_pretrain(s, cls, model, num_unlabeled))  # the same for every method
     if num_unlabeled is not None:
         model.update(cls.dataset_arguments(int(num_unlabeled)))
     trainer: dict[str, Any] = {"run_dir": str(run_dir), "seed": int(seed), "device": s.device, "progress_bar": False}
@@ -77,6 +77,21 @@ def _pretrain_config(s: BenchmarkSettings, method: str, arch: str, seed: int, ru
         probe = {"data": "synthetic"} if not s.nyu else {"data": s.nyu_test or s.nyu, "split": "test"}
         cfg["probe"] = {**probe, "every_n_steps": int(s.probe_every)}
     return cfg
+
+
+def _protocol_pretrain(s: BenchmarkSettings, cls: type, model: Mapping[str, Any],
+                       num_unlabeled: int | None) -> dict[str, Any]:
+    """The protocol's pretraining switches; its lr step every N epochs of the *whole* pool, for every method.
+
+    A method that trains on a subset (Exemplar: 8000 seed images) counts its
+    epochs over that subset, so N is converted: the lr then drops after the
+    same number of optimizer steps as for every other method.
+    """
+    switches = dict(s.protocol_switches["pretrain"])
+    if "lr_step_epochs" in switches and num_unlabeled:
+        per_epoch = max(1, cls.images_per_epoch(int(num_unlabeled), model))
+        switches["lr_step_epochs"] = max(1, round(switches["lr_step_epochs"] * int(num_unlabeled) / per_epoch))
+    return switches
 
 
 def _finetune_config(s: BenchmarkSettings, encoder: str, arch: str, head: str, seed: int, run_dir: Path,
@@ -172,7 +187,7 @@ def _evaluation_sets(s: BenchmarkSettings) -> _EvalSets:
                              f"{s.input_size[0]}x{s.input_size[1]})")
     if s.make3d:
         zero_shot = "make3d"
-        evaluators[zero_shot] = _file_evaluator(s.make3d, s.device)
+        evaluators[zero_shot] = _file_evaluator(s.make3d, s.device, s.clip_min)
         eval_desc[zero_shot] = f"Make3D ({s.make3d}), C1 protocol (gt < 70 m), central crop, zero-shot"
     else:
         zero_shot = "shift"

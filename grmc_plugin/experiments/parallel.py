@@ -20,12 +20,14 @@ from __future__ import annotations
 import contextlib
 import multiprocessing
 import os
+import signal
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Iterator, NamedTuple
 
-from grmc_plugin.errors import GrmcError
+from grmc_plugin.errors import ConfigError, GrmcError
+from grmc_plugin.registry import UnknownNameError
 
 if TYPE_CHECKING:  # pragma: no cover
     from grmc_plugin.experiments.benchmark import BenchmarkSettings
@@ -78,17 +80,32 @@ _WORKER: dict[str, Any] = {}
 
 
 def _worker_start(settings: "BenchmarkSettings", threads: int, plugins: list[str]) -> None:
-    import torch
+    # Ctrl-C reaches the whole process group: the parent stops the workers, who must not print tracebacks.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        import torch
 
-    from grmc_plugin.experiments.grid import _evaluation_sets, _plan, _Run
-    from grmc_plugin.experiments.cells import _Cells, _import_baselines
-    from grmc_plugin.registry import import_plugins
+        from grmc_plugin.experiments.cells import _Cells, _import_baselines
+        from grmc_plugin.experiments.grid import _evaluation_sets, _plan, _Run
+        from grmc_plugin.registry import import_plugins
 
-    torch.set_num_threads(threads)
-    import_plugins(plugins)  # a third-party method or head registers in this process too
-    _import_baselines()
-    out = Path(settings.out)
-    _WORKER["run"] = _Run(settings, out, _plan(settings), _evaluation_sets(settings), _Cells(out))
+        torch.set_num_threads(threads)
+        import_plugins(plugins)  # a third-party method or head registers in this process too
+        _import_baselines()
+        out = Path(settings.out)
+        _WORKER["run"] = _Run(settings, out, _plan(settings), _evaluation_sets(settings), _Cells(out))
+    except Exception as err:  # raised again by the first task, so the parent reports it (not "a worker died")
+        _WORKER["error"] = err
+
+
+def _worker_run() -> "_Run":
+    if "error" in _WORKER:
+        err = _WORKER["error"]
+        if isinstance(err, UnknownNameError):  # e.g. a method registered in a notebook, not in an importable module
+            raise ConfigError(f"{err} (in a --jobs worker process: register it in a module and pass --import "
+                              "MODULE, or run with --jobs 1)") from None
+        raise err
+    return _WORKER["run"]
 
 
 def _report(run: "_Run", encoder: str | None, before: tuple[int, int]) -> _Done:
@@ -101,7 +118,7 @@ def _report(run: "_Run", encoder: str | None, before: tuple[int, int]) -> _Done:
 def _pretrain_task(source: tuple[str | None, int | None], key: tuple[str, str, int]) -> _Done:
     from grmc_plugin.experiments.grid import _pretrain_one
 
-    run = _WORKER["run"]
+    run = _worker_run()
     before = (run.cells.trained, run.cells.evaluated)
     return _report(run, _pretrain_one(run, source, *key), before)
 
@@ -109,7 +126,7 @@ def _pretrain_task(source: tuple[str | None, int | None], key: tuple[str, str, i
 def _finetune_task(index: int, encoders: dict[tuple[str, str, int], str], num_train: int) -> _Done:
     from grmc_plugin.experiments.grid import _finetune_cell_rows
 
-    run = _WORKER["run"]
+    run = _worker_run()
     before = (run.cells.trained, run.cells.evaluated)
     _finetune_cell_rows(run, run.plan.finetunes[index], encoders, num_train)
     return _report(run, None, before)
@@ -168,9 +185,21 @@ def fill_cells(run: "_Run", jobs: int, threads: int) -> int:
                     encoders[key] = done.encoder
                     for index in waiting.pop(key, []):
                         futures[pool.submit(_finetune_task, index, dict(encoders), num_train)] = ("finetune", index)
+                elif kind == "pretrain":  # its fine-tuning cells cannot run: the serial pass reports them
+                    _advance(run.cells.progress, len(waiting.pop(key, [])))
     except BrokenProcessPool as err:
+        _stop(pool)
         raise GrmcError(f"{run.out}: a benchmark worker process died ({err}); out of memory? Rerun with fewer "
                         "--jobs: finished cells are kept") from None
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+    except BaseException:
+        _stop(pool)  # an error, a bug or Ctrl-C: do not wait hours for the running cells
+        raise
+    pool.shutdown(wait=True)
     return ran
+
+
+def _stop(pool: ProcessPoolExecutor) -> None:
+    """Cancel what has not started and end the workers now (their cells resume on the next run)."""
+    for process in list((getattr(pool, "_processes", None) or {}).values()):
+        process.terminate()
+    pool.shutdown(wait=False, cancel_futures=True)

@@ -145,6 +145,18 @@ class PretrainMethod(pl.LightningModule):
     uses_queue: bool = False
 
     @classmethod
+    def images_per_epoch(cls, num_images: int, model: Mapping[str, Any]) -> int:
+        """Images one training epoch reads from an unlabeled set of ``num_images`` (all of them by default).
+
+        A schedule given in epochs of the whole set (the paper's lr x0.1 every
+        30 epochs) converts through it for a method that trains on a subset.
+
+            >>> PretrainMethod.images_per_epoch(100, {})
+            100
+        """
+        return int(num_images)
+
+    @classmethod
     def dataset_arguments(cls, num_images: int) -> dict[str, Any]:
         """Constructor arguments that follow the size of the unlabeled set (none by default).
 

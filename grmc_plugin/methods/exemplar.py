@@ -9,7 +9,7 @@ and the PCA contrast step is omitted.
 from __future__ import annotations
 
 import math
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -209,6 +209,15 @@ class ExemplarCNN(ClassifierPretext):
             ({'num_exemplars': 16}, {'num_exemplars': 8000})
         """
         return {"num_exemplars": int(min(cls.DEFAULT_NUM_EXEMPLARS, num_images))}
+
+    @classmethod
+    def images_per_epoch(cls, num_images: int, model: Mapping[str, Any]) -> int:
+        """An epoch is one pass over the seed images.
+
+            >>> ExemplarCNN.images_per_epoch(50688, {}), ExemplarCNN.images_per_epoch(100, {"num_exemplars": 40})
+            (8000, 40)
+        """
+        return int(min(int(model.get("num_exemplars", cls.DEFAULT_NUM_EXEMPLARS)), num_images))
 
     def __init__(
         self,
