@@ -393,10 +393,14 @@ def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--finetune-epochs", type=int)
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
     p.add_argument("--num-workers", type=int)
-    p.add_argument("--jobs", type=int, help="cells run in N processes at once (0: one per core; --profile cpu: 0)")
-    p.add_argument("--threads", type=int, help="torch threads per cell (--profile cpu: 1, so its numbers do not "
-                   "depend on the machine's core count)")
+    _add_jobs_flags(p, "--profile cpu: 0", "--profile cpu: 1")
     p.add_argument("--no-progress", action="store_true")
+
+
+def _add_jobs_flags(p: argparse.ArgumentParser, jobs_default: str, threads_default: str) -> None:
+    p.add_argument("--jobs", type=int, help=f"cells run in N processes at once (0: one per core; {jobs_default})")
+    p.add_argument("--threads", type=int, help=f"torch threads per cell ({threads_default}, so the numbers do not "
+                   "depend on the machine's core count)")
 
 
 def benchmark_settings_from_args(args: argparse.Namespace) -> BenchmarkSettings:
@@ -458,6 +462,7 @@ def _demo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--num-workers", type=int, default=d.num_workers, help="pretraining DataLoader workers")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default=d.device)
     p.add_argument("--tiny", action="store_true", help="seconds-long smoke run (tests); the numbers mean nothing")
+    _add_jobs_flags(p, "default 0 on the CPU, 1 on a GPU", "default 1 on the CPU")
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -466,8 +471,8 @@ def demo_settings_from_args(args: argparse.Namespace) -> DemoSettings:
                         frozen_readout=args.frozen_readout, arch=args.arch, input_size=tuple(args.input_size),
                         pretrain_steps=args.pretrain_steps, finetune_steps=args.finetune_steps,
                         labels=tuple(args.labels), eval_split="validation" if args.validation else "test",
-                        num_workers=args.num_workers, device=args.device, tiny=args.tiny,
-                        progress=not args.no_progress)
+                        num_workers=args.num_workers, device=args.device, tiny=args.tiny, jobs=args.jobs,
+                        threads=args.threads, progress=not args.no_progress)
 
 
 def cmd_demo(args: argparse.Namespace) -> int:

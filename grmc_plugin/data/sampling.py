@@ -41,7 +41,10 @@ def derive_seed(*parts: int) -> int:
 def seeded(seed: int) -> Iterator[None]:
     """Run a block with torch's CPU RNG seeded, restoring the outer state afterwards."""
     with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
+        # the CPU generator alone, as torch.manual_seed seeds it: torch.manual_seed also seeds every
+        # accelerator's generator (which fork_rng(devices=[]) does not restore) and, without one, formats
+        # a stack trace per lazy call: ~2 ms per image, 7 % of a CPU pretraining step
+        torch.default_generator.manual_seed(seed)
         yield
 
 

@@ -16,7 +16,7 @@ import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, NamedTuple, Sequence
 
 import numpy as np
 
@@ -39,7 +39,9 @@ from grmc_plugin.experiments.cells import (
     materialize_unlabeled,
     paired_pretrain_seed,
 )
+from grmc_plugin.experiments.demo_report import _demo_figures, _write_demo_index
 from grmc_plugin.experiments.efficiency import label_efficiency
+from grmc_plugin.experiments.parallel import job_count, run_in_workers, torch_threads, worker_state
 from grmc_plugin.experiments.stats import paired_difference
 from grmc_plugin.experiments.paper import VALIDATION_SPLIT
 from grmc_plugin.experiments.tables import _demo_notes, demo_markdown, demo_table
@@ -146,6 +148,9 @@ class DemoSettings:
     finetune_lr: float = 1e-3
     val_every: int = 25
     val_images: int = 32
+    # one kernel per Adam step instead of torch's per-tensor loop on the CPU: the
+    # same update, ~20 % of a one-thread fine-tuning step saved (DepthModel.fused_adam)
+    fused_adam: bool = True
     frozen_readout: bool = False
     seeds: Sequence[int] = (0, 1, 2, 3, 4)
     test_images: int = 100
@@ -153,6 +158,12 @@ class DemoSettings:
     num_workers: int = 0
     device: str = "cpu"
     keep_checkpoints: str = "figures"
+    # cells in worker processes (None / 0: one per usable core, at most 8; 1 on a GPU), each with
+    # ``threads`` torch threads (None: 1 on the CPU, torch's default on a GPU). Two one-thread
+    # processes train these small models ~1.35x faster than one two-thread process, and one thread
+    # per cell makes the numbers independent of the machine's core count.
+    jobs: int | None = None
+    threads: int | None = None
     progress: bool = True
     tiny: bool = False
 
@@ -195,6 +206,12 @@ class DemoSettings:
             # the upper bound is numpy's, which Lightning's seed_everything enforces with a traceback
             if not seeds or len(set(seeds)) != len(seeds) or not all(0 <= v <= _MAX_SEED for v in seeds):
                 raise ConfigError(f"{name} must be distinct integers in [0, {_MAX_SEED}], got {list(seeds)}")
+        for name in ("jobs", "threads"):
+            value = getattr(self, name)
+            if value is not None:
+                _check_int(name, value, 0 if name == "jobs" else 1)
+        if not isinstance(self.fused_adam, bool):
+            raise ConfigError(f"fused_adam must be true or false, got {self.fused_adam!r}")
         if self.keep_checkpoints not in ("all", "figures"):
             raise ConfigError(f"keep_checkpoints must be 'all' or 'figures', got {self.keep_checkpoints!r}")
         if self.queue_size % self.pretrain_batch_size:
@@ -248,14 +265,20 @@ def run_demo(settings: DemoSettings | None = None) -> dict[str, Any]:
     progress = _progress_bar(1 + len(s.pretrain_methods) * len(s.pretrain_seeds) + len(runs) + 1, "demo",
                              s.progress)
     cells = _Cells(out, progress)
+    jobs, threads = _jobs_and_threads(s)
     try:
         cells.note("rendering synthetic scenes")
         folder = materialize_unlabeled(out / "data" / "unlabeled", s.unlabeled_images, s.input_size,
                                        num_workers=min(2, s.num_workers))
         eval_set, eval_name = _demo_eval_set(s)
         _advance(progress)
-        encoders, pretrain_dirs = _demo_pretrain(s, cells, out, folder)
-        results = _demo_finetune(s, cells, out, runs, encoders, eval_set)
+        ran_in_workers = _fill_in_workers(s, cells, folder, runs, jobs, threads) if jobs > 1 else 0
+        cells.progress = None if jobs > 1 else progress  # the workers advanced the bar for every cell
+        with torch_threads(threads):  # every cell when jobs == 1; else none is left to train
+            encoders, pretrain_dirs = _demo_pretrain(s, cells, out, folder)
+            results = _demo_finetune(s, cells, out, runs, encoders, eval_set)
+        cells.skipped -= ran_in_workers
+        cells.progress = progress
         cells.note("figures")
         with torch.no_grad(), _quiet_lightning():
             figures = _demo_figures(s, report, encoders, pretrain_dirs, results, eval_set, out)
@@ -265,6 +288,7 @@ def run_demo(settings: DemoSettings | None = None) -> dict[str, Any]:
             progress.close()
 
     timing = _demo_timing(s, cells, out, report, started, load_start)
+    timing.update(jobs=jobs, torch_threads=threads or torch.get_num_threads())  # per cell: its numbers depend on it
     verdict = demo_verdict(results, s)
     table, markdown = demo_table(results, s), demo_markdown(results, s)
     notes = _demo_notes(s, timing, verdict, eval_name)
@@ -276,6 +300,15 @@ def run_demo(settings: DemoSettings | None = None) -> dict[str, Any]:
     return {"table": table, "markdown": markdown, "verdict": verdict, "timing": timing, "results": results,
             "figures": figures, "index": str(index), "report_dir": str(report), "trained": cells.trained,
             "skipped": cells.skipped}
+
+
+def _jobs_and_threads(s: DemoSettings) -> tuple[int, int | None]:
+    """Worker processes and torch threads per cell (``None``: torch's default, on a GPU)."""
+    from grmc_plugin.runtime import resolve_device
+
+    jobs = job_count(s)
+    threads = s.threads if s.threads is not None else (None if resolve_device(s.device) == "cuda" else 1)
+    return jobs, threads
 
 
 def _demo_eval_set(s: DemoSettings) -> tuple[Any, str]:
@@ -306,6 +339,14 @@ def _pretrain_config(s: DemoSettings, method: str, seed: int, run_dir: Path, fol
     }
 
 
+def _pretrain_run(s: DemoSettings, cells: _Cells, folder: Path, method: str, seed: int) -> str:
+    """Pretrain ``method`` with ``seed`` (or find it finished); returns its encoder."""
+    cells.note(f"pretrain {method}, seed {seed}")
+    run_dir = Path(s.out) / "pretrain" / method / f"seed{seed}"
+    cfg = _pretrain_config(s, method, seed, run_dir, folder)
+    return _pretrain_cell(cells, run_dir, cfg, keep_checkpoint=s.keep_checkpoints == "all")["encoder"]
+
+
 def _demo_pretrain(s: DemoSettings, cells: _Cells, out: Path,
                    folder: Path) -> tuple[dict[tuple[str, int], str], dict[tuple[str, int], Path]]:
     """Pretrain every method with every pretraining seed; returns encoders and run directories by (method, seed)."""
@@ -313,12 +354,8 @@ def _demo_pretrain(s: DemoSettings, cells: _Cells, out: Path,
     pretrain_dirs: dict[tuple[str, int], Path] = {}
     for seed in s.pretrain_seeds:
         for method in s.pretrain_methods:
-            cells.note(f"pretrain {method}, seed {seed}")
-            run_dir = out / "pretrain" / method / f"seed{seed}"
-            cfg = _pretrain_config(s, method, seed, run_dir, folder)
-            state = _pretrain_cell(cells, run_dir, cfg, keep_checkpoint=s.keep_checkpoints == "all")
-            encoders[method, seed] = state["encoder"]
-            pretrain_dirs[method, seed] = run_dir
+            encoders[method, seed] = _pretrain_run(s, cells, folder, method, seed)
+            pretrain_dirs[method, seed] = out / "pretrain" / method / f"seed{seed}"
             _advance(cells.progress)
     return encoders, pretrain_dirs
 
@@ -328,7 +365,7 @@ def _finetune_config(s: DemoSettings, protocol: str, encoder: str, labels: int, 
     steps, every = _steps_multiple(s.finetune_steps, s.finetune_steps)
     return {
         "model": {"encoder": encoder, "arch": s.arch, "head": s.head, "lr": s.finetune_lr,
-                  "freeze_encoder": protocol == "frozen"},
+                  "freeze_encoder": protocol == "frozen", "fused_adam": s.fused_adam},
         "data": {"num_labels": labels, "subset_seed": seed, "batch_size": s.finetune_batch_size,
                  "num_workers": 0, "synthetic_images": s.train_images, "synthetic_size": list(s.input_size),
                  "val_data": "synthetic", "val_images": s.val_images},
@@ -338,29 +375,92 @@ def _finetune_config(s: DemoSettings, protocol: str, encoder: str, labels: int, 
     }
 
 
+def _encoder_key(s: DemoSettings, method: str, seed: int) -> tuple[str, int] | None:
+    """The pretraining ``(method, seed)`` a fine-tuning run starts from (``None``: e.g. random, none)."""
+    return None if get_method(method).depth_encoder() is not None else (method, s.pretrain_seed_for(seed))
+
+
+def _finetune_run(s: DemoSettings, cells: _Cells, run: tuple[str, str, int, int],
+                  encoders: Mapping[tuple[str, int], str], evaluate_fn: Any, train_sets: _TrainSets) -> dict[str, Any]:
+    """Fine-tune and evaluate one ``(protocol, method, labels, seed)`` run (or find it finished); its result row."""
+    protocol, method, labels, seed = run
+    cells.note(f"{protocol} {method}, {labels} labels, seed {seed}")
+    run_dir = Path(s.out) / protocol / method / f"labels{labels}" / f"seed{seed}"
+    key = _encoder_key(s, method, seed)
+    encoder = get_method(method).depth_encoder() if key is None else encoders[key]
+    cfg = _finetune_config(s, protocol, encoder, labels, seed, run_dir)
+    # the report's figures use the first seed at the smallest budget
+    keep = s.keep_checkpoints == "all" or (seed == s.seeds[0] and labels == s.labels[0])
+    state = _finetune_cell(cells, run_dir, cfg, {"eval": evaluate_fn}, keep_checkpoint=keep, train_sets=train_sets)
+    metrics = state["evals"]["eval"]
+    return dict(protocol=protocol, method=method, labels=labels, fraction=labels / s.train_images, seed=seed,
+                pretrain_seed=None if key is None else key[1], run_dir=str(run_dir),
+                **{k: metrics.get(k) for k in _all_metrics()})
+
+
 def _demo_finetune(s: DemoSettings, cells: _Cells, out: Path, runs: Sequence[tuple[str, str, int, int]],
                    encoders: Mapping[tuple[str, int], str], eval_set: Any) -> list[dict[str, Any]]:
     """Fine-tune and evaluate every ``(protocol, method, labels, seed)`` run; one result row each."""
     evaluate_fn = _synthetic_evaluator(eval_set, s.device)
     train_sets = _TrainSets()
     results: list[dict[str, Any]] = []
-    for protocol, method, labels, seed in runs:
-        cells.note(f"{protocol} {method}, {labels} labels, seed {seed}")
-        run_dir = out / protocol / method / f"labels{labels}" / f"seed{seed}"
-        pretrain_seed = s.pretrain_seed_for(seed)
-        direct = get_method(method).depth_encoder()  # "random": no pretraining run to start from
-        encoder = direct if direct is not None else encoders[method, pretrain_seed]
-        cfg = _finetune_config(s, protocol, encoder, labels, seed, run_dir)
-        # the report's figures use the first seed at the smallest budget
-        keep = s.keep_checkpoints == "all" or (seed == s.seeds[0] and labels == s.labels[0])
-        state = _finetune_cell(cells, run_dir, cfg, {"eval": evaluate_fn}, keep_checkpoint=keep,
-                               train_sets=train_sets)
-        metrics = state["evals"]["eval"]
-        results.append(dict(protocol=protocol, method=method, labels=labels, fraction=labels / s.train_images,
-                            seed=seed, pretrain_seed=None if direct is not None else pretrain_seed,
-                            run_dir=str(run_dir), **{k: metrics.get(k) for k in _all_metrics()}))
+    for run in runs:
+        results.append(_finetune_run(s, cells, run, encoders, evaluate_fn, train_sets))
         _advance(cells.progress)
     return results
+
+
+# ======================================================================================
+# --jobs: the same cells in worker processes
+# ======================================================================================
+class _Worker(NamedTuple):
+    """A worker process's own bookkeeping, evaluation set and training-set cache."""
+
+    s: DemoSettings
+    cells: _Cells
+    evaluate: Any
+    train_sets: _TrainSets
+
+
+def _worker(s: DemoSettings) -> _Worker:
+    return _Worker(s, _Cells(Path(s.out)), _synthetic_evaluator(_demo_eval_set(s)[0], s.device), _TrainSets())
+
+
+def _pretrain_task(folder: Path, method: str, seed: int) -> tuple[str, int]:
+    w = worker_state()
+    before = w.cells.trained
+    return _pretrain_run(w.s, w.cells, folder, method, seed), w.cells.trained - before
+
+
+def _finetune_task(run: tuple[str, str, int, int], encoders: dict[tuple[str, int], str]) -> tuple[None, int]:
+    w = worker_state()
+    before = w.cells.trained
+    _finetune_run(w.s, w.cells, run, encoders, w.evaluate, w.train_sets)
+    return None, w.cells.trained - before
+
+
+def _fill_in_workers(s: DemoSettings, cells: _Cells, folder: Path, runs: Sequence[tuple[str, str, int, int]],
+                     jobs: int, threads: int | None) -> int:
+    """Train every unfinished cell in ``jobs`` processes (pretraining first); returns the cells they trained."""
+    import torch
+
+    trained = 0
+
+    def on_result(done: tuple[str | None, int]) -> str | None:
+        nonlocal trained
+        trained += done[1]
+        _advance(cells.progress)
+        return done[0]
+
+    def finetune(run: tuple[str, str, int, int]) -> Callable[[dict], Any]:
+        return lambda encoders: (_finetune_task, (run, encoders))
+
+    roots = {(m, seed): (_pretrain_task, (folder, m, seed)) for seed in s.pretrain_seeds for m in s.pretrain_methods}
+    dependents = [(_encoder_key(s, run[1], run[3]), finetune(run)) for run in runs]
+    run_in_workers(jobs, threads or torch.get_num_threads(), _worker, (s,), roots, dependents, on_result,
+                   what=f"{s.out}: a demo")
+    cells.trained += trained
+    return trained
 
 
 # ======================================================================================
@@ -470,87 +570,3 @@ def _demo_efficiency(results: Sequence[Mapping[str, Any]], s: DemoSettings,
         return None
     eff = label_efficiency({k: float(np.mean(v)) for k, v in curve.items()}, float(np.mean(ours)), s.labels[0])
     return eff.describe("random", "grmc", unit=lambda n: f"{n:.0f} labels")
-
-
-def _write_demo_index(report: Path, markdown: str, figures: Mapping[str, Path], notes: str) -> Path:
-    from grmc_plugin.report import write_report_index
-
-    return write_report_index(report, title="grmc demo: gradient-field MoCo vs MoCo vs random initialisation",
-                              tables_markdown=markdown, figures=figures, notes=notes)
-
-
-def _latest_metrics(run_dir: Path) -> Path | None:
-    versions = sorted((run_dir / "logs").glob("version_*/metrics.csv"), key=lambda p: int(p.parent.name[8:]))
-    return versions[-1] if versions else None
-
-
-def _demo_figures(s: DemoSettings, report: Path, encoders: Mapping[tuple[str, int], str],
-                  pretrain_dirs: Mapping[tuple[str, int], Path], results: Sequence[Mapping[str, Any]], eval_set: Any,
-                  out: Path) -> dict[str, Path]:
-    from grmc_plugin.depth import predict_depth
-    from grmc_plugin.export import create_encoder
-    from grmc_plugin.finetuning import load_depth_model
-    from grmc_plugin.report import plot_first_layer_kernels, plot_gradient_field, plot_predictions
-
-    figures: dict[str, Path] = {}
-    # Fig. 3 on a larger render of the first pretraining scene, so the edges are visible.
-    scene = _synthetic(1, (240, 320), split="unlabeled", load_depth=False)[0]["rgb"]
-    figures["Fig. 3: image, Sobel magnitude, Canny mask and gradient field (the GRMC key)"] = plot_gradient_field(
-        scene, report / "fig3_gradient_field.png")
-
-    seed0, smallest, pseed0 = s.seeds[0], s.labels[0], s.pretrain_seed_for(s.seeds[0])
-    ckpts = {m: out / "finetune" / m / f"labels{smallest}" / f"seed{seed0}" / "checkpoints" / "last.ckpt"
-             for m in dict.fromkeys((*s.curve_methods, *s.smallest_only_methods))}
-    models = {m: load_depth_model(p) for m, p in ckpts.items() if p.is_file()}
-
-    kernels: dict[str, Any] = {}
-    for method in s.pretrain_methods:
-        kernels[f"{method}: after pretraining"] = create_encoder(encoders[method, pseed0])
-        if method in models:
-            kernels[f"{method}: after fine-tuning ({smallest} labels)"] = models[method].net
-    if "random" in models:
-        kernels[f"random: after fine-tuning ({smallest} labels)"] = models["random"].net
-    figures["Fig. 5: first-layer kernels after pretraining and after fine-tuning"] = plot_first_layer_kernels(
-        kernels, report / "fig5_kernels.png")
-
-    picks = list(range(min(4, len(eval_set))))
-    samples = [eval_set[i] for i in picks]
-    preds = {m: [predict_depth(model, smp["rgb"]) for smp in samples] for m, model in models.items()}
-    figures[f"Fig. 4: RGB, ground truth and predictions ({smallest} labels, seed {seed0})"] = plot_predictions(
-        [smp["rgb"] for smp in samples], [np.where(smp["mask"], smp["depth"], 0.0) for smp in samples], preds,
-        report / "fig4_predictions.png", names=[smp["name"].rsplit("/", 1)[-1] for smp in samples])
-    figures.update(_demo_curves(s, report, pretrain_dirs, results, out))
-    return figures
-
-
-def _demo_curves(s: DemoSettings, report: Path, pretrain_dirs: Mapping[tuple[str, int], Path],
-                 results: Sequence[Mapping[str, Any]], out: Path) -> dict[str, Path]:
-    """Label efficiency, pretraining (loss, similarities, probe) and fine-tuning validation curves."""
-    from grmc_plugin.report import plot_label_efficiency, plot_training_curves
-
-    figures: dict[str, Path] = {}
-    curves: dict[str, dict[float, list[float]]] = {}
-    for r in results:
-        if r.get("protocol", "finetune") == "finetune":
-            curves.setdefault(r["method"], {}).setdefault(r["fraction"], []).append(r["d1"])
-    figures["Label efficiency: d1 against the fraction of labelled training scenes"] = plot_label_efficiency(
-        curves, report / "label_efficiency_d1.png", metric="d1")
-
-    pseed0 = s.pretrain_seeds[0]
-    logs = {m: p for m in s.pretrain_methods if (p := _latest_metrics(pretrain_dirs[m, pseed0])) is not None}
-    title = (f"Pretraining (seed {pseed0}): contrastive loss, online depth probe d1 (frozen encoder, validation "
-             "scenes) and positive / negative similarity")
-    with contextlib.suppress(ValueError):  # too few logged steps (tiny runs): no curve to draw
-        if logs:
-            figures[title] = plot_training_curves(logs, report / "pretraining_curves.png",
-                                                  keys=("train/loss", "probe/d1"))
-    for protocol in s.protocols:
-        runs = {m: out / protocol / m / f"labels{s.labels[0]}" / f"seed{s.seeds[0]}"
-                for m in dict.fromkeys((*s.curve_methods, *s.smallest_only_methods))}
-        logs = {m: p for m, d in runs.items() if (p := _latest_metrics(d)) is not None}
-        with contextlib.suppress(ValueError):
-            if logs:
-                figures[f"Fine-tuning ({protocol}, {s.labels[0]} labels, seed {s.seeds[0]}): validation d1 and "
-                        "training loss"] = plot_training_curves(logs, report / f"{protocol}_curves.png",
-                                                                keys=("val/d1", "train/loss"), similarity=False)
-    return figures

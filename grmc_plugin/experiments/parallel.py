@@ -1,12 +1,12 @@
-"""``grmc benchmark --jobs N``: the benchmark's cells in N worker processes.
+"""``grmc benchmark --jobs N`` and ``grmc demo --jobs N``: cells in N worker processes.
 
 A 2-core CPU trains these small models faster as two one-thread processes than
 as one two-thread process (convolutions at 72x96 scale poorly across threads),
 and a cell's numbers depend on the number of torch threads it ran with (float
 sums are ordered differently). So the workers each run one cell at a time with
-a fixed thread count, and ``grmc benchmark --profile cpu`` runs every cell with
-one thread: its table is the same with ``--jobs 1``, ``--jobs 2`` or
-``--jobs 16``, on any number of cores.
+a fixed thread count, and ``grmc benchmark --profile cpu`` and ``grmc demo``
+run every cell with one thread: their tables are the same with ``--jobs 1``,
+``--jobs 2`` or ``--jobs 16``, on any number of cores.
 
 The pretraining cells are submitted first; a fine-tuning cell is submitted as
 soon as the encoder it starts from exists. Workers write only their own cells'
@@ -24,7 +24,7 @@ import signal
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterator, NamedTuple
+from typing import TYPE_CHECKING, Any, Callable, Hashable, Iterator, Mapping, NamedTuple, Sequence, Tuple
 
 from grmc_plugin.errors import ConfigError, GrmcError
 from grmc_plugin.registry import UnknownNameError
@@ -33,7 +33,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from grmc_plugin.experiments.benchmark import BenchmarkSettings
     from grmc_plugin.experiments.grid import _Run
 
-__all__ = ["usable_cores", "job_count", "torch_threads", "fill_cells"]
+__all__ = ["usable_cores", "job_count", "torch_threads", "run_in_workers", "worker_state", "fill_cells"]
 
 
 def usable_cores() -> int:
@@ -67,8 +67,103 @@ def torch_threads(n: int | None) -> Iterator[None]:
         torch.set_num_threads(before)
 
 
+#: a task for a worker: a module-level function and its (picklable) arguments
+Task = Tuple[Callable[..., Any], tuple]
+
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_start(build: Callable[..., Any], build_args: tuple, threads: int, plugins: list[str]) -> None:
+    # Ctrl-C reaches the whole process group: the parent stops the workers, who must not print tracebacks.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        import torch
+
+        from grmc_plugin.experiments.cells import _import_baselines
+        from grmc_plugin.registry import import_plugins
+
+        torch.set_num_threads(threads)
+        import_plugins(plugins)  # a third-party method or head registers in this process too
+        _import_baselines()
+        _WORKER["state"] = build(*build_args)
+    except Exception as err:  # raised again by the first task, so the parent reports it (not "a worker died")
+        _WORKER["error"] = err
+
+
+def worker_state() -> Any:
+    """What ``build(*build_args)`` returned in this worker process (its error, raised again, if it failed)."""
+    if "error" in _WORKER:
+        err = _WORKER["error"]
+        if isinstance(err, UnknownNameError):  # e.g. a method registered in a notebook, not in an importable module
+            raise ConfigError(f"{err} (in a --jobs worker process: register it in a module and pass --import "
+                              "MODULE, or run with --jobs 1)") from None
+        raise err
+    return _WORKER["state"]
+
+
+def run_in_workers(jobs: int, threads: int, build: Callable[..., Any], build_args: tuple,
+                   roots: Mapping[Hashable, Task],
+                   dependents: Sequence[tuple[Hashable | None, Callable[[dict], Task]]],
+                   on_result: Callable[[Any], Any], *, on_orphans: Callable[[int], None] = lambda n: None,
+                   what: str = "a") -> None:
+    """Run ``roots`` and their ``dependents`` in ``jobs`` spawned processes of ``threads`` torch threads each.
+
+    Each worker first runs ``build(*build_args)`` (see :func:`worker_state`).
+    ``on_result`` gets every task's return value in the parent; for a root it
+    returns the value its dependents need (``None``: the root failed, and
+    ``on_orphans`` is told how many dependents will not run). A dependent
+    ``(key, make)`` is submitted as ``make(values)`` once the root ``key`` has
+    a value (at once for ``key=None``); ``values`` maps root keys to values.
+    An exception in a task stops every worker and is raised here.
+    """
+    from grmc_plugin.registry import imported_plugins
+
+    waiting: dict[Hashable, list[Callable[[dict], Task]]] = {}
+    ready: list[Callable[[dict], Task]] = []
+    for key, make in dependents:
+        (waiting.setdefault(key, []) if key is not None else ready).append(make)
+    values: dict[Hashable, Any] = {}
+    context = multiprocessing.get_context("spawn")  # fork after OpenMP started can deadlock
+    pool = ProcessPoolExecutor(jobs, mp_context=context, initializer=_worker_start,
+                               initargs=(build, build_args, threads, imported_plugins()))
+    futures: dict[Future, tuple[bool, Hashable]] = {}
+
+    def submit(task: Task, is_root: bool, key: Hashable = None) -> None:
+        futures[pool.submit(task[0], *task[1])] = (is_root, key)
+
+    try:
+        for key, task in roots.items():
+            submit(task, True, key)
+        for make in ready:
+            submit(make(dict(values)), False)
+        while futures:
+            finished, _ = wait(futures, return_when=FIRST_COMPLETED)
+            for future in finished:
+                is_root, key = futures.pop(future)
+                value = on_result(future.result())
+                if not is_root:
+                    continue
+                if value is None:
+                    on_orphans(len(waiting.pop(key, [])))
+                    continue
+                values[key] = value
+                for make in waiting.pop(key, []):
+                    submit(make(dict(values)), False)
+    except BrokenProcessPool as err:
+        _stop(pool)
+        raise GrmcError(f"{what} worker process died ({err}); out of memory? Rerun with fewer --jobs: finished "
+                        "cells are kept") from None
+    except BaseException:
+        _stop(pool)  # an error, a bug or Ctrl-C: do not wait hours for the running cells
+        raise
+    pool.shutdown(wait=True)
+
+
+# ======================================================================================
+# the benchmark's cells
+# ======================================================================================
 class _Done(NamedTuple):
-    """What a worker reports for one cell."""
+    """What a worker reports for one benchmark cell."""
 
     encoder: str | None  # a pretraining cell's encoder
     failures: dict[str, str]  # run dir -> error
@@ -76,36 +171,12 @@ class _Done(NamedTuple):
     evaluated: int
 
 
-_WORKER: dict[str, Any] = {}
+def _benchmark_run(settings: "BenchmarkSettings") -> "_Run":
+    from grmc_plugin.experiments.cells import _Cells
+    from grmc_plugin.experiments.grid import _evaluation_sets, _plan, _Run
 
-
-def _worker_start(settings: "BenchmarkSettings", threads: int, plugins: list[str]) -> None:
-    # Ctrl-C reaches the whole process group: the parent stops the workers, who must not print tracebacks.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
-        import torch
-
-        from grmc_plugin.experiments.cells import _Cells, _import_baselines
-        from grmc_plugin.experiments.grid import _evaluation_sets, _plan, _Run
-        from grmc_plugin.registry import import_plugins
-
-        torch.set_num_threads(threads)
-        import_plugins(plugins)  # a third-party method or head registers in this process too
-        _import_baselines()
-        out = Path(settings.out)
-        _WORKER["run"] = _Run(settings, out, _plan(settings), _evaluation_sets(settings), _Cells(out))
-    except Exception as err:  # raised again by the first task, so the parent reports it (not "a worker died")
-        _WORKER["error"] = err
-
-
-def _worker_run() -> "_Run":
-    if "error" in _WORKER:
-        err = _WORKER["error"]
-        if isinstance(err, UnknownNameError):  # e.g. a method registered in a notebook, not in an importable module
-            raise ConfigError(f"{err} (in a --jobs worker process: register it in a module and pass --import "
-                              "MODULE, or run with --jobs 1)") from None
-        raise err
-    return _WORKER["run"]
+    out = Path(settings.out)
+    return _Run(settings, out, _plan(settings), _evaluation_sets(settings), _Cells(out))
 
 
 def _report(run: "_Run", encoder: str | None, before: tuple[int, int]) -> _Done:
@@ -118,7 +189,7 @@ def _report(run: "_Run", encoder: str | None, before: tuple[int, int]) -> _Done:
 def _pretrain_task(source: tuple[str | None, int | None], key: tuple[str, str, int]) -> _Done:
     from grmc_plugin.experiments.grid import _pretrain_one
 
-    run = _worker_run()
+    run = worker_state()
     before = (run.cells.trained, run.cells.evaluated)
     return _report(run, _pretrain_one(run, source, *key), before)
 
@@ -126,7 +197,7 @@ def _pretrain_task(source: tuple[str | None, int | None], key: tuple[str, str, i
 def _finetune_task(index: int, encoders: dict[tuple[str, str, int], str], num_train: int) -> _Done:
     from grmc_plugin.experiments.grid import _finetune_cell_rows
 
-    run = _worker_run()
+    run = worker_state()
     before = (run.cells.trained, run.cells.evaluated)
     _finetune_cell_rows(run, run.plan.finetunes[index], encoders, num_train)
     return _report(run, None, before)
@@ -149,52 +220,29 @@ def fill_cells(run: "_Run", jobs: int, threads: int) -> int:
     without trying again); an error in the settings of a finished cell, or a
     bug, stops the whole run as it would without ``--jobs``.
     """
-    from grmc_plugin.experiments.grid import _num_train, _pretraining_keys, _unlabeled_source
     from grmc_plugin.experiments.cells import _advance
-    from grmc_plugin.registry import imported_plugins
+    from grmc_plugin.experiments.grid import _num_train, _pretraining_keys, _unlabeled_source
 
     source = _unlabeled_source(run)  # rendered once, here, before any worker reads it
     num_train = _num_train(run.s)
-    waiting: dict[tuple[str, str, int], list[int]] = {}
-    ready: list[int] = []
-    for index, cell in enumerate(run.plan.finetunes):
-        need = _needs(run, cell)
-        (waiting.setdefault(need, []) if need else ready).append(index)
-    encoders: dict[tuple[str, str, int], str] = {}
     ran = 0
-    context = multiprocessing.get_context("spawn")  # fork after OpenMP started can deadlock
-    pool = ProcessPoolExecutor(jobs, mp_context=context, initializer=_worker_start,
-                               initargs=(run.s, threads, imported_plugins()))
-    futures: dict[Future, tuple[str, Any]] = {}
-    try:
-        for key in _pretraining_keys(run.plan):
-            futures[pool.submit(_pretrain_task, source, key)] = ("pretrain", key)
-        for index in ready:
-            futures[pool.submit(_finetune_task, index, {}, num_train)] = ("finetune", index)
-        while futures:
-            finished, _ = wait(futures, return_when=FIRST_COMPLETED)
-            for future in finished:
-                kind, key = futures.pop(future)
-                done = future.result()
-                run.given_up.update(done.failures)
-                run.cells.trained += done.trained
-                run.cells.evaluated += done.evaluated
-                ran += bool(done.trained or done.evaluated)
-                _advance(run.cells.progress)
-                if kind == "pretrain" and done.encoder is not None:
-                    encoders[key] = done.encoder
-                    for index in waiting.pop(key, []):
-                        futures[pool.submit(_finetune_task, index, dict(encoders), num_train)] = ("finetune", index)
-                elif kind == "pretrain":  # its fine-tuning cells cannot run: the serial pass reports them
-                    _advance(run.cells.progress, len(waiting.pop(key, [])))
-    except BrokenProcessPool as err:
-        _stop(pool)
-        raise GrmcError(f"{run.out}: a benchmark worker process died ({err}); out of memory? Rerun with fewer "
-                        "--jobs: finished cells are kept") from None
-    except BaseException:
-        _stop(pool)  # an error, a bug or Ctrl-C: do not wait hours for the running cells
-        raise
-    pool.shutdown(wait=True)
+
+    def on_result(done: _Done) -> str | None:
+        nonlocal ran
+        run.given_up.update(done.failures)
+        run.cells.trained += done.trained
+        run.cells.evaluated += done.evaluated
+        ran += bool(done.trained or done.evaluated)
+        _advance(run.cells.progress)
+        return done.encoder
+
+    def finetune(index: int) -> Callable[[dict], Task]:
+        return lambda encoders: (_finetune_task, (index, encoders, num_train))
+
+    roots = {key: (_pretrain_task, (source, key)) for key in _pretraining_keys(run.plan)}
+    dependents = [(_needs(run, cell), finetune(index)) for index, cell in enumerate(run.plan.finetunes)]
+    run_in_workers(jobs, threads, _benchmark_run, (run.s,), roots, dependents, on_result,
+                   on_orphans=lambda n: _advance(run.cells.progress, n), what=f"{run.out}: a benchmark")
     return ran
 
 

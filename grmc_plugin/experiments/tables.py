@@ -313,7 +313,7 @@ def _demo_notes(s: DemoSettings, timing: Mapping[str, Any], verdict: Mapping[str
         "on the synthetic validation scenes",
         f"- fine-tuning (every init alike): labels {', '.join(map(str, s.labels))} of {s.train_images} training "
         f"scenes (the same labeled subset for every init of a seed), {s.finetune_steps} steps, batch "
-        f"{s.finetune_batch_size}, Adam lr {s.finetune_lr:g}; seeds {', '.join(map(str, s.seeds))}; "
+        f"{s.finetune_batch_size}, {'fused ' if s.fused_adam else ''}Adam lr {s.finetune_lr:g}; seeds {', '.join(map(str, s.seeds))}; "
         f"validation d1 every {s.val_every} steps on {s.val_images} validation scenes"
         + ("; the frozen readout trains the head alone with the same settings" if s.frozen_readout else ""),
         f"- evaluation: {eval_name}, {s.test_images} images (how they were scored: under the table)",
@@ -335,7 +335,7 @@ def _timing_lines(timing: Mapping[str, Any]) -> list[str]:
         f"- wall time of this invocation: {timing['wall_s']:.0f} s ({timing['wall_s'] / 60:.1f} min)"
         + (" -- resumed: finished runs were skipped" if resumed else ""),
         f"- load average (1, 5, 15 min) at start {load[0]}, at end {load[1]}; {timing['cpu_count']} CPUs, "
-        f"{timing['torch_threads']} torch threads",
+        f"{timing.get('jobs', 1)} worker process(es), {timing['torch_threads']} torch thread(s) per cell",
         f"- pretraining and fine-tuning runs, summed: {timing['compute_s_of_all_runs']:.0f} s (evaluation, "
         "rendering and figures excluded)",
     ]
