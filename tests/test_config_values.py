@@ -306,6 +306,8 @@ BAD_FLAGS = [
     ("demo-input-size-too-small", [*DEMO, "--input-size", "8", "8"], "input_size"),
     ("demo-num-workers-negative", [*DEMO, "--num-workers", "-1"], "num_workers"),
     ("demo-arch-unknown", [*DEMO, "--arch", "nosuch"], "arch"),
+    ("demo-jobs-negative", [*DEMO, "--jobs", "-1"], "jobs"),
+    ("demo-threads-0", [*DEMO, "--threads", "0"], "threads"),
 ]
 
 
@@ -405,7 +407,8 @@ def test_demo_tiny_validates_explicit_values(flags, key):
 
 @pytest.mark.parametrize("field, value", [
     ("labels", "abc"), ("labels", [1.5]), ("seeds", 3), ("input_size", [32.0, 32]), ("pretrain_batch_size", 0),
-    ("queue_size", 0), ("bn_splits", 0), ("num_workers", -1), ("arch", "nosuch")])
+    ("queue_size", 0), ("bn_splits", 0), ("num_workers", -1), ("arch", "nosuch"), ("jobs", 1.5), ("threads", 0),
+    ("fused_adam", "yes")])
 def test_demo_settings_refuse_bad_values_in_one_line(field, value):
     from grmc_plugin.errors import ConfigError
     from grmc_plugin.experiments.demo import DemoSettings

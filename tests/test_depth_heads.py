@@ -337,3 +337,31 @@ def test_densenets_get_densedepths_taps_by_default(tmp_path):
     x = torch.rand(1, 3, 64, 64)
     src.eval(), enc.eval()
     assert torch.allclose(enc(x)[-1], src.forward_features(x), atol=1e-5)  # norm5 is the same map
+
+
+def test_fused_adam_is_the_same_update_in_one_kernel():
+    torch.manual_seed(0)
+    fused = DepthModel(encoder="random", arch="resnet18", head="fcrn", fused_adam=True)
+    loop = DepthModel(encoder="random", arch="resnet18", head="fcrn")
+    loop.load_state_dict(fused.state_dict())
+    before = [p.detach().clone() for p in loop.parameters()]
+    image = torch.rand(2, 3, 64, 64)
+    for model in (fused, loop):
+        optimizer = model.configure_optimizers()
+        assert bool(optimizer.defaults.get("fused")) is (model is fused)
+        for _ in range(2):
+            optimizer.zero_grad()
+            model.net(image).mean().backward()
+            optimizer.step()
+    assert any(not torch.equal(p, q) for p, q in zip(loop.parameters(), before))  # the step moved the weights
+    # the same update up to float rounding; Adam normalizes the step, so a weight whose gradient is
+    # rounding noise (near 0) can move by up to lr either way, but those are few and the mean is the
+    # same, which another rule (no bias correction, AdamW, another eps) would move
+    ours = torch.cat([(p - q).flatten() for p, q in zip(fused.parameters(), before)]).detach()
+    theirs = torch.cat([(p - q).flatten() for p, q in zip(loop.parameters(), before)]).detach()
+    differ = (ours - theirs).abs()
+    assert float((differ > 1e-6).float().mean()) < 0.01
+    assert float(differ.mean()) < 0.01 * float(theirs.abs().mean())
+    assert fused.hparams.fused_adam is True  # recorded in the checkpoint's hyper-parameters
+    with pytest.raises(ConfigError, match="fused_adam"):
+        DepthModel(encoder="random", arch="resnet18", head="fcrn", fused_adam="yes")

@@ -341,8 +341,13 @@ def test_benchmark_markdown_shows_the_paper_only_on_nyu():
 # --------------------------------------------------------------------------------------
 # the demo
 # --------------------------------------------------------------------------------------
-def test_demo_runs_end_to_end_and_writes_every_figure(tmp_path):
-    result = run_demo(DemoSettings(out=str(tmp_path / "demo"), tiny=True, progress=False, frozen_readout=True))
+def test_demo_runs_end_to_end_and_writes_every_figure(tmp_path, monkeypatch):
+    import grmc_plugin.registry as registry
+
+    monkeypatch.setattr(registry, "_PLUGINS", [])  # plug-ins earlier tests imported from their own tmp dirs
+    # two worker processes (the default on a 2-core machine), one torch thread per cell
+    result = run_demo(DemoSettings(out=str(tmp_path / "demo"), tiny=True, progress=False, frozen_readout=True,
+                                   jobs=2))
     report = Path(result["report_dir"])
     assert report == tmp_path / "demo" / "report"
     names = {p.name for p in map(Path, result["figures"].values())}
@@ -372,9 +377,24 @@ def test_demo_runs_end_to_end_and_writes_every_figure(tmp_path):
     assert verdict["text"].startswith("Smoke run") and verdict["text"] in md and "significant" not in verdict["text"]
     assert result["timing"]["wall_s"] > 0 and "load average" in md
     # a rerun reuses every finished run
+    assert result["trained"] == 2 + 16 and result["skipped"] == 0
+    assert (result["timing"]["jobs"], result["timing"]["torch_threads"]) == (2, 1)
+    assert "2 worker process(es), 1 torch thread(s) per cell" in md and "fused Adam" in md
+    for marker in (tmp_path / "demo").glob("*/*/**/cell.json"):
+        cell = json.loads(marker.read_text())
+        assert cell["torch_threads"] == 1, marker
+        if "finetune" in cell:  # every fine-tuning cell, both protocols
+            assert cell["config"]["model"]["fused_adam"] is True, marker
     again = run_demo(DemoSettings(out=str(tmp_path / "demo"), tiny=True, progress=False, frozen_readout=True))
     assert again["trained"] == 0 and again["skipped"] == 2 + 16
     assert [r["d1"] for r in again["results"]] == [r["d1"] for r in result["results"]]
+    # the cells in one process, one after the other: the workers' numbers to the last bit
+    serial = run_demo(DemoSettings(out=str(tmp_path / "serial"), tiny=True, progress=False, jobs=1))
+    assert serial["timing"]["jobs"] == 1 and serial["trained"] == 2 + 10
+    ours = {(r["method"], r["labels"], r["seed"]): r for r in result["results"] if r["protocol"] == "finetune"}
+    for row in serial["results"]:
+        assert [row[m] for m in METRIC_NAMES] == [ours[row["method"], row["labels"], row["seed"]][m]
+                                                   for m in METRIC_NAMES], row
 
 
 def test_demo_pairs_fine_tuning_seeds_with_pretraining_seeds_in_turn():

@@ -134,3 +134,16 @@ def test_pretraining_normalizes_with_the_backbone_statistics(method, arch):
     centre = rgb[..., 24:40, 24:40].reshape(*rgb.shape[:-2], -1).mean(-1).reshape(-1, 3).mean(0)
     want = (128 / 255 - torch.tensor(mean)) / torch.tensor(std)
     assert torch.allclose(centre.float(), want.float(), atol=0.03), (centre, want)
+
+
+def test_seeded_draws_as_manual_seed_and_restores_the_outer_stream():
+    from grmc_plugin.data.sampling import seeded
+
+    torch.manual_seed(5)
+    expected = torch.rand(4)
+    torch.manual_seed(123)
+    outer = torch.get_rng_state()
+    with seeded(5):
+        inside = torch.rand(4)
+    assert torch.equal(inside, expected)  # the same stream as torch.manual_seed(5) gives the CPU
+    assert torch.equal(torch.get_rng_state(), outer)  # and the caller's stream goes on untouched

@@ -140,10 +140,12 @@ class DemoSettings:
     labels: Sequence[int] = (10,)  # 1 % of the training scenes, the paper's smallest budget
     curve_methods: Sequence[str] = ("random", "grmc")
     smallest_only_methods: Sequence[str] = ("moco",)
-    # chosen on the validation scenes: at Adam 1e-3 every init's validation d1
-    # with 10 labels still rose between steps 100 and 120 and levels off by
-    # ~150-250 steps; at the paper's 1e-4 it was still rising at 150 (the old default)
-    finetune_steps: int = 200
+    # chosen on the validation scenes: at Adam 1e-3 (constant) the mean validation d1
+    # of every init with 10 labels levels off by steps 100-125 and only wobbles
+    # after (two 200-step runs: random 0.432 / 0.447 / 0.440 at steps 124 / 149 /
+    # 199, grmc 0.441 / 0.418 / 0.422, moco 0.452 / 0.428 / 0.421); at the paper's
+    # 1e-4 it was still rising at 150. 150 steps keep ~25 steps of plateau and fit the budget.
+    finetune_steps: int = 150
     finetune_batch_size: int = 8
     finetune_lr: float = 1e-3
     val_every: int = 25
