@@ -220,7 +220,7 @@ class DepthModel(pl.LightningModule):
       the export's metadata (an encoder pretrained on [0, 1] inputs), else ``True``;
     * ``fused_adam``: Adam's update as one fused kernel per step (CUDA; the CPU
       from torch 2.4): the same update, 7x faster than torch's default CPU loop
-      (75 -> 11 ms per step for resnet18 + DenseDepth on one core), but its float
+      (72 -> 9.5 ms per step for resnet18 + DenseDepth on one core), but its float
       rounding differs, so a run's numbers change slightly. Off by default, so
       earlier runs and the README's benchmark tables reproduce; ``grmc demo`` turns it on.
 
