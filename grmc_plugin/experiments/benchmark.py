@@ -7,7 +7,7 @@ stand-in) and writes ``results.md`` (:func:`~grmc_plugin.experiments.tables.benc
 ``results.csv`` and ``results.json`` under ``out``. The settings come in three
 presets (``nyu``: the paper's; ``synthetic``: CPU-sized; ``quick``: every cell
 in minutes, a smoke run) and one profile (``cpu``: Table 2 on the embedded
-scenes, 5 seeds; about 75 minutes on 2 cores, estimated from its one-core cell times).
+scenes, 5 seeds; about 89 minutes on 2 cores, projected from a run stopped after 54 min).
 """
 
 from __future__ import annotations
@@ -50,8 +50,8 @@ _PRESETS: dict[str, dict[str, Any]] = {
                       finetune_epochs=None, finetune_lr=1e-4, synthetic_unlabeled=2000, synthetic_train=1000,
                       synthetic_test=200, num_workers=2, checkpoint_every=500),
     # --profile cpu: Table 2 (1 / 3 / 5 / 10 % labels; random, rotation, moco, grmc) on the
-    # embedded scenes, 5 fine-tuning seeds on 2 pretraining seeds: about 75 min on 2 cores with
-    # --jobs 2 (estimated from one-core cells alone: 7-11 min per pretraining run, 50-85 s per fine-tuning cell).
+    # embedded scenes, 5 fine-tuning seeds on 2 pretraining seeds: about 89 min on 2 cores with
+    # --jobs 2 (measured alone: 39 min for the 6 pretraining runs, then 37 s of wall time per fine-tuning cell).
     # The demo's settings, chosen on the validation scenes (see DemoSettings), with twice
     # the pretraining steps.
     "cpu": dict(arch="resnet18", tables=(2,), table2_methods=("random", "rotation", "moco", "grmc"),
