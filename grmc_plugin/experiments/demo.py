@@ -277,7 +277,7 @@ def run_demo(settings: DemoSettings | None = None) -> dict[str, Any]:
         ran_in_workers = _fill_in_workers(s, cells, folder, runs, jobs, threads) if jobs > 1 else 0
         cells.progress = None if jobs > 1 else progress  # the workers advanced the bar for every cell
         with torch_threads(threads):  # every cell when jobs == 1; else none is left to train
-            encoders, pretrain_dirs = _demo_pretrain(s, cells, out, folder)
+            encoders, pretrain_dirs = _demo_pretrain(s, cells, folder)
             results = _demo_finetune(s, cells, out, runs, encoders, eval_set)
         cells.skipped -= ran_in_workers
         cells.progress = progress
@@ -341,15 +341,19 @@ def _pretrain_config(s: DemoSettings, method: str, seed: int, run_dir: Path, fol
     }
 
 
+def _pretrain_dir(s: DemoSettings, method: str, seed: int) -> Path:
+    return Path(s.out) / "pretrain" / method / f"seed{seed}"
+
+
 def _pretrain_run(s: DemoSettings, cells: _Cells, folder: Path, method: str, seed: int) -> str:
     """Pretrain ``method`` with ``seed`` (or find it finished); returns its encoder."""
     cells.note(f"pretrain {method}, seed {seed}")
-    run_dir = Path(s.out) / "pretrain" / method / f"seed{seed}"
+    run_dir = _pretrain_dir(s, method, seed)
     cfg = _pretrain_config(s, method, seed, run_dir, folder)
     return _pretrain_cell(cells, run_dir, cfg, keep_checkpoint=s.keep_checkpoints == "all")["encoder"]
 
 
-def _demo_pretrain(s: DemoSettings, cells: _Cells, out: Path,
+def _demo_pretrain(s: DemoSettings, cells: _Cells,
                    folder: Path) -> tuple[dict[tuple[str, int], str], dict[tuple[str, int], Path]]:
     """Pretrain every method with every pretraining seed; returns encoders and run directories by (method, seed)."""
     encoders: dict[tuple[str, int], str] = {}
@@ -357,7 +361,7 @@ def _demo_pretrain(s: DemoSettings, cells: _Cells, out: Path,
     for seed in s.pretrain_seeds:
         for method in s.pretrain_methods:
             encoders[method, seed] = _pretrain_run(s, cells, folder, method, seed)
-            pretrain_dirs[method, seed] = out / "pretrain" / method / f"seed{seed}"
+            pretrain_dirs[method, seed] = _pretrain_dir(s, method, seed)
             _advance(cells.progress)
     return encoders, pretrain_dirs
 
