@@ -190,8 +190,19 @@ def test_cpu_profile_plans_table2_with_five_seeds_on_two_pretraining_seeds():
     assert cfg["model"]["bn_splits"] == 4 and cfg["model"]["lr_schedule"] == "constant"
     assert cfg["model"]["proj_batch_norm"] is True
     assert cfg["probe"]["data"] == "synthetic"
+    from grmc_plugin.experiments.grid import _finetune_config
+
+    # the profile fine-tunes with fused Adam; the other presets' cells keep their recorded settings
+    ft = _finetune_config(s, "random", "resnet18", "densedepth", 0, Path("r"), 0.01, 10)
+    assert ft["model"]["fused_adam"] is True and ft["trainer"]["max_steps"] == 200
+    other = _finetune_config(BenchmarkSettings(quick=True).resolved(), "random", "resnet18", "densedepth", 0,
+                             Path("r"), 0.01, 2)
+    assert "fused_adam" not in other["model"]
+    with pytest.raises(ConfigError, match="fused_adam"):
+        BenchmarkSettings(profile="cpu", fused_adam="yes").resolved()
     # explicit choices still win over the profile's
     assert BenchmarkSettings(profile="cpu", seeds=(3, 4)).resolved().seeds == (3, 4)
+    assert BenchmarkSettings(profile="cpu", fused_adam=False).resolved().fused_adam is False
     with pytest.raises(ConfigError, match="profile"):
         BenchmarkSettings(profile="cpu", quick=True).resolved()
 
@@ -212,6 +223,7 @@ def test_table2_markdown_gives_paired_intervals_and_the_factor_only_for_a_signif
     assert "| grmc - random | +0.050 [95 % CI +0.050, +0.050] ✓" in md
     assert "grmc is significantly better than random" in md and "Label efficiency (d1, mean over seeds): " in md
     assert "not given" not in md and "**" not in md.split("## Table 2")[1]
+    assert "Fine-tuning: fused Adam lr 0.001, batch 8, 200 steps." in md
     noisy = rows("random", 0.40) + rows("rotation", 0.39) + rows("moco", 0.41) + rows("grmc", 0.38, step=0.06)
     md = benchmark_markdown(noisy, s, desc, "shift")
     assert "no significant difference between grmc and random" in md

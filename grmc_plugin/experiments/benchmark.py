@@ -50,17 +50,17 @@ _PRESETS: dict[str, dict[str, Any]] = {
                       finetune_epochs=None, finetune_lr=1e-4, synthetic_unlabeled=2000, synthetic_train=1000,
                       synthetic_test=200, num_workers=2, checkpoint_every=500),
     # --profile cpu: Table 2 (1 / 3 / 5 / 10 % labels; random, rotation, moco, grmc) on the
-    # embedded scenes, 5 fine-tuning seeds on 2 pretraining seeds: about 89 min on 2 cores with
-    # --jobs 2 (measured alone: 39 min for the 6 pretraining runs, then 37 s of wall time per fine-tuning cell).
-    # The demo's settings, chosen on the validation scenes (see DemoSettings), with twice
-    # the pretraining steps.
+    # embedded scenes, 5 fine-tuning seeds on 2 pretraining seeds, with --jobs 2 on 2 cores (the
+    # README gives the measured wall time). The demo's settings, chosen on the validation scenes
+    # (see DemoSettings), with 300 pretraining steps and 200 fine-tuning steps (the demo's 150 were
+    # chosen at 10 labels only); fused Adam as in the demo: the same update, ~20 % less time per cell.
     "cpu": dict(arch="resnet18", tables=(2,), table2_methods=("random", "rotation", "moco", "grmc"),
                 methods=("random", "rotation", "moco", "grmc"), seeds=(0, 1, 2, 3, 4), pretrain_seeds=(0, 1),
                 input_size=(72, 96), pretrain_batch_size=32, queue_size=512, key_momentum=0.99,
                 pretrain_lr_schedule="constant", bn_splits=4, proj_batch_norm=True, probe_every=50, pretrain_steps=300,
                 pretrain_epochs=None, finetune_batch_size=8, finetune_steps=200, finetune_epochs=None,
-                finetune_lr=1e-3, synthetic_unlabeled=2400, synthetic_train=1000, synthetic_test=100,
-                num_workers=0, checkpoint_every=500, jobs=0, threads=1),
+                finetune_lr=1e-3, fused_adam=True, synthetic_unlabeled=2400, synthetic_train=1000,
+                synthetic_test=100, num_workers=0, checkpoint_every=500, jobs=0, threads=1),
     # Every cell of every table in a few CPU minutes; the numbers mean nothing. 200
     # training scenes make 1 % two labels: at 32x32 the deepest features are 1x1, and
     # BatchNorm cannot train on a batch of one such map.
@@ -136,6 +136,8 @@ class BenchmarkSettings:
     finetune_steps: int | None = None
     finetune_epochs: int | None = None
     finetune_lr: float = 1e-4
+    # Adam's update as one kernel per step (DepthModel.fused_adam); None: off, except in --profile cpu
+    fused_adam: bool | None = None
     synthetic_unlabeled: int | None = None
     synthetic_train: int | None = None
     synthetic_test: int | None = None
@@ -252,6 +254,8 @@ class BenchmarkSettings:
         if self.protocol == "paper" and self.pretrain_lr_schedule not in (None, "step"):
             raise ConfigError(f"--protocol paper pretrains with the step schedule; this preset sets lr_schedule "
                               f"{self.pretrain_lr_schedule!r} (the cpu profile's constant lr): use one or the other")
+        if self.fused_adam is not None and not isinstance(self.fused_adam, bool):
+            raise ConfigError(f"fused_adam must be true or false, got {self.fused_adam!r}")
         if not isinstance(self.jobs, int) or self.jobs < 0:
             raise ConfigError(f"--jobs must be an integer >= 0 (0: one per CPU core), got {self.jobs!r}")
         if self.threads is not None and (not isinstance(self.threads, int) or self.threads < 1):

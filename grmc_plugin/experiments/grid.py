@@ -111,6 +111,8 @@ def _finetune_config(s: BenchmarkSettings, encoder: str, arch: str, head: str, s
     trainer.update(max_steps=steps, max_epochs=10**6, checkpoint_every_n_steps=every,
                    log_every_n_steps=max(1, min(10, steps // 5)))
     model = {"encoder": encoder, "arch": arch, "head": head, "lr": float(s.finetune_lr)}
+    if s.fused_adam:  # only when on: the cells of runs without it keep their recorded settings
+        model["fused_adam"] = True
     model.update(s.protocol_switches["finetune"].get(head, {}))
     return {"model": model, "data": data, "trainer": trainer}
 
@@ -281,15 +283,21 @@ def _pretrain_seed_for(s: BenchmarkSettings, plan: _Plan, seed: int) -> int:
     return plan.pre_seeds[0] if s.share_pretraining else seed
 
 
+def _pretraining_key(run: _Run, method: str, arch: str, seed: int) -> tuple[str, str, int] | None:
+    """The pretraining ``(method, arch, seed)`` that fine-tuning seed ``seed`` starts from (``None``: none)."""
+    if not get_method(method).requires_training:  # built by the depth fine-tuner itself (random, imagenet:<file>)
+        return None
+    return method, arch, _pretrain_seed_for(run.s, run.plan, seed)
+
+
 def _cell_encoder(run: _Run, encoders: Mapping[tuple[str, str, int], str], method: str, arch: str,
                   seed: int) -> tuple[str | None, str]:
     """``(encoder, status)`` of a fine-tuning cell; ``encoder`` is ``None`` when the cell cannot run."""
-    s = run.s
-    cls = get_method(method)
-    if not cls.requires_training:  # built by the depth fine-tuner itself (random, imagenet:<file>)
-        spec = cls.depth_encoder(s.imagenet_file(arch))
+    key = _pretraining_key(run, method, arch, seed)
+    if key is None:
+        spec = get_method(method).depth_encoder(run.s.imagenet_file(arch))
         return (spec, "ok") if spec else (None, "not run (no --imagenet-weights)")
-    encoder = encoders.get((method, arch, _pretrain_seed_for(s, run.plan, seed)))
+    encoder = encoders.get(key)
     return (encoder, "ok") if encoder is not None else (None, "not run (pretraining failed)")
 
 

@@ -203,16 +203,6 @@ def _finetune_task(index: int, encoders: dict[tuple[str, str, int], str], num_tr
     return _report(run, None, before)
 
 
-def _needs(run: "_Run", cell: dict[str, Any]) -> tuple[str, str, int] | None:
-    """The pretraining ``(method, arch, seed)`` a fine-tuning cell starts from (``None``: none)."""
-    from grmc_plugin.experiments.grid import _pretrain_seed_for
-    from grmc_plugin.registry import get_method
-
-    if not get_method(cell["method"]).requires_training:
-        return None
-    return cell["method"], run.plan.archs[cell["head"]], _pretrain_seed_for(run.s, run.plan, cell["seed"])
-
-
 def fill_cells(run: "_Run", jobs: int, threads: int) -> int:
     """Train and evaluate every unfinished cell of ``run`` in ``jobs`` processes; returns the cells they ran.
 
@@ -221,7 +211,7 @@ def fill_cells(run: "_Run", jobs: int, threads: int) -> int:
     bug, stops the whole run as it would without ``--jobs``.
     """
     from grmc_plugin.experiments.cells import _advance
-    from grmc_plugin.experiments.grid import _num_train, _pretraining_keys, _unlabeled_source
+    from grmc_plugin.experiments.grid import _num_train, _pretraining_key, _pretraining_keys, _unlabeled_source
 
     source = _unlabeled_source(run)  # rendered once, here, before any worker reads it
     num_train = _num_train(run.s)
@@ -240,7 +230,8 @@ def fill_cells(run: "_Run", jobs: int, threads: int) -> int:
         return lambda encoders: (_finetune_task, (index, encoders, num_train))
 
     roots = {key: (_pretrain_task, (source, key)) for key in _pretraining_keys(run.plan)}
-    dependents = [(_needs(run, cell), finetune(index)) for index, cell in enumerate(run.plan.finetunes)]
+    dependents = [(_pretraining_key(run, cell["method"], run.plan.archs[cell["head"]], cell["seed"]), finetune(index))
+                  for index, cell in enumerate(run.plan.finetunes)]
     run_in_workers(jobs, threads, _benchmark_run, (run.s,), roots, dependents, on_result,
                    on_orphans=lambda n: _advance(run.cells.progress, n), what=f"{run.out}: a benchmark")
     return ran

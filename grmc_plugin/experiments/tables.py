@@ -80,7 +80,7 @@ def _header_lines(s: BenchmarkSettings, eval_desc: Mapping[str, str]) -> list[st
         + (f", shuffle-BN as {s.bn_splits} groups" if s.bn_splits else "")
         + (", BatchNorm in the projection head" if s.proj_batch_norm else "")
         + (f", online depth probe every {s.probe_every} steps" if s.probe_every else "") + ".",
-        f"Fine-tuning: Adam lr {s.finetune_lr:g}, batch {s.finetune_batch_size}, " +
+        f"Fine-tuning: {'fused ' if s.fused_adam else ''}Adam lr {s.finetune_lr:g}, batch {s.finetune_batch_size}, " +
         (f"{s.finetune_steps} steps" if s.finetune_steps else f"{s.finetune_epochs} epochs") + ".",
         "Protocol: " + ("the paper's (RGB query in [0, 1], lr x0.1 every 30 epochs, DenseDepth loss without its "
                         "gradient term, predictions clipped at 0.1 m), for every method alike."
