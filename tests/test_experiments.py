@@ -135,7 +135,19 @@ def test_quick_benchmark_fills_every_cell_of_all_three_tables(quick_run):
     t3 = [r for r in rows if r["table"] == 3]
     assert {(r["head"], r["method"]) for r in t1} == {(h, m) for h in paper.HEADS for m in ex.TABLE1_METHODS}
     assert {(r["method"], r["label_fraction"]) for r in t2} == {
-        (m, f) for m in ex.TABLE2_METHODS for f in paper.LABEL_FRACTIONS}
+        (m, f) for m in (*ex.TABLE2_METHODS, "prior") for f in paper.LABEL_FRACTIONS}
+    # the image-blind prior: no run, the labels of the seed's fine-tuning cells, scored on the same test split
+    prior = {r["label_fraction"]: r for r in t2 if r["method"] == "prior"}
+    random = {r["label_fraction"]: r for r in t2 if r["method"] == "random"}
+    for f, row in prior.items():
+        assert row["run_dir"] == "" and row["num_labeled"] == random[f]["num_labeled"]
+        assert row["num_images"] == 4 and row["eval_data"] == random[f]["eval_data"]
+    from grmc_plugin.data.labels import read_subset_file, select_labeled_subset
+    from grmc_plugin.experiments.cells import _synthetic
+
+    names = _synthetic(200, (32, 32), split="train").names
+    used = read_subset_file(Path(random[0.05]["run_dir"]) / "labeled_subset.txt")
+    assert sorted(used) == sorted(names[i] for i in select_labeled_subset(names, num_labels=10, seed=0))
     assert {r["num_labeled"] for r in t2} == {2, 6, 10, 20}  # 1/3/5/10 % of the 200 quick training scenes
     assert {r["method"] for r in t3} == set(ex.TABLE3_METHODS) and {r["eval_set"] for r in t3} == {"shift"}
     for r in rows:
@@ -162,7 +174,8 @@ def test_quick_benchmark_writes_results_md_and_csv(quick_run):
     assert md.count("| imagenet |") == 2  # one row per head
     with open(out / "results.csv", newline="") as fh:
         table = list(csv.DictReader(fh))
-    assert len(table) == 12 + 8 + 4
+    assert len(table) == 12 + 8 + 4 + 4  # Table 1, Table 2 (+ its 4 prior rows), Table 3
+    assert "| prior | d1 |" in md and "`prior`: the per-pixel geometric mean" in md
     assert set(METRIC_NAMES) <= set(table[0])
     grmc_t1 = next(r for r in table if r["table"] == "1" and r["method"] == "grmc" and r["head"] == "fcrn")
     row = next(r for r in result["rows"] if r["table"] == 1 and r["method"] == "grmc" and r["head"] == "fcrn")
@@ -224,6 +237,11 @@ def test_table2_markdown_gives_paired_intervals_and_the_factor_only_for_a_signif
     assert "grmc is significantly better than random" in md and "Label efficiency (d1, mean over seeds): " in md
     assert "not given" not in md and "**" not in md.split("## Table 2")[1]
     assert "Fine-tuning: fused Adam lr 0.001, batch 8, 200 steps." in md
+    # with the image-blind prior's rows: a row of its own, and every init against it
+    prior = [dict(r, method="prior", d1=0.44 + 0.01 * r["seed"]) for r in rows("random", 0.0)]
+    md = benchmark_markdown(clear + prior, s, desc, "shift")
+    assert "| prior | d1 |" in md and "| grmc - prior |" in md and "| random - prior |" in md
+    assert "| prior - random |" not in md and "| grmc - random | +0.050 [95 % CI +0.050, +0.050] ✓" in md
     noisy = rows("random", 0.40) + rows("rotation", 0.39) + rows("moco", 0.41) + rows("grmc", 0.38, step=0.06)
     md = benchmark_markdown(noisy, s, desc, "shift")
     assert "no significant difference between grmc and random" in md
@@ -294,10 +312,11 @@ def test_jobs_run_cells_in_one_thread_workers_with_the_same_numbers(quick_run, t
     key = ("method", "label_fraction", "seed")
     ours = {tuple(r[k] for k in key): r for r in result["rows"] if r["method"] != "failing_pretext"}
     theirs = {tuple(r[k] for k in key): r for r in serial["rows"] if r["table"] == 2 and tuple(r[k] for k in key) in ours}
-    assert len(ours) == len(theirs) == 4
+    assert len(ours) == len(theirs) == 4 + 2  # and the prior's rows at both budgets
     for k, row in ours.items():
         assert [row[m] for m in METRIC_NAMES] == [theirs[k][m] for m in METRIC_NAMES], k
-        assert json.loads((Path(row["run_dir"]) / "cell.json").read_text())["torch_threads"] == 1
+        if row["method"] != "prior":
+            assert json.loads((Path(row["run_dir"]) / "cell.json").read_text())["torch_threads"] == 1
     with pytest.raises(ConfigError, match="--jobs"):
         BenchmarkSettings(quick=True, jobs=-1).resolved()
 
@@ -375,8 +394,21 @@ def test_demo_runs_end_to_end_and_writes_every_figure(tmp_path, monkeypatch):
     # the frozen readout at the smallest budget only
     rows = [[c.strip() for c in line.split("|")[1:3]] for line in result["table"].splitlines()[2:]]
     assert rows == [["finetune", "random"], ["finetune", "grmc"], ["finetune", "moco"], ["finetune", "random"],
-                    ["finetune", "grmc"], ["frozen", "random"], ["frozen", "grmc"], ["frozen", "moco"]]
-    assert len(result["results"]) == 8 * 2  # x 2 seeds
+                    ["finetune", "grmc"], ["frozen", "random"], ["frozen", "grmc"], ["frozen", "moco"],
+                    ["no training", "prior (image-blind)"], ["no training", "prior (image-blind)"]]
+    assert len(result["results"]) == 10 * 2  # x 2 seeds
+    # the image-blind prior of a seed sees exactly the labels that seed's fine-tuning runs trained on
+    from grmc_plugin.data.labels import read_subset_file, select_labeled_subset
+    from grmc_plugin.experiments.cells import _synthetic
+
+    train = _synthetic(20, (32, 32), split="train")
+    for seed in (0, 1):
+        used = read_subset_file(tmp_path / "demo" / "finetune" / "random" / "labels4" / f"seed{seed}" /
+                                "labeled_subset.txt")
+        assert sorted(used) == sorted(train.names[i] for i in select_labeled_subset(train.names, num_labels=4,
+                                                                                   seed=seed))
+    assert "`prior`: the per-pixel geometric mean" in md
+    assert (report / "results.csv").read_text().count("prior,prior,") == 4
     assert all(math.isfinite(r["d1"]) for r in result["results"])
     # the probe ran in pretraining, the validation loop in fine-tuning
     pre = (tmp_path / "demo" / "pretrain" / "grmc" / "seed0" / "logs").glob("*/metrics.csv")
@@ -403,7 +435,7 @@ def test_demo_runs_end_to_end_and_writes_every_figure(tmp_path, monkeypatch):
     # the cells in one process, one after the other: the workers' numbers to the last bit
     serial = run_demo(DemoSettings(out=str(tmp_path / "serial"), tiny=True, progress=False, jobs=1))
     assert serial["timing"]["jobs"] == 1 and serial["trained"] == 2 + 10
-    ours = {(r["method"], r["labels"], r["seed"]): r for r in result["results"] if r["protocol"] == "finetune"}
+    ours = {(r["method"], r["labels"], r["seed"]): r for r in result["results"] if r["protocol"] != "frozen"}
     for row in serial["results"]:
         assert [row[m] for m in METRIC_NAMES] == [ours[row["method"], row["labels"], row["seed"]][m]
                                                    for m in METRIC_NAMES], row
@@ -433,6 +465,44 @@ def test_demo_verdict_uses_intervals_and_says_no_significant_difference():
     w = ex.demo_verdict(clear, s)
     assert w["comparisons"][0]["favours_method"] and "grmc is significantly better than random" in w["text"]
     assert "random needs" in w["label_efficiency"]
+
+
+def test_demo_verdict_compares_every_protocol_with_the_image_blind_prior():
+    s = DemoSettings(labels=(10,), seeds=(0, 1, 2), frozen_readout=True).resolved()
+
+    def rows(method, vals, protocol):
+        return [dict(method=method, labels=10, seed=k, d1=v, protocol=protocol) for k, v in enumerate(vals)]
+
+    results = (rows("random", (0.50, 0.52, 0.49), "finetune") + rows("random", (0.40, 0.41, 0.39), "frozen")
+               + rows("prior", (0.45, 0.46, 0.44), "prior"))
+    found = {(c["protocol"], c["method"], c["baseline"]): c for c in ex.demo_verdict(results, s)["comparisons"]}
+    assert set(found) == {("finetune", "random", "prior"), ("frozen", "random", "prior")}
+    assert found["finetune", "random", "prior"]["mean"] == pytest.approx(0.0533333, abs=1e-6)
+    assert found["frozen", "random", "prior"]["mean"] == pytest.approx(-0.05)
+    text = ex.demo_verdict(results, s)["text"]
+    assert "finetune, 10 labels: random is significantly better than prior" in text
+    assert "frozen, 10 labels: random is significantly worse than prior" in text
+
+
+def test_label_mean_prior_is_the_geometric_mean_of_the_labeled_depths():
+    from grmc_plugin.errors import DataFormatError
+    from grmc_plugin.experiments.prior import LabelMeanPrior
+
+    depth_a = np.array([[1.0, 4.0], [2.0, 0.0]], np.float32)  # 0: no ground truth at that pixel
+    depth_b = np.array([[4.0, 1.0], [8.0, 0.0]], np.float32)
+    data = [{"rgb": np.zeros((2, 2, 3), np.uint8), "depth": d, "name": f"s{i}"} for i, d in enumerate((depth_a,
+                                                                                                      depth_b))]
+    prior = LabelMeanPrior.fit(data, [0, 1])
+    # sqrt(1*4), sqrt(4*1), sqrt(2*8); the pixel no label covers: the median of the valid depths (1,4,2,4,1,8)
+    np.testing.assert_allclose(prior.depth.numpy(), [[2.0, 2.0], [4.0, 3.0]], rtol=1e-6)
+    out = prior.predict(torch.zeros(3, 3, 4, 4), flip_tta=True)
+    assert tuple(out.shape) == (3, 1, 4, 4) and torch.equal(out[0], out[2])
+    assert LabelMeanPrior.fit(data, [1]).depth[0, 0] == 4.0  # only the labels it is given
+    with pytest.raises(DataFormatError, match="at least one"):
+        LabelMeanPrior.fit(data, [])
+    blank = [{"rgb": np.zeros((2, 2, 3), np.uint8), "depth": np.zeros((2, 2), np.float32), "name": "z"}]
+    with pytest.raises(DataFormatError, match="no valid depth"):
+        LabelMeanPrior.fit(blank, [0])
 
 
 def test_demo_settings_are_validated():

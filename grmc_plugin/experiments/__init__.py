@@ -8,7 +8,9 @@ Experiments section:
   ResNet-50; ``arch=`` overrides both): pretrain on the unlabeled images,
   fine-tune on all labels, evaluate d1 d2 d3 rel rms log10;
 * Table 2 -- DenseDepth from random and grmc with 1 / 3 / 5 / 10 % of the
-  labels, and the label-efficiency factor (:func:`label_efficiency`);
+  labels, and the label-efficiency factor (:func:`label_efficiency`); on the
+  embedded scenes also the image-blind ``prior`` row (each seed's labeled
+  depth maps averaged, :mod:`~grmc_plugin.experiments.prior`);
 * Table 3 -- the NYU-fine-tuned DenseDepth models of random / rotation / moco
   / grmc, zero-shot on Make3D (rel rms log10). Without a Make3D folder they
   are scored on a *shifted synthetic* split instead (unseen scenes, sensor
@@ -23,15 +25,16 @@ per cell, seed and evaluation set with every metric.
 
 ``run_demo(DemoSettings())`` is the main job on the embedded synthetic scenes:
 pretrain grmc and moco, fine-tune DenseDepth from grmc, moco and random
-initialisations with few labels over several seeds, evaluate, and write a
-report (Figs. 3-5 of the paper, a label-efficiency curve, training curves,
+initialisations with few labels over several seeds, evaluate (next to the
+image-blind label-mean prior), and write a report (Figs. 3-5 of the paper, a label-efficiency curve, training curves,
 ``index.md`` / ``index.html``).
 
 The modules: :mod:`~grmc_plugin.experiments.paper` (the tables' methods,
 heads, label fractions and the paper's numbers), :mod:`~grmc_plugin.experiments.efficiency`
 (label efficiency), :mod:`~grmc_plugin.experiments.cells` (resumable cells and
 their data), :mod:`~grmc_plugin.experiments.benchmark` (the grid),
-:mod:`~grmc_plugin.experiments.tables` (``results.md``) and
+:mod:`~grmc_plugin.experiments.tables` (``results.md``),
+:mod:`~grmc_plugin.experiments.prior` (the image-blind baseline) and
 :mod:`~grmc_plugin.experiments.demo` (the demo and its report). The command
 lines (``grmc benchmark`` / ``grmc demo``) are in :mod:`grmc_plugin.cli`.
 

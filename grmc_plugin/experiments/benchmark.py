@@ -24,6 +24,7 @@ from grmc_plugin.experiments.grid import (  # noqa: F401 - _finetune_config, _pl
     _evaluation_sets,
     _finetune_config,
     _finetune_rows,
+    _prior_rows,
     _plan,
     _pretrain_config,
     _pretrain_encoders,
@@ -305,7 +306,7 @@ def run_benchmark(settings: BenchmarkSettings) -> dict[str, Any]:
             progress = run.cells.progress = None  # the assembling pass below trains nothing
         with torch_threads(s.threads):  # the serial pass: every cell here when jobs == 1, else none
             encoders = _pretrain_encoders(run)
-            rows = _finetune_rows(run, encoders)
+            rows = _finetune_rows(run, encoders) + _prior_rows(run)
     finally:
         if progress is not None:
             progress.close()

@@ -375,18 +375,25 @@ def _synthetic_evaluator(dataset: Any, device: str, batch_size: int = 16,
                          clip_min: float | None = None) -> Callable[[str], dict]:
     def run(ckpt: str) -> dict:
         from grmc_plugin.finetuning import load_depth_model
-        from grmc_plugin.runtime import resolve_device as _device
-        from grmc_plugin.metrics import evaluate
 
-        model = load_depth_model(ckpt)
-        result = evaluate(model, dataset, protocol="nyu", flip_tta=True, crop=SCORING_CROP, batch_size=batch_size,
-                          device=_device(device), clip_min=clip_min)
+        result = _synthetic_score(load_depth_model(ckpt), dataset, device, batch_size, clip_min)
         result["model"] = ckpt
         result["data"] = repr(dataset)
         return result
 
     run.clip_min = clip_min  # type: ignore[attr-defined] - _finetune_cell compares it with a stored evaluation
+    run.dataset = dataset  # type: ignore[attr-defined] - what models other than checkpoints are scored on
     return run
+
+
+def _synthetic_score(model: Any, dataset: Any, device: str, batch_size: int = 16,
+                     clip_min: float | None = None) -> dict:
+    """``model`` (anything with ``predict``) scored as every synthetic cell is: NYU protocol, flip TTA, SCORING_CROP."""
+    from grmc_plugin.metrics import evaluate
+    from grmc_plugin.runtime import resolve_device
+
+    return evaluate(model, dataset, protocol="nyu", flip_tta=True, crop=SCORING_CROP, batch_size=batch_size,
+                    device=resolve_device(device), clip_min=clip_min)
 
 
 def _file_evaluator(path: str, device: str, clip_min: float | None = None) -> Callable[[str], dict]:

@@ -2,7 +2,8 @@
 
 ``run_demo(DemoSettings())`` pretrains grmc and moco, fine-tunes DenseDepth
 from grmc, moco and random initialisations with few labels over several
-seeds, evaluates, and writes a report under ``OUT/report``: Figs. 3-5 of the
+seeds, evaluates them next to the image-blind label-mean prior
+(:mod:`~grmc_plugin.experiments.prior`), and writes a report under ``OUT/report``: Figs. 3-5 of the
 paper, a label-efficiency curve, training curves, ``index.md`` /
 ``index.html``, ``results.csv`` and ``results.json``.
 """
@@ -34,6 +35,7 @@ from grmc_plugin.experiments.cells import (
     _steps_multiple,
     _synthetic,
     _synthetic_evaluator,
+    _synthetic_score,
     _TrainSets,
     _write_csv,
     materialize_unlabeled,
@@ -41,6 +43,7 @@ from grmc_plugin.experiments.cells import (
 )
 from grmc_plugin.experiments.demo_report import _demo_figures, _write_demo_index
 from grmc_plugin.experiments.efficiency import label_efficiency
+from grmc_plugin.experiments.prior import label_mean_priors
 from grmc_plugin.experiments.parallel import job_count, run_in_workers, torch_threads, worker_state
 from grmc_plugin.experiments.stats import paired_difference
 from grmc_plugin.experiments.paper import VALIDATION_SPLIT
@@ -279,6 +282,8 @@ def run_demo(settings: DemoSettings | None = None) -> dict[str, Any]:
         with torch_threads(threads):  # every cell when jobs == 1; else none is left to train
             encoders, pretrain_dirs = _demo_pretrain(s, cells, folder)
             results = _demo_finetune(s, cells, out, runs, encoders, eval_set)
+        cells.note("label-mean prior")
+        priors = _demo_priors(s, eval_set)
         cells.skipped -= ran_in_workers
         cells.progress = progress
         cells.note("figures")
@@ -291,15 +296,16 @@ def run_demo(settings: DemoSettings | None = None) -> dict[str, Any]:
 
     timing = _demo_timing(s, cells, out, report, started, load_start)
     timing.update(jobs=jobs, torch_threads=threads or torch.get_num_threads())  # per cell: its numbers depend on it
-    verdict = demo_verdict(results, s)
-    table, markdown = demo_table(results, s), demo_markdown(results, s)
+    scored = [*results, *priors]
+    verdict = demo_verdict(scored, s)
+    table, markdown = demo_table(scored, s), demo_markdown(scored, s)
     notes = _demo_notes(s, timing, verdict, eval_name)
     index = _write_demo_index(report, markdown, figures, notes)
-    _write_csv(report / "results.csv", results,
+    _write_csv(report / "results.csv", scored,
                ("protocol", "method", "labels", "fraction", "seed", "pretrain_seed", *_all_metrics(), "run_dir"))
     atomic_write_json(report / "results.json", {"settings": _jsonable(dataclasses.asdict(s)),
-                                                "results": results, "verdict": verdict, "timing": timing})
-    return {"table": table, "markdown": markdown, "verdict": verdict, "timing": timing, "results": results,
+                                                "results": scored, "verdict": verdict, "timing": timing})
+    return {"table": table, "markdown": markdown, "verdict": verdict, "timing": timing, "results": scored,
             "figures": figures, "index": str(index), "report_dir": str(report), "trained": cells.trained,
             "skipped": cells.skipped}
 
@@ -311,6 +317,18 @@ def _jobs_and_threads(s: DemoSettings) -> tuple[int, int | None]:
     jobs = job_count(s)
     threads = s.threads if s.threads is not None else (None if resolve_device(s.device) == "cuda" else 1)
     return jobs, threads
+
+
+def _demo_priors(s: DemoSettings, eval_set: Any) -> list[dict[str, Any]]:
+    """The image-blind label-mean prior of every (budget, seed): what a network scores without reading the image."""
+    train = _synthetic(s.train_images, s.input_size, split="train")  # names only; just the labeled scenes render
+
+    def score(model: Any) -> dict[str, Any]:
+        return _synthetic_score(model, eval_set, s.device)
+
+    return [dict(protocol="prior", method="prior", labels=n, fraction=n / s.train_images, seed=seed, pretrain_seed=None,
+                 run_dir="", **{k: m.get(k) for k in _all_metrics()})
+            for n, seed, m in label_mean_priors(train, s.labels, s.seeds, score)]
 
 
 def _demo_eval_set(s: DemoSettings) -> tuple[Any, str]:
@@ -522,7 +540,9 @@ def _demo_compute_seconds(out: Path) -> float:
 # the report
 # ======================================================================================
 #: the comparisons the demo decides, method first
-COMPARISONS = (("grmc", "random"), ("grmc", "moco"), ("moco", "random"))
+#: (the label-mean prior, method "prior", has no protocol: every protocol's inits are compared with it)
+COMPARISONS = (("grmc", "random"), ("grmc", "moco"), ("moco", "random"),
+               ("grmc", "prior"), ("moco", "prior"), ("random", "prior"))
 
 
 def demo_verdict(results: Sequence[Mapping[str, Any]], s: DemoSettings) -> dict[str, Any]:
@@ -536,7 +556,7 @@ def demo_verdict(results: Sequence[Mapping[str, Any]], s: DemoSettings) -> dict[
     for protocol in s.protocols:
         def d1(method: str) -> dict[int, float]:
             return {r["seed"]: r["d1"] for r in results if r["method"] == method and r["labels"] == labels
-                    and r.get("protocol", "finetune") == protocol}
+                    and r.get("protocol", "finetune") in (protocol, "prior")}
 
         for method, baseline in COMPARISONS:
             ours, base = d1(method), d1(baseline)

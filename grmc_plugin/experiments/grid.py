@@ -27,11 +27,13 @@ from grmc_plugin.experiments.cells import (
     _steps_multiple,
     _synthetic,
     _synthetic_evaluator,
+    _synthetic_score,
     _TrainSets,
     materialize_unlabeled,
     paired_pretrain_seed,
 )
 from grmc_plugin.experiments.efficiency import _fraction_key
+from grmc_plugin.experiments.prior import label_mean_priors
 from grmc_plugin.experiments.paper import SHIFT_DESCRIPTION, SHIFT_SPLIT, TABLE2_METHODS, TABLE3_METHODS, _arch_for
 from grmc_plugin.registry import get_method
 
@@ -274,6 +276,34 @@ def _finetune_rows(run: _Run, encoders: Mapping[tuple[str, str, int], str]) -> l
     rows: list[dict[str, Any]] = []
     for cell in run.plan.finetunes:
         rows += _finetune_cell_rows(run, cell, encoders, num_train)
+    return rows
+
+
+def _prior_rows(run: _Run) -> list[dict[str, Any]]:
+    """Table 2's image-blind row on the embedded scenes: the label-mean prior of every budget and seed (no training).
+
+    Not on NYU: its test file is scored by path (``_file_evaluator``), and the prior would read every labeled
+    depth map of the training file.
+    """
+    from grmc_plugin.data.labels import num_labeled as count_labels
+
+    s = run.s
+    if s.nyu or 2 not in s.tables:
+        return []
+    train = _synthetic(s.synthetic_train, s.input_size, split="train")  # names only; just the labels render
+    dataset = run.evals.evaluators["test"].dataset
+
+    def score(prior: Any) -> dict[str, Any]:
+        return _synthetic_score(prior, dataset, s.device, clip_min=s.clip_min)
+
+    base = dict(table=2, head="densedepth", arch=_arch_for("densedepth", s.arch), method="prior", eval_set="test",
+                eval_data=run.evals.descriptions["test"], status="ok", run_dir="")
+    rows = []
+    for fraction in sorted(f for f in s.label_fractions if f < 1.0):
+        n = count_labels(len(train), fraction=fraction)
+        for _, seed, m in label_mean_priors(train, [n], s.seeds, score):
+            rows.append(dict(base, label_fraction=fraction, num_labeled=n, seed=seed, num_images=m.get("num_images"),
+                             **{k: m.get(k) for k in _all_metrics()}))
     return rows
 
 

@@ -35,6 +35,11 @@ __all__ = ["benchmark_markdown", "demo_markdown", "demo_table"]
 
 Rows = Sequence[Mapping[str, Any]]
 
+#: what the ``prior`` row of the demo's table and of Table 2 is, under the table
+PRIOR_NOTE = ("`prior`: the per-pixel geometric mean of the seed's labeled depth maps, the same for every image "
+              "(`grmc_plugin.experiments.prior`). It never sees the image, so a network uses the image only where "
+              "it beats this row.")
+
 
 def benchmark_markdown(rows: Rows, s: BenchmarkSettings, eval_desc: Mapping[str, str], zero_shot: str) -> str:
     """``results.md``: the paper's three tables filled with this run's numbers."""
@@ -140,9 +145,11 @@ def _table2_lines(rows: Rows, s: BenchmarkSettings) -> list[str]:
 
     fractions = sorted(f for f in s.label_fractions if f < 1.0)
     arch = _arch_for("densedepth", s.arch)
-    methods = [m for m in (s.table2_methods or TABLE2_METHODS) if m in s.methods]
-    lines = [f"## Table 2: label efficiency (DenseDepth / {arch})", ""]
     t2 = [r for r in rows if r["table"] == 2]
+    # the image-blind label-mean prior (experiments.prior), on the embedded scenes: a row, and every init against it
+    prior = ["prior"] if any(r["method"] == "prior" for r in t2) else []
+    methods = [m for m in (s.table2_methods or TABLE2_METHODS) if m in s.methods] + prior
+    lines = [f"## Table 2: label efficiency (DenseDepth / {arch})", ""]
     counts = {f: next((r["num_labeled"] for r in t2 if r["label_fraction"] == f), None) for f in fractions}
     header = "| " + " | ".join(f"{_pct(f)} ({counts[f]} labels)" for f in fractions) + " |"
     lines += ["| init | metric " + header, "|---|---|" + "---|" * len(fractions)]
@@ -154,7 +161,7 @@ def _table2_lines(rows: Rows, s: BenchmarkSettings) -> list[str]:
             if s.on_nyu and paper and arch == DEFAULT_ARCH["densedepth"]:
                 lines.append(f"| *paper* {method} | {metric} | " + " | ".join(
                     f"*{paper[f][metric]:.3f}*" if f in paper else "" for f in fractions) + " |")
-    lines += ["", _scored_line(clip_min=s.clip_min)]
+    lines += ["", _scored_line(clip_min=s.clip_min)] + (["", PRIOR_NOTE] if prior else [])
     if s.smoke:
         return lines + ["", "Smoke run (`--quick`): a few steps on tiny images; the numbers mean nothing, so no "
                         "comparison, verdict or label-efficiency factor is given.", ""]
@@ -175,8 +182,9 @@ def _table2_lines(rows: Rows, s: BenchmarkSettings) -> list[str]:
 
 def _table2_differences(t2: Rows, methods: Sequence[str], fractions: Sequence[float]) -> dict[str, Any]:
     """Rows of paired d1 differences (every method vs random, grmc vs every other) and the smallest-budget verdict."""
-    pairs = [(m, "random") for m in methods if m != "random"]
-    pairs += [("grmc", m) for m in methods if m not in ("grmc", "random") and "grmc" in methods]
+    pairs = [(m, "random") for m in methods if m not in ("random", "prior")]
+    pairs += [("grmc", m) for m in methods if m not in ("grmc", "random", "prior") and "grmc" in methods]
+    pairs += [(m, "prior") for m in methods if m != "prior" and "prior" in methods]
     lines, verdicts, grmc_better = [], [], False
     for method, baseline in pairs:
         cells = []
@@ -282,14 +290,20 @@ def demo_table(results: Rows, s: DemoSettings) -> str:
                     continue
                 lines.append(f"| {protocol} | {method} | {labels} ({_pct(labels / s.train_images)}) | {len(group)} | "
                              + " | ".join(_fmt([r[m] for r in group]) for m in ROW_METRICS) + " |")
+    for labels in s.labels:
+        group = [r for r in results if r["method"] == "prior" and r["labels"] == labels]
+        if group:
+            lines.append(f"| no training | prior (image-blind) | {labels} ({_pct(labels / s.train_images)}) | "
+                         f"{len(group)} | " + " | ".join(_fmt([r[m] for r in group]) for m in ROW_METRICS) + " |")
     return "\n".join(lines)
 
 
 def demo_markdown(results: Rows, s: DemoSettings) -> str:
     """The results section of the demo's report: the table and, under it, how it was scored (crop and clip)."""
     # the demo scores every split with the synthetic evaluator, i.e. with scoring_text()'s crop and clip
+    note = f"\n\n{PRIOR_NOTE}" if any(r["method"] == "prior" for r in results) else ""
     return ("## Results (mean ± sample std over fine-tuning seeds)\n\n" + demo_table(results, s)
-            + f"\n\n{_scored_line()}\n")
+            + f"\n\n{_scored_line()}{note}\n")
 
 
 def _demo_notes(s: DemoSettings, timing: Mapping[str, Any], verdict: Mapping[str, Any], eval_name: str) -> str:
