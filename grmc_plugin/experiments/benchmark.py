@@ -7,7 +7,7 @@ stand-in) and writes ``results.md`` (:func:`~grmc_plugin.experiments.tables.benc
 ``results.csv`` and ``results.json`` under ``out``. The settings come in three
 presets (``nyu``: the paper's; ``synthetic``: CPU-sized; ``quick``: every cell
 in minutes, a smoke run) and one profile (``cpu``: Table 2 on the embedded
-scenes, 5 seeds; about 89 minutes on 2 cores, projected from a run stopped after 54 min).
+scenes, 5 seeds; 77 minutes on 2 cores, measured alone, see the README).
 """
 
 from __future__ import annotations
