@@ -281,20 +281,22 @@ def demo_table(results: Rows, s: DemoSettings) -> str:
     """The demo's Markdown table: one row per (protocol, init, label budget), mean ± std over seeds."""
     lines = ["| protocol | init | labels | seeds | d1 ↑ | d2 ↑ | d3 ↑ | rel ↓ | rms ↓ | log10 ↓ |",
              "|---|---|---|---|---|---|---|---|---|---|"]
+
+    def row(protocol: str, init: str, labels: int, group: Rows) -> str:
+        return (f"| {protocol} | {init} | {labels} ({_pct(labels / s.train_images)}) | {len(group)} | "
+                + " | ".join(_fmt([r[m] for r in group]) for m in ROW_METRICS) + " |")
+
     for protocol in s.protocols:
         for labels in s.labels:
             for method in dict.fromkeys((*s.curve_methods, *s.smallest_only_methods)):
                 group = [r for r in results if r["method"] == method and r["labels"] == labels
                          and r.get("protocol", "finetune") == protocol]
-                if not group:
-                    continue
-                lines.append(f"| {protocol} | {method} | {labels} ({_pct(labels / s.train_images)}) | {len(group)} | "
-                             + " | ".join(_fmt([r[m] for r in group]) for m in ROW_METRICS) + " |")
+                if group:
+                    lines.append(row(protocol, method, labels, group))
     for labels in s.labels:
         group = [r for r in results if r["method"] == "prior" and r["labels"] == labels]
         if group:
-            lines.append(f"| no training | prior (image-blind) | {labels} ({_pct(labels / s.train_images)}) | "
-                         f"{len(group)} | " + " | ".join(_fmt([r[m] for r in group]) for m in ROW_METRICS) + " |")
+            lines.append(row("no training", "prior (image-blind)", labels, group))
     return "\n".join(lines)
 
 
