@@ -454,6 +454,7 @@ def _demo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--input-size", nargs=2, type=int, default=list(d.input_size), metavar=("H", "W"))
     p.add_argument("--pretrain-steps", type=int, default=d.pretrain_steps)
     p.add_argument("--finetune-steps", type=int, default=d.finetune_steps)
+    p.add_argument("--finetune-lr-schedule", choices=["constant", "cosine"], default=d.finetune_lr_schedule)
     p.add_argument("--labels", nargs="+", type=int, default=list(d.labels), help="label budgets (counts)")
     p.add_argument("--validation", action="store_true",
                    help="score on a validation split of training-distribution scenes instead of the test split")
@@ -470,6 +471,7 @@ def demo_settings_from_args(args: argparse.Namespace) -> DemoSettings:
     return DemoSettings(out=args.out, seeds=tuple(args.seeds), pretrain_seeds=tuple(args.pretrain_seeds),
                         frozen_readout=args.frozen_readout, arch=args.arch, input_size=tuple(args.input_size),
                         pretrain_steps=args.pretrain_steps, finetune_steps=args.finetune_steps,
+                        finetune_lr_schedule=args.finetune_lr_schedule,
                         labels=tuple(args.labels), eval_split="validation" if args.validation else "test",
                         num_workers=args.num_workers, device=args.device, tiny=args.tiny, jobs=args.jobs,
                         threads=args.threads, progress=not args.no_progress)

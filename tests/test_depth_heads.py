@@ -365,3 +365,31 @@ def test_fused_adam_is_the_same_update_in_one_kernel():
     assert fused.hparams.fused_adam is True  # recorded in the checkpoint's hyper-parameters
     with pytest.raises(ConfigError, match="fused_adam"):
         DepthModel(encoder="random", arch="resnet18", head="fcrn", fused_adam="yes")
+
+
+def test_cosine_lr_schedule_decays_to_near_zero_at_the_last_step():
+    import pytorch_lightning as pl
+
+    class _Lrs(pl.Callback):
+        def __init__(self) -> None:
+            self.lrs: list[float] = []
+
+        def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
+            self.lrs.append(trainer.optimizers[0].param_groups[0]["lr"])
+
+    samples = [{"image": torch.rand(3, 32, 32), "depth": torch.rand(1, 32, 32) * 5 + 0.5} for _ in range(8)]
+    batches = torch.utils.data.DataLoader(samples, batch_size=2)
+    seen = {}
+    for schedule in ("constant", "cosine"):
+        model = DepthModel(encoder="random", arch="resnet18", head="fcrn", lr=1e-3, lr_schedule=schedule)
+        lrs = _Lrs()
+        pl.Trainer(max_steps=4, accelerator="cpu", logger=False, enable_checkpointing=False,
+                   enable_progress_bar=False, enable_model_summary=False, callbacks=[lrs]).fit(model, batches)
+        seen[schedule] = lrs.lrs
+        assert model.hparams.lr_schedule == schedule  # recorded in the checkpoint's hyper-parameters
+    assert seen["constant"] == [1e-3] * 4
+    cosine = seen["cosine"]
+    assert cosine[0] == pytest.approx(1e-3) and all(a > b for a, b in zip(cosine, cosine[1:]))
+    assert 0 < cosine[-1] < 0.2e-3  # the last real update still moves the weights
+    with pytest.raises(ConfigError, match="lr_schedule"):
+        DepthModel(encoder="random", arch="resnet18", head="fcrn", lr_schedule="step")

@@ -378,7 +378,7 @@ def test_demo_runs_end_to_end_and_writes_every_figure(tmp_path, monkeypatch):
     monkeypatch.setattr(registry, "_PLUGINS", [])  # plug-ins earlier tests imported from their own tmp dirs
     # two worker processes (the default on a 2-core machine), one torch thread per cell
     result = run_demo(DemoSettings(out=str(tmp_path / "demo"), tiny=True, progress=False, frozen_readout=True,
-                                   jobs=2))
+                                   jobs=2, finetune_lr_schedule="cosine"))
     report = Path(result["report_dir"])
     assert report == tmp_path / "demo" / "report"
     names = {p.name for p in map(Path, result["figures"].values())}
@@ -387,6 +387,7 @@ def test_demo_runs_end_to_end_and_writes_every_figure(tmp_path, monkeypatch):
     for path in result["figures"].values():
         assert Path(path).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     md = (report / "index.md").read_text()
+    assert "Adam lr 0.001 (cosine)" in md  # the settings say which schedule fine-tuned
     html = (report / "index.html").read_text()
     for name in names:
         assert name in md and name in html
@@ -429,11 +430,14 @@ def test_demo_runs_end_to_end_and_writes_every_figure(tmp_path, monkeypatch):
         assert cell["torch_threads"] == 1, marker
         if "finetune" in cell:  # every fine-tuning cell, both protocols
             assert cell["config"]["model"]["fused_adam"] is True, marker
-    again = run_demo(DemoSettings(out=str(tmp_path / "demo"), tiny=True, progress=False, frozen_readout=True))
+            assert cell["config"]["model"]["lr_schedule"] == "cosine", marker
+    again = run_demo(DemoSettings(out=str(tmp_path / "demo"), tiny=True, progress=False, frozen_readout=True,
+                                  finetune_lr_schedule="cosine"))
     assert again["trained"] == 0 and again["skipped"] == 2 + 16
     assert [r["d1"] for r in again["results"]] == [r["d1"] for r in result["results"]]
     # the cells in one process, one after the other: the workers' numbers to the last bit
-    serial = run_demo(DemoSettings(out=str(tmp_path / "serial"), tiny=True, progress=False, jobs=1))
+    serial = run_demo(DemoSettings(out=str(tmp_path / "serial"), tiny=True, progress=False, jobs=1,
+                                   finetune_lr_schedule="cosine"))
     assert serial["timing"]["jobs"] == 1 and serial["trained"] == 2 + 10
     ours = {(r["method"], r["labels"], r["seed"]): r for r in result["results"] if r["protocol"] != "frozen"}
     for row in serial["results"]:
@@ -512,6 +516,20 @@ def test_demo_settings_are_validated():
         DemoSettings(queue_size=100, pretrain_batch_size=32).resolved()
     with pytest.raises(ConfigError, match="eval_split"):
         DemoSettings(eval_split="train").resolved()
+    with pytest.raises(ConfigError, match="finetune_lr_schedule"):
+        DemoSettings(finetune_lr_schedule="step").resolved()
+
+
+def test_demo_fine_tuning_lr_schedule_reaches_the_cell_config_only_when_set():
+    # cells of runs without the key keep their recorded settings (a rerun skips them)
+    from grmc_plugin.cli import build_parser, demo_settings_from_args
+    from grmc_plugin.experiments.demo import _finetune_config
+
+    default = _finetune_config(DemoSettings().resolved(), "finetune", "random", 10, 0, Path("r"))
+    assert "lr_schedule" not in default["model"]
+    args = build_parser().parse_args(["demo", "--finetune-lr-schedule", "cosine"])
+    cosine = demo_settings_from_args(args).resolved()
+    assert _finetune_config(cosine, "finetune", "random", 10, 0, Path("r"))["model"]["lr_schedule"] == "cosine"
 
 
 def test_every_nyu_table2_cell_trains_exactly_the_epochs_it_reports(tmp_path):

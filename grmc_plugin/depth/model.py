@@ -222,7 +222,11 @@ class DepthModel(pl.LightningModule):
       from torch 2.4): the same update, 7x faster than torch's default CPU loop
       (72 -> 9.5 ms per step for resnet18 + DenseDepth on one core), but its float
       rounding differs, so a run's numbers change slightly. Off by default, so
-      earlier runs and the README's benchmark tables reproduce; ``grmc demo`` turns it on.
+      earlier runs and the README's benchmark tables reproduce; ``grmc demo`` turns it on;
+    * ``lr_schedule``: ``"constant"`` (DenseDepth's Adam, the default) or ``"cosine"``
+      (per step, to 0 at the last step). With few labels a constant lr ends wherever
+      the last batches left the weights, so the score of a run depends on its last
+      step; a cosine decay ends at a settled point.
 
     Batches are dicts ``{"image": (B,3,H,W) in [0,1], "depth": (B,1,H,W) m,
     "mask": (B,1,H,W) bool}``. Ground truth is resized to the output resolution
@@ -254,10 +258,13 @@ class DepthModel(pl.LightningModule):
         input_standardize: bool | None = None,
         encoder_taps: str = "auto",
         fused_adam: bool = False,
+        lr_schedule: str = "constant",
     ) -> None:
         super().__init__()
         if not isinstance(fused_adam, bool):
             raise ConfigError(f"fused_adam must be true or false, got {fused_adam!r}")
+        if lr_schedule not in ("constant", "cosine"):
+            raise ConfigError(f"lr_schedule must be 'constant' or 'cosine', got {lr_schedule!r}")
         if input_standardize is not None and not isinstance(input_standardize, bool):
             raise ConfigError(f"input_standardize must be true, false or null, got {input_standardize!r}")
         if not isinstance(freeze_encoder, bool):
@@ -357,8 +364,19 @@ class DepthModel(pl.LightningModule):
                           f"[{self.hparams.min_depth}, {self.hparams.max_depth}] m and are not scored; val/d1, "
                           "val/rel, ... average the other batches", stacklevel=1)
 
-    def configure_optimizers(self) -> torch.optim.Optimizer:
-        params = [p for p in self.parameters() if p.requires_grad]
+    def configure_optimizers(self) -> Any:
+        optimizer = self._adam([p for p in self.parameters() if p.requires_grad])
+        if self.hparams.get("lr_schedule", "constant") == "constant":
+            return optimizer
+        from lightly.utils.scheduler import cosine_schedule
+
+        total = max(1, int(self.trainer.estimated_stepping_batches))
+        # as in pretraining (MoCoBase): one extra step keeps the last real update at lr > 0
+        scheduler = torch.optim.lr_scheduler.LambdaLR(
+            optimizer, lambda step: cosine_schedule(min(step, total), total + 1, 1.0, 0.0))
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
+
+    def _adam(self, params: list[torch.nn.Parameter]) -> torch.optim.Optimizer:
         if not self.hparams.get("fused_adam", False):
             return torch.optim.Adam(params, lr=self.hparams.lr)
         try:

@@ -151,6 +151,7 @@ class DemoSettings:
     finetune_steps: int = 150
     finetune_batch_size: int = 8
     finetune_lr: float = 1e-3
+    finetune_lr_schedule: str = "constant"  # or "cosine" (DepthModel.lr_schedule)
     val_every: int = 25
     val_images: int = 32
     # one kernel per Adam step instead of torch's per-tensor loop on the CPU: the
@@ -217,6 +218,8 @@ class DemoSettings:
                 _check_int(name, value, 0 if name == "jobs" else 1)
         if not isinstance(self.fused_adam, bool):
             raise ConfigError(f"fused_adam must be true or false, got {self.fused_adam!r}")
+        if self.finetune_lr_schedule not in ("constant", "cosine"):
+            raise ConfigError(f"finetune_lr_schedule must be 'constant' or 'cosine', got {self.finetune_lr_schedule!r}")
         if self.keep_checkpoints not in ("all", "figures"):
             raise ConfigError(f"keep_checkpoints must be 'all' or 'figures', got {self.keep_checkpoints!r}")
         if self.queue_size % self.pretrain_batch_size:
@@ -389,7 +392,9 @@ def _finetune_config(s: DemoSettings, protocol: str, encoder: str, labels: int, 
     steps, every = _steps_multiple(s.finetune_steps, s.finetune_steps)
     return {
         "model": {"encoder": encoder, "arch": s.arch, "head": s.head, "lr": s.finetune_lr,
-                  "freeze_encoder": protocol == "frozen", "fused_adam": s.fused_adam},
+                  "freeze_encoder": protocol == "frozen", "fused_adam": s.fused_adam,
+                  # only when set: the cells of runs without it keep their recorded settings
+                  **({"lr_schedule": s.finetune_lr_schedule} if s.finetune_lr_schedule != "constant" else {})},
         "data": {"num_labels": labels, "subset_seed": seed, "batch_size": s.finetune_batch_size,
                  "num_workers": 0, "synthetic_images": s.train_images, "synthetic_size": list(s.input_size),
                  "val_data": "synthetic", "val_images": s.val_images},

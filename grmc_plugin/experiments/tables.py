@@ -329,7 +329,8 @@ def _demo_notes(s: DemoSettings, timing: Mapping[str, Any], verdict: Mapping[str
         "on the synthetic validation scenes",
         f"- fine-tuning (every init alike): labels {', '.join(map(str, s.labels))} of {s.train_images} training "
         f"scenes (the same labeled subset for every init of a seed), {s.finetune_steps} steps, batch "
-        f"{s.finetune_batch_size}, {'fused ' if s.fused_adam else ''}Adam lr {s.finetune_lr:g}; seeds {', '.join(map(str, s.seeds))}; "
+        f"{s.finetune_batch_size}, {'fused ' if s.fused_adam else ''}Adam lr {s.finetune_lr:g} ({s.finetune_lr_schedule}); "
+        f"seeds {', '.join(map(str, s.seeds))}; "
         f"validation d1 every {s.val_every} steps on {s.val_images} validation scenes"
         + ("; the frozen readout trains the head alone with the same settings" if s.frozen_readout else ""),
         f"- evaluation: {eval_name}, {s.test_images} images (how they were scored: under the table)",
