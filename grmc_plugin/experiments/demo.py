@@ -15,13 +15,11 @@ import dataclasses
 import json
 import os
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping, NamedTuple, Sequence
 
 import numpy as np
 
-from grmc_plugin.errors import ConfigError
 from grmc_plugin.experiments.cells import (
     _advance,
     _all_metrics,
@@ -39,9 +37,10 @@ from grmc_plugin.experiments.cells import (
     _TrainSets,
     _write_csv,
     materialize_unlabeled,
-    paired_pretrain_seed,
 )
 from grmc_plugin.experiments.demo_report import _demo_figures, _write_demo_index
+# _TINY: the tests read the smoke preset from here too
+from grmc_plugin.experiments.demo_settings import _TINY, DemoSettings  # noqa: F401
 from grmc_plugin.experiments.efficiency import label_efficiency
 from grmc_plugin.experiments.prior import label_mean_priors
 from grmc_plugin.experiments.parallel import job_count, run_in_workers, torch_threads, worker_state
@@ -54,192 +53,6 @@ from grmc_plugin.registry import get_method
 __all__ = ["DemoSettings", "run_demo", "demo_markdown", "demo_table", "demo_verdict"]
 
 
-#: ``--tiny``: a seconds-long smoke run (its numbers mean nothing); explicit values win (``resolved``)
-_TINY: dict[str, Any] = dict(
-    input_size=(32, 32), unlabeled_images=8, pretrain_steps=2, pretrain_batch_size=4, queue_size=8, bn_splits=2,
-    probe_every=1, train_images=20, labels=(2, 4), finetune_steps=2, finetune_batch_size=2, val_every=1,
-    val_images=4, seeds=(0, 1), pretrain_seeds=(0,), test_images=4)
-#: counts that must be >= 1 (checked before the modulo checks that would divide by them)
-_POSITIVE_INTS = ("unlabeled_images", "pretrain_steps", "pretrain_batch_size", "queue_size", "bn_splits",
-                  "probe_every", "train_images", "finetune_steps", "finetune_batch_size", "val_every", "val_images",
-                  "test_images")
-_MAX_SEED = 2**32 - 1
-
-
-def _same(value: Any, default: Any) -> bool:
-    """Whether a field still holds its default (lists and tuples compare by their items)."""
-    return tuple(value) == tuple(default) if isinstance(value, (list, tuple)) else value == default
-
-
-def _check_int(name: str, value: Any, low: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < low:
-        raise ConfigError(f"{name} must be an integer >= {low}, got {value!r}")
-
-
-def _int_tuple(name: str, values: Any) -> tuple[int, ...]:
-    """``values`` as a tuple of ints; a string, a float or a non-sequence is a one-line error, not a traceback."""
-    if isinstance(values, (str, bytes)) or not isinstance(values, Sequence) or any(
-            isinstance(v, bool) or not isinstance(v, (int, np.integer)) for v in values):
-        raise ConfigError(f"{name} must be a list of integers, got {values!r}")
-    return tuple(int(v) for v in values)
-
-
-@dataclass
-class DemoSettings:
-    """``grmc demo``: GRMC vs MoCo vs random initialisation on the embedded synthetic scenes.
-
-    Defaults are sized for about 15 minutes on 2 CPU cores (the README's Demo
-    section says what they measured). The same budgets apply to every method:
-    grmc and moco pretrain with identical MoCo settings and steps, and every
-    initialisation is fine-tuned with the same labels (per seed), steps, batch
-    and learning rate. Fine-tuning seed ``seeds[i]`` starts from the encoder
-    pretrained with ``pretrain_seeds[i % len(pretrain_seeds)]``, so the spread
-    over seeds includes pretraining's. Every pretraining run logs the online
-    depth probe; every fine-tuning run logs a validation curve; both use the
-    synthetic validation scenes, never the test split.
-
-    ``eval_split="validation"`` scores on held-out *training-distribution*
-    scenes instead of the test split; the defaults were chosen there.
-    ``frozen_readout`` also trains the head alone on every frozen encoder
-    (the frozen-encoder protocol, which isolates representation quality).
-
-    Example::
-
-        >>> DemoSettings(tiny=True).resolved().input_size
-        (32, 32)
-    """
-
-    out: str = "runs/demo"
-    arch: str = "resnet18"
-    head: str = "densedepth"
-    # NYU's 3:4 aspect at 3/20 of its size: 3x3 deepest features, ~0.6 s per
-    # pretraining step of 32 on 2 cores.
-    input_size: Sequence[int] = (72, 96)
-    # rendered once (~25 s); more distinct images than queue slots x 4, so the
-    # queue rarely holds an older key of the query's own image (a false negative)
-    unlabeled_images: int = 2400
-    # two pretraining seeds of each method within the demo's budget
-    pretrain_steps: int = 125
-    pretrain_batch_size: int = 32
-    queue_size: int = 512  # 16 batches of keys: recent enough to come from a similar key encoder
-    # The paper's 0.999 suits 10^5 steps; after 125 steps it would leave the key
-    # encoder 88 % at its random init. 0.99 keeps ~28 %.
-    key_momentum: float = 0.99
-    pretrain_lr: float = 0.015  # the paper's SGD lr
-    # A cosine decay to 0 within ~150 steps lets the key encoder catch up with a
-    # query encoder whose embeddings have not spread out: positives' and
-    # negatives' similarities converge at the end (measured, see the README).
-    pretrain_lr_schedule: str = "constant"
-    bn_splits: int = 4  # single-device shuffle-BN: 4 groups of 8 with their own BN statistics
-    # Without BatchNorm in the projection head the queries of a batch had a mean
-    # cosine of 0.93-0.98 throughout pretraining (a shared component dominates
-    # pooled ReLU features), the loss rose and the probe never moved; with it the
-    # loss falls after the queue fills and the probe improves (benchmarks/README.md).
-    proj_batch_norm: bool = True
-    pretrain_seeds: Sequence[int] = (0, 1)
-    pretrain_methods: Sequence[str] = ("grmc", "moco")
-    probe_every: int = 50
-    train_images: int = 1000
-    labels: Sequence[int] = (10,)  # 1 % of the training scenes, the paper's smallest budget
-    curve_methods: Sequence[str] = ("random", "grmc")
-    smallest_only_methods: Sequence[str] = ("moco",)
-    # chosen on the validation scenes: at Adam 1e-3 (constant) the mean validation d1
-    # of every init with 10 labels levels off by steps 100-125 and only wobbles
-    # after (two 200-step runs: random 0.432 / 0.447 / 0.440 at steps 124 / 149 /
-    # 199, grmc 0.441 / 0.418 / 0.422, moco 0.452 / 0.428 / 0.421); at the paper's
-    # 1e-4 it was still rising at 150. 150 steps keep ~25 steps of plateau and fit the budget.
-    finetune_steps: int = 150
-    finetune_batch_size: int = 8
-    finetune_lr: float = 1e-3
-    finetune_lr_schedule: str = "constant"  # or "cosine" (DepthModel.lr_schedule)
-    val_every: int = 25
-    val_images: int = 32
-    # one kernel per Adam step instead of torch's per-tensor loop on the CPU: the
-    # same update, ~20 % of a one-thread fine-tuning step saved (DepthModel.fused_adam)
-    fused_adam: bool = True
-    frozen_readout: bool = False
-    seeds: Sequence[int] = (0, 1, 2, 3, 4)
-    test_images: int = 100
-    eval_split: str = "test"
-    num_workers: int = 0
-    device: str = "cpu"
-    keep_checkpoints: str = "figures"
-    # cells in worker processes (None / 0: one per usable core, at most 8; 1 on a GPU), each with
-    # ``threads`` torch threads (None: 1 on the CPU, torch's default on a GPU). Two one-thread
-    # processes train these small models ~1.35x faster than one two-thread process, and one thread
-    # per cell makes the numbers independent of the machine's core count.
-    jobs: int | None = None
-    threads: int | None = None
-    progress: bool = True
-    tiny: bool = False
-
-    def resolved(self) -> "DemoSettings":
-        """The settings to run: ``tiny``'s preset filled in, integer sequences as tuples, validated.
-
-        A field the caller set to a value other than its default wins over the
-        ``tiny`` preset (``--tiny --labels 0`` is refused, not silently run with
-        the preset's labels); a field left at its default takes the preset's value.
-        """
-        values = dataclasses.asdict(self)
-        if self.tiny:
-            defaults = DemoSettings()
-            values.update({k: v for k, v in _TINY.items() if _same(values[k], getattr(defaults, k))})
-        for key in ("input_size", "labels", "seeds", "pretrain_seeds"):
-            values[key] = _int_tuple(key, values[key])
-        values["labels"] = tuple(sorted(values["labels"]))
-        out = DemoSettings(**values)
-        out.validate()
-        return out
-
-    def validate(self) -> None:
-        """A one-line :class:`ConfigError` for the first bad value, before anything is rendered or trained."""
-        for name in _POSITIVE_INTS:
-            _check_int(name, getattr(self, name), 1)
-        _check_int("num_workers", self.num_workers, 0)
-        if len(self.input_size) != 2 or min(self.input_size) < 16:
-            raise ConfigError(f"input_size must be H W with H, W >= 16, got {list(self.input_size)}")
-        import timm
-
-        if not isinstance(self.arch, str) or not timm.is_model(self.arch):
-            raise ConfigError(f"arch {self.arch!r} is not a timm model name")
-        if self.eval_split not in ("test", "validation"):
-            raise ConfigError(f"eval_split must be 'test' or 'validation', got {self.eval_split!r}")
-        if not self.labels or self.labels[0] < 1 or self.labels[-1] > self.train_images:
-            raise ConfigError(f"labels must be counts in [1, train_images={self.train_images}], "
-                              f"got {list(self.labels)}")
-        for name in ("seeds", "pretrain_seeds"):
-            seeds = getattr(self, name)
-            # the upper bound is numpy's, which Lightning's seed_everything enforces with a traceback
-            if not seeds or len(set(seeds)) != len(seeds) or not all(0 <= v <= _MAX_SEED for v in seeds):
-                raise ConfigError(f"{name} must be distinct integers in [0, {_MAX_SEED}], got {list(seeds)}")
-        for name in ("jobs", "threads"):
-            value = getattr(self, name)
-            if value is not None:
-                _check_int(name, value, 0 if name == "jobs" else 1)
-        if not isinstance(self.fused_adam, bool):
-            raise ConfigError(f"fused_adam must be true or false, got {self.fused_adam!r}")
-        if self.finetune_lr_schedule not in ("constant", "cosine"):
-            raise ConfigError(f"finetune_lr_schedule must be 'constant' or 'cosine', got {self.finetune_lr_schedule!r}")
-        if self.keep_checkpoints not in ("all", "figures"):
-            raise ConfigError(f"keep_checkpoints must be 'all' or 'figures', got {self.keep_checkpoints!r}")
-        if self.queue_size % self.pretrain_batch_size:
-            raise ConfigError(f"queue_size ({self.queue_size}) must be a multiple of the pretraining batch "
-                              f"({self.pretrain_batch_size})")
-        if self.unlabeled_images < self.pretrain_batch_size:
-            raise ConfigError(f"unlabeled_images ({self.unlabeled_images}) must be >= the pretraining batch "
-                              f"({self.pretrain_batch_size})")
-        if self.pretrain_batch_size % self.bn_splits:
-            raise ConfigError(f"bn_splits ({self.bn_splits}) must divide the pretraining batch "
-                              f"({self.pretrain_batch_size})")
-
-    @property
-    def protocols(self) -> tuple[str, ...]:
-        """``finetune`` (everything trains) and, with ``frozen_readout``, ``frozen`` (the head alone)."""
-        return ("finetune", "frozen") if self.frozen_readout else ("finetune",)
-
-    def pretrain_seed_for(self, seed: int) -> int:
-        """The pretraining seed whose encoders fine-tuning seed ``seed`` starts from."""
-        return paired_pretrain_seed(self.seeds, self.pretrain_seeds, seed)
 
 
 def _demo_runs(s: DemoSettings) -> list[tuple[str, str, int, int]]:

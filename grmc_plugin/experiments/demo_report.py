@@ -15,7 +15,7 @@ import numpy as np
 from grmc_plugin.experiments.cells import _synthetic
 
 if TYPE_CHECKING:  # pragma: no cover
-    from grmc_plugin.experiments.demo import DemoSettings
+    from grmc_plugin.experiments.demo_settings import DemoSettings
 
 
 def _write_demo_index(report: Path, markdown: str, figures: Mapping[str, Path], notes: str) -> Path:

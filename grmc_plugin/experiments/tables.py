@@ -29,7 +29,7 @@ from grmc_plugin.experiments.paper import (
 
 if TYPE_CHECKING:
     from grmc_plugin.experiments.benchmark import BenchmarkSettings
-    from grmc_plugin.experiments.demo import DemoSettings
+    from grmc_plugin.experiments.demo_settings import DemoSettings
 
 __all__ = ["benchmark_markdown", "demo_markdown", "demo_table"]
 
