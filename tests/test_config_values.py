@@ -379,7 +379,7 @@ def _demo_settings(*flags):
 
 
 def test_demo_tiny_keeps_explicit_values_and_fills_the_rest():
-    from grmc_plugin.experiments.demo import _TINY, DemoSettings
+    from grmc_plugin.experiments.demo_settings import _TINY, DemoSettings
 
     tiny = _demo_settings("--tiny").resolved()
     assert {k: getattr(tiny, k) for k in _TINY} == _TINY  # nothing given: the whole preset

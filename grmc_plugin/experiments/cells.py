@@ -396,6 +396,18 @@ def _synthetic_score(model: Any, dataset: Any, device: str, batch_size: int = 16
                     device=resolve_device(device), clip_min=clip_min)
 
 
+def _synthetic_prior_scores(train: Any, counts: Sequence[int], seeds: Sequence[int], dataset: Any, device: str,
+                            clip_min: float | None = None) -> Iterator[tuple[int, int, dict]]:
+    """``(labels, seed, metrics)`` of the label-mean prior of every budget and seed, scored as the cells are.
+
+    One place for the demo's and Table 2's prior rows, so the baseline cannot be scored unlike the networks.
+    """
+    from grmc_plugin.experiments.prior import label_mean_priors
+
+    return label_mean_priors(train, counts, seeds,
+                             lambda prior: _synthetic_score(prior, dataset, device, clip_min=clip_min))
+
+
 def _file_evaluator(path: str, device: str, clip_min: float | None = None) -> Callable[[str], dict]:
     def run(ckpt: str) -> dict:
         from grmc_plugin.finetuning import evaluate_checkpoint

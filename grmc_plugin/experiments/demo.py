@@ -33,16 +33,14 @@ from grmc_plugin.experiments.cells import (
     _steps_multiple,
     _synthetic,
     _synthetic_evaluator,
-    _synthetic_score,
+    _synthetic_prior_scores,
     _TrainSets,
     _write_csv,
     materialize_unlabeled,
 )
 from grmc_plugin.experiments.demo_report import _demo_figures, _write_demo_index
-# _TINY: the tests read the smoke preset from here too
-from grmc_plugin.experiments.demo_settings import _TINY, DemoSettings  # noqa: F401
+from grmc_plugin.experiments.demo_settings import DemoSettings
 from grmc_plugin.experiments.efficiency import label_efficiency
-from grmc_plugin.experiments.prior import label_mean_priors
 from grmc_plugin.experiments.parallel import job_count, run_in_workers, torch_threads, worker_state
 from grmc_plugin.experiments.stats import paired_difference
 from grmc_plugin.experiments.paper import VALIDATION_SPLIT
@@ -138,13 +136,9 @@ def _jobs_and_threads(s: DemoSettings) -> tuple[int, int | None]:
 def _demo_priors(s: DemoSettings, eval_set: Any) -> list[dict[str, Any]]:
     """The image-blind label-mean prior of every (budget, seed): what a network scores without reading the image."""
     train = _synthetic(s.train_images, s.input_size, split="train")  # names only; just the labeled scenes render
-
-    def score(model: Any) -> dict[str, Any]:
-        return _synthetic_score(model, eval_set, s.device)
-
     return [dict(protocol="prior", method="prior", labels=n, fraction=n / s.train_images, seed=seed, pretrain_seed=None,
                  run_dir="", **{k: m.get(k) for k in _all_metrics()})
-            for n, seed, m in label_mean_priors(train, s.labels, s.seeds, score)]
+            for n, seed, m in _synthetic_prior_scores(train, s.labels, s.seeds, eval_set, s.device)]
 
 
 def _demo_eval_set(s: DemoSettings) -> tuple[Any, str]:

@@ -27,13 +27,12 @@ from grmc_plugin.experiments.cells import (
     _steps_multiple,
     _synthetic,
     _synthetic_evaluator,
-    _synthetic_score,
+    _synthetic_prior_scores,
     _TrainSets,
     materialize_unlabeled,
     paired_pretrain_seed,
 )
 from grmc_plugin.experiments.efficiency import _fraction_key
-from grmc_plugin.experiments.prior import label_mean_priors
 from grmc_plugin.experiments.paper import SHIFT_DESCRIPTION, SHIFT_SPLIT, TABLE2_METHODS, TABLE3_METHODS, _arch_for
 from grmc_plugin.registry import get_method
 
@@ -292,16 +291,12 @@ def _prior_rows(run: _Run) -> list[dict[str, Any]]:
         return []
     train = _synthetic(s.synthetic_train, s.input_size, split="train")  # names only; just the labels render
     dataset = run.evals.evaluators["test"].dataset
-
-    def score(prior: Any) -> dict[str, Any]:
-        return _synthetic_score(prior, dataset, s.device, clip_min=s.clip_min)
-
     base = dict(table=2, head="densedepth", arch=_arch_for("densedepth", s.arch), method="prior", eval_set="test",
                 eval_data=run.evals.descriptions["test"], status="ok", run_dir="")
     rows = []
     for fraction in sorted(f for f in s.label_fractions if f < 1.0):
         n = count_labels(len(train), fraction=fraction)
-        for _, seed, m in label_mean_priors(train, [n], s.seeds, score):
+        for _, seed, m in _synthetic_prior_scores(train, [n], s.seeds, dataset, s.device, clip_min=s.clip_min):
             rows.append(dict(base, label_fraction=fraction, num_labeled=n, seed=seed, num_images=m.get("num_images"),
                              **{k: m.get(k) for k in _all_metrics()}))
     return rows
