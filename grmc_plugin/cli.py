@@ -21,10 +21,15 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 from grmc_plugin.errors import ConfigError, GrmcError
-from grmc_plugin.experiments import BenchmarkSettings, DemoSettings, run_benchmark, run_demo
-from grmc_plugin.experiments.paper import HEADS, LABEL_FRACTIONS, TABLE1_METHODS
+from grmc_plugin.experiments.commands import (
+    add_benchmark_parser,
+    add_demo_parser,
+    benchmark_settings_from_args,
+    demo_settings_from_args,
+)
 
-__all__ = ["main", "build_parser", "add_benchmark_parser", "add_demo_parser", "benchmark_main", "demo_main"]
+__all__ = ["main", "build_parser", "add_benchmark_parser", "add_demo_parser", "benchmark_settings_from_args",
+           "demo_settings_from_args", "benchmark_main", "demo_main"]
 
 
 def _add_pretrain(sub: argparse._SubParsersAction) -> None:
@@ -340,165 +345,6 @@ def cmd_methods(args: argparse.Namespace) -> int:
     return 0
 
 
-# ======================================================================================
-# grmc benchmark / grmc demo (grmc_plugin.experiments)
-# ======================================================================================
-def _imagenet_arg(values: Sequence[str] | None) -> dict[str, str] | None:
-    if not values:
-        return None
-    out: dict[str, str] = {}
-    for value in values:
-        arch, sep, file = value.partition("=")
-        if sep and arch and not Path(value).exists():
-            out[arch] = file
-        else:
-            out["*"] = value
-    return out
-
-
-def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", default="runs/benchmark", help="results and run directories (default runs/benchmark)")
-    p.add_argument("--nyu", help="NYU Depth v2 training data (nyu_data.zip / nyu_depth_v2_labeled.mat): pretraining "
-                   "+ fine-tuning with the paper's settings; default: the embedded synthetic scenes")
-    p.add_argument("--nyu-test", help="NYU test file (nyu_test.zip); default: the test split of --nyu")
-    p.add_argument("--make3d", help="Make3D folder (Test134 + Gridlaserdata) for Table 3; default: a shifted "
-                   "synthetic split, labelled as such")
-    p.add_argument("--imagenet-weights", nargs="+", metavar="[ARCH=]FILE",
-                   help="local timm ImageNet weights for the imagenet row (one file, or ARCH=FILE per architecture)")
-    p.add_argument("--quick", action="store_true",
-                   help="smoke run: tiny settings on synthetic data, every cell in minutes, no verdict")
-    p.add_argument("--profile", choices=["cpu"], default=None,
-                   help="cpu: Table 2 on the embedded scenes (1/3/5/10 %% labels; random, rotation, moco, grmc; "
-                        "5 fine-tuning seeds on 2 pretraining seeds), resumable")
-    p.add_argument("--protocol", choices=["ours", "paper"], default="ours", help="paper: the paper's and its "
-                   "authors' choices where ours differ, for every method (README, The paper's protocol)")
-    p.add_argument("--tables", nargs="+", type=int, default=[1, 2, 3], choices=[1, 2, 3])
-    p.add_argument("--methods", nargs="+", default=list(TABLE1_METHODS))
-    p.add_argument("--heads", nargs="+", default=list(HEADS))
-    p.add_argument("--arch", help="one timm encoder for every head (default: densenet161 / resnet50)")
-    p.add_argument("--seeds", nargs="+", type=int, default=[0])
-    p.add_argument("--pretrain-seeds", nargs="+", type=int,
-                   help="pretraining seeds; fine-tuning seed i starts from pretraining seed i mod their number")
-    p.add_argument("--label-fractions", nargs="+", type=float, default=list(LABEL_FRACTIONS))
-    p.add_argument("--share-pretraining", action="store_true", default=None,
-                   help="pretrain once (first seed) and fine-tune every seed from it")
-    p.add_argument("--input-size", nargs=2, type=int, metavar=("H", "W"))
-    p.add_argument("--pretrain-batch-size", "--batch-size", type=int, dest="pretrain_batch_size",
-                   help="pretraining batch (fine-tuning: --finetune-batch-size)")
-    p.add_argument("--queue-size", type=int)
-    p.add_argument("--pretrain-steps", type=int)
-    p.add_argument("--pretrain-epochs", type=int)
-    p.add_argument("--finetune-batch-size", type=int)
-    p.add_argument("--finetune-steps", type=int)
-    p.add_argument("--finetune-epochs", type=int)
-    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
-    p.add_argument("--num-workers", type=int)
-    _add_jobs_flags(p, "--profile cpu: 0", "--profile cpu: 1")
-    p.add_argument("--no-progress", action="store_true")
-
-
-def _add_jobs_flags(p: argparse.ArgumentParser, jobs_default: str, threads_default: str) -> None:
-    p.add_argument("--jobs", type=int, help=f"cells run in N processes at once (0: one per core; {jobs_default})")
-    p.add_argument("--threads", type=int, help=f"torch threads per cell ({threads_default}, so the numbers do not "
-                   "depend on the machine's core count)")
-
-
-def benchmark_settings_from_args(args: argparse.Namespace) -> BenchmarkSettings:
-    if args.pretrain_steps and args.pretrain_epochs:
-        raise ConfigError("give --pretrain-steps or --pretrain-epochs, not both")
-    if args.finetune_steps and args.finetune_epochs:
-        raise ConfigError("give --finetune-steps or --finetune-epochs, not both")
-    return BenchmarkSettings(
-        out=args.out, nyu=args.nyu, nyu_test=args.nyu_test, make3d=args.make3d,
-        imagenet_weights=_imagenet_arg(args.imagenet_weights), quick=args.quick, profile=args.profile,
-        tables=tuple(args.tables), pretrain_seeds=tuple(args.pretrain_seeds) if args.pretrain_seeds else None,
-        methods=tuple(args.methods), heads=tuple(args.heads), arch=args.arch, seeds=tuple(args.seeds),
-        label_fractions=tuple(args.label_fractions), share_pretraining=args.share_pretraining,
-        input_size=tuple(args.input_size) if args.input_size else None,
-        pretrain_batch_size=args.pretrain_batch_size, queue_size=args.queue_size,
-        pretrain_steps=args.pretrain_steps, pretrain_epochs=args.pretrain_epochs,
-        finetune_batch_size=args.finetune_batch_size, finetune_steps=args.finetune_steps,
-        finetune_epochs=args.finetune_epochs, device=args.device, num_workers=args.num_workers,
-        progress=not args.no_progress, jobs=args.jobs, threads=args.threads, protocol=args.protocol,
-    )
-
-
-def cmd_benchmark(args: argparse.Namespace) -> int:
-    result = run_benchmark(benchmark_settings_from_args(args))
-    print(result["markdown"])
-    print(f"wrote {result['paths']['markdown']} and {result['paths']['csv']} "
-          f"({result['trained']} runs trained, {result['skipped']} finished cells skipped)")
-    for failure in result["failed"]:
-        print(f"failed: {failure}", file=sys.stderr)
-    return 1 if result["failed"] else 0
-
-
-def add_benchmark_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """Add ``grmc benchmark`` (the paper's Tables 1-3 as a resumable grid)."""
-    p = subparsers.add_parser(
-        "benchmark", help="run the paper's Tables 1-3 (pretrain x fine-tune x evaluate), resumable",
-        description="Pretrain every method, fine-tune every head, evaluate, and write results.md / results.csv. "
-                    "A rerun skips finished cells. Default data: the embedded synthetic scenes.")
-    _benchmark_arguments(p)
-    p.set_defaults(func=cmd_benchmark)
-    return p
-
-
-def _demo_arguments(p: argparse.ArgumentParser) -> None:
-    d = DemoSettings()
-    p.add_argument("--out", default=d.out, help=f"run directory; the report goes to OUT/report (default {d.out})")
-    p.add_argument("--seeds", nargs="+", type=int, default=list(d.seeds), help="fine-tuning seeds")
-    p.add_argument("--pretrain-seeds", nargs="+", type=int, default=list(d.pretrain_seeds),
-                   help="pretraining seeds (fine-tuning seed i starts from pretraining seed i mod their number)")
-    p.add_argument("--arch", default=d.arch)
-    p.add_argument("--input-size", nargs=2, type=int, default=list(d.input_size), metavar=("H", "W"))
-    p.add_argument("--pretrain-steps", type=int, default=d.pretrain_steps)
-    p.add_argument("--finetune-steps", type=int, default=d.finetune_steps)
-    p.add_argument("--finetune-lr-schedule", choices=["constant", "cosine"], default=d.finetune_lr_schedule)
-    p.add_argument("--labels", nargs="+", type=int, default=list(d.labels), help="label budgets (counts)")
-    p.add_argument("--validation", action="store_true",
-                   help="score on a validation split of training-distribution scenes instead of the test split")
-    p.add_argument("--frozen-readout", action="store_true",
-                   help="also train the head alone on every frozen encoder (the frozen-encoder protocol)")
-    p.add_argument("--num-workers", type=int, default=d.num_workers, help="pretraining DataLoader workers")
-    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default=d.device)
-    p.add_argument("--tiny", action="store_true", help="seconds-long smoke run (tests); the numbers mean nothing")
-    _add_jobs_flags(p, "default 0 on the CPU, 1 on a GPU", "default 1 on the CPU")
-    p.add_argument("--no-progress", action="store_true")
-
-
-def demo_settings_from_args(args: argparse.Namespace) -> DemoSettings:
-    return DemoSettings(out=args.out, seeds=tuple(args.seeds), pretrain_seeds=tuple(args.pretrain_seeds),
-                        frozen_readout=args.frozen_readout, arch=args.arch, input_size=tuple(args.input_size),
-                        pretrain_steps=args.pretrain_steps, finetune_steps=args.finetune_steps,
-                        finetune_lr_schedule=args.finetune_lr_schedule,
-                        labels=tuple(args.labels), eval_split="validation" if args.validation else "test",
-                        num_workers=args.num_workers, device=args.device, tiny=args.tiny, jobs=args.jobs,
-                        threads=args.threads, progress=not args.no_progress)
-
-
-def cmd_demo(args: argparse.Namespace) -> int:
-    result = run_demo(demo_settings_from_args(args))
-    print(result["markdown"])  # the table with its scoring line (crop and clip) under it
-    print()
-    print(result["verdict"]["text"])
-    t = result["timing"]
-    print(f"\nwall time {t['wall_s']:.0f} s, load average {t['load_avg_start']} -> {t['load_avg_end']}; "
-          f"report: {result['index']} (+ index.html)")
-    return 0
-
-
-def add_demo_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """Add ``grmc demo`` (the main job on the embedded synthetic scenes, CPU-sized, with a report)."""
-    p = subparsers.add_parser(
-        "demo", help="pretrain grmc and moco, fine-tune with few labels, evaluate and write a report (CPU, minutes)",
-        description="The main job on the embedded synthetic scenes in about 15 minutes on 2 CPU cores: "
-                    "grmc vs moco vs random initialisation with few labels, over several seeds.")
-    _demo_arguments(p)
-    p.set_defaults(func=cmd_demo)
-    return p
-
-
 def build_parser() -> argparse.ArgumentParser:
     from grmc_plugin._version import __version__
 
@@ -584,10 +430,10 @@ def _standalone(add: Callable[[argparse._SubParsersAction], argparse.ArgumentPar
     argv = list(sys.argv[1:] if argv is None else argv)
     if not _plugins_imported(argv, f"grmc {name}"):
         return 2
-    parser = argparse.ArgumentParser(prog=f"grmc {name}")
-    sub = parser.add_subparsers(dest="command")
-    _add_import_option(add(sub))
-    args = parser.parse_args([name, *argv])
+    # parse with the subcommand's own parser, so usage and errors read "grmc NAME", as under grmc
+    command = add(argparse.ArgumentParser(prog="grmc").add_subparsers(dest="command"))
+    _add_import_option(command)
+    args = command.parse_args(argv)
     return run_command(args, name, resume_hint="run the same command again to resume")
 
 

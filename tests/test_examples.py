@@ -56,3 +56,20 @@ def test_lightly_style_example_trains_and_saves_a_timm_loadable_encoder(tmp_path
     # The embedded synthetic scenes are the default data.
     example.main(["--size", "32", "32", "--batch-size", "4", "--queue-size", "8", "--steps", "1",
                   "--out", str(tmp_path / "syn.safetensors")])
+
+
+def test_standalone_entry_points_read_like_the_grmc_subcommands(capsys):
+    """examples/demo.py and examples/reproduce_paper.py parse as ``grmc demo`` / ``grmc benchmark``."""
+    import pytest
+
+    from grmc_plugin.cli import benchmark_main, demo_main
+
+    for main, name in ((demo_main, "demo"), (benchmark_main, "benchmark")):
+        with pytest.raises(SystemExit) as exit_help:
+            main(["--help"])
+        assert exit_help.value.code == 0
+        assert capsys.readouterr().out.startswith(f"usage: grmc {name} [-h]")
+        with pytest.raises(SystemExit) as exit_bad:
+            main(["--no-such-option"])
+        assert exit_bad.value.code == 2
+        assert f"grmc {name}: error: unrecognized arguments: --no-such-option" in capsys.readouterr().err

@@ -36,7 +36,7 @@ their data), :mod:`~grmc_plugin.experiments.benchmark` (the grid),
 :mod:`~grmc_plugin.experiments.tables` (``results.md``),
 :mod:`~grmc_plugin.experiments.prior` (the image-blind baseline) and
 :mod:`~grmc_plugin.experiments.demo` (the demo and its report). The command
-lines (``grmc benchmark`` / ``grmc demo``) are in :mod:`grmc_plugin.cli`.
+lines (``grmc benchmark`` / ``grmc demo``) are in :mod:`~grmc_plugin.experiments.commands`.
 
 Example (seconds on a CPU; ``tiny`` settings are for tests only)::
 
