@@ -6,6 +6,7 @@
 # with the online depth probe on the synthetic validation scenes. Compare
 # OUT/NAME/logs/version_0/metrics.csv: train/loss, train/pos_sim, train/neg_sim, train/batch_sim
 # and probe/d1. One seed each; about 2-4 minutes per run on 2 cores, sequentially.
+# RUNS="name1 name2" runs only those (e.g. two shells with disjoint RUNS share the cores).
 #
 #   bash benchmarks/pretraining_diagnosis.sh [OUT] [STEPS]
 set -euo pipefail
@@ -13,6 +14,7 @@ OUT=${1:-runs/pretraining_diagnosis}
 STEPS=${2:-200}
 GRMC=${GRMC:-grmc}
 PY=${PYTHON:-python}
+RUNS=${RUNS:-}
 
 render() {  # render() N: the first N unlabeled synthetic scenes as PNGs (skipped when present)
   "$PY" -c "from grmc_plugin.experiments import materialize_unlabeled as m; m('$OUT/data$1', $1, (72, 96))"
@@ -21,6 +23,7 @@ render() {  # render() N: the first N unlabeled synthetic scenes as PNGs (skippe
 run() {  # run NAME IMAGES QUEUE [extra grmc pretrain flags...]
   local name=$1 images=$2 queue=$3
   shift 3
+  if [ -n "$RUNS" ] && [[ " $RUNS " != *" $name "* ]]; then return 0; fi
   render "$images"
   "$GRMC" pretrain --data "$OUT/data$images" --arch resnet18 --input-size 72 96 --batch-size 32 \
     --queue-size "$queue" --max-steps "$STEPS" --lr 0.015 --set model.key_momentum=0.99 --device cpu \
@@ -44,3 +47,11 @@ run demo_moco 2400 512 --method moco --set model.bn_splits=4 --set model.lr_sche
 run demo_grmc_head_bn 2400 512 --set model.bn_splits=4 --set model.lr_schedule=constant --set model.proj_batch_norm=true
 run demo_moco_head_bn 2400 512 --method moco --set model.bn_splits=4 --set model.lr_schedule=constant \
   --set model.proj_batch_norm=true
+# the pretraining lr with BatchNorm in the head (the demo's 0.015 is the paper's, at batch 64):
+# does a larger step learn faster within the demo's 125 steps, for grmc and moco alike?
+for lr in 0.03 0.06; do
+  run "demo_grmc_head_bn_lr$lr" 2400 512 --set model.bn_splits=4 --set model.lr_schedule=constant \
+    --set model.proj_batch_norm=true --lr "$lr"
+  run "demo_moco_head_bn_lr$lr" 2400 512 --method moco --set model.bn_splits=4 --set model.lr_schedule=constant \
+    --set model.proj_batch_norm=true --lr "$lr"
+done

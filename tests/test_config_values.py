@@ -383,8 +383,9 @@ def test_demo_tiny_keeps_explicit_values_and_fills_the_rest():
 
     tiny = _demo_settings("--tiny").resolved()
     assert {k: getattr(tiny, k) for k in _TINY} == _TINY  # nothing given: the whole preset
-    s = _demo_settings("--tiny", "--labels", "3", "5", "--seeds", "7", "--pretrain-steps", "3").resolved()
-    assert (s.labels, s.seeds, s.pretrain_steps) == ((3, 5), (7,), 3)
+    s = _demo_settings("--tiny", "--labels", "3", "5", "--seeds", "7", "--pretrain-steps", "3",
+                       "--pretrain-lr", "0.06").resolved()
+    assert (s.labels, s.seeds, s.pretrain_steps, s.pretrain_lr) == ((3, 5), (7,), 3, 0.06)
     assert (s.input_size, s.train_images, s.finetune_steps) == ((32, 32), 20, 2)  # the rest from the preset
     assert DemoSettings(labels=(4, 2)).resolved().labels == (2, 4)  # sorted, as before
     assert DemoSettings(tiny=True).resolved().input_size == (32, 32)
@@ -396,6 +397,8 @@ def test_demo_tiny_keeps_explicit_values_and_fills_the_rest():
     (["--tiny", "--seeds", "1", "1"], "seeds"),
     (["--tiny", "--finetune-steps", "0"], "finetune_steps"),
     (["--tiny", "--input-size", "8", "8"], "input_size"),
+    (["--tiny", "--pretrain-lr", "0"], "pretrain_lr"),
+    (["--tiny", "--pretrain-lr", "nan"], "pretrain_lr"),
 ])
 def test_demo_tiny_validates_explicit_values(flags, key):
     from grmc_plugin.errors import ConfigError
@@ -408,7 +411,7 @@ def test_demo_tiny_validates_explicit_values(flags, key):
 @pytest.mark.parametrize("field, value", [
     ("labels", "abc"), ("labels", [1.5]), ("seeds", 3), ("input_size", [32.0, 32]), ("pretrain_batch_size", 0),
     ("queue_size", 0), ("bn_splits", 0), ("num_workers", -1), ("arch", "nosuch"), ("jobs", 1.5), ("threads", 0),
-    ("fused_adam", "yes")])
+    ("fused_adam", "yes"), ("pretrain_lr", -0.1), ("finetune_lr", "1e-3"), ("finetune_lr", True)])
 def test_demo_settings_refuse_bad_values_in_one_line(field, value):
     from grmc_plugin.errors import ConfigError
     from grmc_plugin.experiments.demo import DemoSettings
@@ -417,3 +420,14 @@ def test_demo_settings_refuse_bad_values_in_one_line(field, value):
     with pytest.raises(ConfigError, match=field) as info:
         DemoSettings(**{field: value}).resolved()
     assert "\n" not in str(info.value)
+
+
+def test_demo_pretrain_lr_reaches_every_pretraining_method(tmp_path):
+    from grmc_plugin.config import PretrainConfig
+    from grmc_plugin.experiments.demo import _pretrain_config
+
+    s = _demo_settings("--pretrain-lr", "0.06").resolved()
+    for method in s.pretrain_methods:
+        cfg = _pretrain_config(s, method, 0, tmp_path / method, tmp_path / "data")
+        assert cfg["model"]["lr"] == 0.06
+        assert PretrainConfig.from_dict(cfg).model["lr"] == 0.06  # a config the trainer accepts, lr intact

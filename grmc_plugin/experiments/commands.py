@@ -140,6 +140,7 @@ def _demo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--arch", default=d.arch)
     p.add_argument("--input-size", nargs=2, type=int, default=list(d.input_size), metavar=("H", "W"))
     p.add_argument("--pretrain-steps", type=int, default=d.pretrain_steps)
+    p.add_argument("--pretrain-lr", type=float, default=d.pretrain_lr, help="SGD lr of every pretraining method")
     p.add_argument("--finetune-steps", type=int, default=d.finetune_steps)
     p.add_argument("--finetune-lr-schedule", choices=["constant", "cosine"], default=d.finetune_lr_schedule)
     p.add_argument("--labels", nargs="+", type=int, default=list(d.labels), help="label budgets (counts)")
@@ -157,7 +158,8 @@ def _demo_arguments(p: argparse.ArgumentParser) -> None:
 def demo_settings_from_args(args: argparse.Namespace) -> DemoSettings:
     return DemoSettings(out=args.out, seeds=tuple(args.seeds), pretrain_seeds=tuple(args.pretrain_seeds),
                         frozen_readout=args.frozen_readout, arch=args.arch, input_size=tuple(args.input_size),
-                        pretrain_steps=args.pretrain_steps, finetune_steps=args.finetune_steps,
+                        pretrain_steps=args.pretrain_steps, pretrain_lr=args.pretrain_lr,
+                        finetune_steps=args.finetune_steps,
                         finetune_lr_schedule=args.finetune_lr_schedule,
                         labels=tuple(args.labels), eval_split="validation" if args.validation else "test",
                         num_workers=args.num_workers, device=args.device, tiny=args.tiny, jobs=args.jobs,
@@ -179,7 +181,7 @@ def add_demo_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
     """Add ``grmc demo`` (the main job on the embedded synthetic scenes, CPU-sized, with a report)."""
     p = subparsers.add_parser(
         "demo", help="pretrain grmc and moco, fine-tune with few labels, evaluate and write a report (CPU, minutes)",
-        description="The main job on the embedded synthetic scenes in about 15 minutes on 2 CPU cores: "
+        description="The main job on the embedded synthetic scenes in 13-18 minutes on 2 CPU cores: "
                     "grmc vs moco vs random initialisation with few labels, over several seeds.")
     _demo_arguments(p)
     p.set_defaults(func=cmd_demo)

@@ -40,6 +40,11 @@ def _check_int(name: str, value: Any, low: int) -> None:
         raise ConfigError(f"{name} must be an integer >= {low}, got {value!r}")
 
 
+def _check_positive(name: str, value: Any) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < float("inf"):
+        raise ConfigError(f"{name} must be a positive number, got {value!r}")
+
+
 def _int_tuple(name: str, values: Any) -> tuple[int, ...]:
     """``values`` as a tuple of ints; a string, a float or a non-sequence is a one-line error, not a traceback."""
     if isinstance(values, (str, bytes)) or not isinstance(values, Sequence) or any(
@@ -160,6 +165,8 @@ class DemoSettings:
         for name in _POSITIVE_INTS:
             _check_int(name, getattr(self, name), 1)
         _check_int("num_workers", self.num_workers, 0)
+        for name in ("pretrain_lr", "finetune_lr"):
+            _check_positive(name, getattr(self, name))
         if len(self.input_size) != 2 or min(self.input_size) < 16:
             raise ConfigError(f"input_size must be H W with H, W >= 16, got {list(self.input_size)}")
         import timm
