@@ -399,6 +399,7 @@ def test_demo_tiny_keeps_explicit_values_and_fills_the_rest():
     (["--tiny", "--input-size", "8", "8"], "input_size"),
     (["--tiny", "--pretrain-lr", "0"], "pretrain_lr"),
     (["--tiny", "--pretrain-lr", "nan"], "pretrain_lr"),
+    (["--tiny", "--finetune-lr=-1e-3"], "finetune_lr"),
 ])
 def test_demo_tiny_validates_explicit_values(flags, key):
     from grmc_plugin.errors import ConfigError
@@ -422,12 +423,15 @@ def test_demo_settings_refuse_bad_values_in_one_line(field, value):
     assert "\n" not in str(info.value)
 
 
-def test_demo_pretrain_lr_reaches_every_pretraining_method(tmp_path):
-    from grmc_plugin.config import PretrainConfig
-    from grmc_plugin.experiments.demo import _pretrain_config
+def test_demo_lr_flags_reach_every_method_and_init(tmp_path):
+    from grmc_plugin.config import FinetuneConfig, PretrainConfig
+    from grmc_plugin.experiments.demo import _finetune_config, _pretrain_config
 
-    s = _demo_settings("--pretrain-lr", "0.06").resolved()
+    s = _demo_settings("--pretrain-lr", "0.06", "--finetune-lr", "3e-4").resolved()
     for method in s.pretrain_methods:
         cfg = _pretrain_config(s, method, 0, tmp_path / method, tmp_path / "data")
         assert cfg["model"]["lr"] == 0.06
         assert PretrainConfig.from_dict(cfg).model["lr"] == 0.06  # a config the trainer accepts, lr intact
+    for protocol in ("finetune", "frozen"):
+        cfg = _finetune_config(s, protocol, "random", 10, 0, tmp_path / protocol)
+        assert FinetuneConfig.from_dict(cfg).model["lr"] == 3e-4

@@ -142,6 +142,7 @@ def _demo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pretrain-steps", type=int, default=d.pretrain_steps)
     p.add_argument("--pretrain-lr", type=float, default=d.pretrain_lr, help="SGD lr of every pretraining method")
     p.add_argument("--finetune-steps", type=int, default=d.finetune_steps)
+    p.add_argument("--finetune-lr", type=float, default=d.finetune_lr, help="Adam lr of every init's fine-tuning")
     p.add_argument("--finetune-lr-schedule", choices=["constant", "cosine"], default=d.finetune_lr_schedule)
     p.add_argument("--labels", nargs="+", type=int, default=list(d.labels), help="label budgets (counts)")
     p.add_argument("--validation", action="store_true",
@@ -159,7 +160,7 @@ def demo_settings_from_args(args: argparse.Namespace) -> DemoSettings:
     return DemoSettings(out=args.out, seeds=tuple(args.seeds), pretrain_seeds=tuple(args.pretrain_seeds),
                         frozen_readout=args.frozen_readout, arch=args.arch, input_size=tuple(args.input_size),
                         pretrain_steps=args.pretrain_steps, pretrain_lr=args.pretrain_lr,
-                        finetune_steps=args.finetune_steps,
+                        finetune_steps=args.finetune_steps, finetune_lr=args.finetune_lr,
                         finetune_lr_schedule=args.finetune_lr_schedule,
                         labels=tuple(args.labels), eval_split="validation" if args.validation else "test",
                         num_workers=args.num_workers, device=args.device, tiny=args.tiny, jobs=args.jobs,
