@@ -5,7 +5,7 @@ initialisation with 10 labels over five seeds, evaluates next to an image-blind 
 table and the verdicts and writes a report:
 
     python examples/demo.py                      # report in runs/demo/report/index.html
-    python examples/demo.py --out /tmp/demo --seeds 0 1 2 3 4
+    python examples/demo.py --out /tmp/demo --seeds 0 1 2 3 4 5 6 7 8 9   # ten fine-tuning seeds
     python examples/demo.py --validation         # score on held-out training-distribution scenes instead
     python examples/demo.py --labels 100 --finetune-lr-schedule cosine --frozen-readout   # the second readout (README)
 """
