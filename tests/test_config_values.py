@@ -73,7 +73,7 @@ NO_UPPER = {
         "num_exemplars", "num_train", "num_val"},
     "subset_seed is hashed with each sample name (data.labels), so any integer orders the samples": {"subset_seed"},
     "a rate, scale or strength with no natural maximum": {
-        "lr", "weight_decay", "temperature", "cj_strength", "cj_bright", "cj_contrast", "cj_sat", "sigmas",
+        "lr", "encoder_lr_scale", "weight_decay", "temperature", "cj_strength", "cj_bright", "cj_contrast", "cj_sat", "sigmas",
         "hsv_power", "hsv_scale"},
     "high: Canny compares it with Sobel gradient magnitudes (up to 2040 for 8-bit images), not the 0-255 range": {
         "high"},
@@ -400,6 +400,7 @@ def test_demo_tiny_keeps_explicit_values_and_fills_the_rest():
     (["--tiny", "--pretrain-lr", "0"], "pretrain_lr"),
     (["--tiny", "--pretrain-lr", "nan"], "pretrain_lr"),
     (["--tiny", "--finetune-lr=-1e-3"], "finetune_lr"),
+    (["--tiny", "--encoder-lr-scale", "0"], "encoder_lr_scale"),
 ])
 def test_demo_tiny_validates_explicit_values(flags, key):
     from grmc_plugin.errors import ConfigError
@@ -435,3 +436,27 @@ def test_demo_lr_flags_reach_every_method_and_init(tmp_path):
     for protocol in ("finetune", "frozen"):
         cfg = _finetune_config(s, protocol, "random", 10, 0, tmp_path / protocol)
         assert FinetuneConfig.from_dict(cfg).model["lr"] == 3e-4
+
+
+def test_demo_encoder_lr_scale_reaches_every_fine_tuned_init_and_not_the_frozen_readout(tmp_path):
+    from grmc_plugin.config import FinetuneConfig
+    from grmc_plugin.depth import DepthModel
+    from grmc_plugin.experiments.demo import _finetune_config
+
+    s = _demo_settings("--encoder-lr-scale", "0.3").resolved()
+    for encoder in ("random", str(tmp_path / "grmc.safetensors")):
+        model = FinetuneConfig.from_dict(_finetune_config(s, "finetune", encoder, 10, 0, tmp_path / "f")).model
+        assert model["encoder_lr_scale"] == 0.3
+    frozen = _finetune_config(s, "frozen", "random", 10, 0, tmp_path / "z")["model"]
+    assert "encoder_lr_scale" not in frozen and frozen["freeze_encoder"] is True
+    DepthModel(**{**frozen, "arch": "resnet18"})  # the frozen readout's model is one DepthModel accepts
+    # the default records nothing, so the cells of earlier runs keep their settings and are skipped
+    assert "encoder_lr_scale" not in _finetune_config(_demo_settings().resolved(), "finetune", "random", 10, 0,
+                                                      tmp_path / "d")["model"]
+    # and the report's settings say which ran
+    from grmc_plugin.experiments.tables import _demo_notes
+
+    timing = dict(wall_s=1.0, cpu_count=2, torch_threads=1, skipped_runs=0, compute_s_of_all_runs=0.0)
+    notes = _demo_notes(s, timing, {"text": "v"}, "synthetic test split")
+    assert "Adam lr 0.001 (constant), the encoder at 0.3 x that lr; seeds" in notes
+    assert "the encoder at" not in _demo_notes(_demo_settings().resolved(), timing, {"text": "v"}, "test")

@@ -367,6 +367,33 @@ def test_fused_adam_is_the_same_update_in_one_kernel():
         DepthModel(encoder="random", arch="resnet18", head="fcrn", fused_adam="yes")
 
 
+def test_encoder_lr_scale_gives_the_encoder_its_share_of_the_lr():
+    torch.manual_seed(0)
+    model = DepthModel(encoder="random", arch="resnet18", head="fcrn", lr=1e-3, encoder_lr_scale=0.1)
+    groups = model.configure_optimizers().param_groups
+    encoder = {id(p) for p in model.net.encoder.parameters()}
+    assert [g["lr"] for g in groups] == [pytest.approx(1e-4), 1e-3]
+    assert {id(p) for p in groups[0]["params"]} == encoder  # every encoder weight, and only those
+    head = [p for p in model.parameters() if id(p) not in encoder]
+    assert head and {id(p) for p in groups[1]["params"]} == {id(p) for p in head}
+    # Adam's first step moves each weight by ~lr: the encoder's 10x less than the head's
+    optimizer = model.configure_optimizers()
+    before = {id(p): p.detach().clone() for p in model.parameters()}
+    model.net(torch.rand(2, 3, 64, 64)).mean().backward()
+    optimizer.step()
+    step = {id(p): float((p - before[id(p)]).abs().max()) for p in model.parameters()}
+    assert max(step[i] for i in encoder) == pytest.approx(1e-4, rel=0.01)
+    assert max(step[id(p)] for p in head) == pytest.approx(1e-3, rel=0.01)
+    assert model.hparams.encoder_lr_scale == 0.1  # recorded in the checkpoint's hyper-parameters
+    one = DepthModel(encoder="random", arch="resnet18", head="fcrn").configure_optimizers()
+    assert len(one.param_groups) == 1  # the default keeps the optimizer earlier runs had
+    for bad in (0, -1.0, float("nan"), "0.1", True):
+        with pytest.raises(ConfigError, match="encoder_lr_scale"):
+            DepthModel(encoder="random", arch="resnet18", head="fcrn", encoder_lr_scale=bad)
+    with pytest.raises(ConfigError, match="freeze_encoder"):
+        DepthModel(encoder="random", arch="resnet18", head="fcrn", encoder_lr_scale=0.5, freeze_encoder=True)
+
+
 def test_cosine_lr_schedule_decays_to_near_zero_at_the_last_step():
     import pytorch_lightning as pl
 

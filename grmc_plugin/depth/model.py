@@ -14,6 +14,7 @@ that into metres. ``DepthModel`` is the Lightning module used for fine-tuning;
 
 from __future__ import annotations
 
+import math
 import os
 import warnings
 from typing import Any, Sequence
@@ -211,6 +212,10 @@ class DepthModel(pl.LightningModule):
       isolates representation quality). The encoder's weights stay fixed; its
       BatchNorm statistics are still estimated from the labeled images, the same
       way for every initialization (a random encoder has no statistics of its own);
+    * ``encoder_lr_scale``: the encoder's Adam lr is ``lr x encoder_lr_scale``,
+      the head's is ``lr`` (discriminative fine-tuning: a pretrained encoder
+      adapts gently while a new head learns fast; 1 trains every weight at ``lr``,
+      ``freeze_encoder`` is the limit 0). Cosine schedules scale both groups alike;
     * ``encoder_source``: provenance only (filled in when a checkpoint is saved);
     * ``encoder_taps``: the encoder maps the head sees: ``"auto"`` (DenseDepth's
       relu0 / pool0 / transition1 / transition2 / norm5 for DenseNets, the paper's
@@ -259,6 +264,7 @@ class DepthModel(pl.LightningModule):
         encoder_taps: str = "auto",
         fused_adam: bool = False,
         lr_schedule: str = "constant",
+        encoder_lr_scale: float = 1.0,
     ) -> None:
         super().__init__()
         if not isinstance(fused_adam, bool):
@@ -274,6 +280,13 @@ class DepthModel(pl.LightningModule):
             raise ConfigError(f"need 0 < min_depth < max_depth, got min_depth={min_depth}, max_depth={max_depth}")
         if lr <= 0:
             raise ConfigError(f"lr must be positive, got {lr}")
+        if isinstance(encoder_lr_scale, bool) or not isinstance(encoder_lr_scale, (int, float)) or \
+                not 0 < encoder_lr_scale < math.inf:
+            raise ConfigError(f"encoder_lr_scale must be a positive number (freeze_encoder: true trains no encoder "
+                              f"weight), got {encoder_lr_scale!r}")
+        if freeze_encoder and encoder_lr_scale != 1:
+            raise ConfigError(f"encoder_lr_scale={encoder_lr_scale!r} with freeze_encoder: true: a frozen encoder "
+                              "has no lr; set one or the other")
         if not isinstance(decoder_width, (int, float)) or isinstance(decoder_width, bool) or not 0 < decoder_width <= 8:
             raise ConfigError(f"decoder_width (decoder channels / deepest encoder channels) must be in (0, 8], "
                               f"got {decoder_width!r}")
@@ -365,7 +378,7 @@ class DepthModel(pl.LightningModule):
                           "val/rel, ... average the other batches", stacklevel=1)
 
     def configure_optimizers(self) -> Any:
-        optimizer = self._adam([p for p in self.parameters() if p.requires_grad])
+        optimizer = self._adam(self._param_groups())
         if self.hparams.get("lr_schedule", "constant") == "constant":
             return optimizer
         from lightly.utils.scheduler import cosine_schedule
@@ -376,7 +389,17 @@ class DepthModel(pl.LightningModule):
             optimizer, lambda step: cosine_schedule(min(step, total), total + 1, 1.0, 0.0))
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
 
-    def _adam(self, params: list[torch.nn.Parameter]) -> torch.optim.Optimizer:
+    def _param_groups(self) -> list[dict[str, Any]]:
+        """Trainable parameters as Adam groups: the encoder's at ``lr x encoder_lr_scale``, the rest at ``lr``."""
+        encoder = {id(p) for p in self.net.encoder.parameters()}
+        trainable = [p for p in self.parameters() if p.requires_grad]
+        scale = float(self.hparams.get("encoder_lr_scale", 1.0))
+        if scale == 1.0:  # one group, as before the option existed (the same optimizer state layout)
+            return [{"params": trainable, "lr": self.hparams.lr}]
+        return [{"params": [p for p in trainable if id(p) in encoder], "lr": self.hparams.lr * scale},
+                {"params": [p for p in trainable if id(p) not in encoder], "lr": self.hparams.lr}]
+
+    def _adam(self, params: list[dict[str, Any]]) -> torch.optim.Optimizer:
         if not self.hparams.get("fused_adam", False):
             return torch.optim.Adam(params, lr=self.hparams.lr)
         try:

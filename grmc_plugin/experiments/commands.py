@@ -144,6 +144,9 @@ def _demo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--finetune-steps", type=int, default=d.finetune_steps)
     p.add_argument("--finetune-lr", type=float, default=d.finetune_lr, help="Adam lr of every init's fine-tuning")
     p.add_argument("--finetune-lr-schedule", choices=["constant", "cosine"], default=d.finetune_lr_schedule)
+    p.add_argument("--encoder-lr-scale", type=float, default=d.encoder_lr_scale,
+                   help="fine-tuning: the encoder's lr is --finetune-lr x this, the head's --finetune-lr "
+                        "(every init; not the frozen readout)")
     p.add_argument("--labels", nargs="+", type=int, default=list(d.labels), help="label budgets (counts)")
     p.add_argument("--validation", action="store_true",
                    help="score on a validation split of training-distribution scenes instead of the test split")
@@ -161,7 +164,7 @@ def demo_settings_from_args(args: argparse.Namespace) -> DemoSettings:
                         frozen_readout=args.frozen_readout, arch=args.arch, input_size=tuple(args.input_size),
                         pretrain_steps=args.pretrain_steps, pretrain_lr=args.pretrain_lr,
                         finetune_steps=args.finetune_steps, finetune_lr=args.finetune_lr,
-                        finetune_lr_schedule=args.finetune_lr_schedule,
+                        finetune_lr_schedule=args.finetune_lr_schedule, encoder_lr_scale=args.encoder_lr_scale,
                         labels=tuple(args.labels), eval_split="validation" if args.validation else "test",
                         num_workers=args.num_workers, device=args.device, tiny=args.tiny, jobs=args.jobs,
                         threads=args.threads, progress=not args.no_progress)

@@ -201,7 +201,9 @@ def _finetune_config(s: DemoSettings, protocol: str, encoder: str, labels: int, 
         "model": {"encoder": encoder, "arch": s.arch, "head": s.head, "lr": s.finetune_lr,
                   "freeze_encoder": protocol == "frozen", "fused_adam": s.fused_adam,
                   # only when set: the cells of runs without it keep their recorded settings
-                  **({"lr_schedule": s.finetune_lr_schedule} if s.finetune_lr_schedule != "constant" else {})},
+                  **({"lr_schedule": s.finetune_lr_schedule} if s.finetune_lr_schedule != "constant" else {}),
+                  **({"encoder_lr_scale": s.encoder_lr_scale}
+                     if s.encoder_lr_scale != 1 and protocol != "frozen" else {})},
         "data": {"num_labels": labels, "subset_seed": seed, "batch_size": s.finetune_batch_size,
                  "num_workers": 0, "synthetic_images": s.train_images, "synthetic_size": list(s.input_size),
                  "val_data": "synthetic", "val_images": s.val_images},

@@ -121,6 +121,8 @@ class DemoSettings:
     finetune_batch_size: int = 8
     finetune_lr: float = 1e-3
     finetune_lr_schedule: str = "constant"  # or "cosine" (DepthModel.lr_schedule)
+    # the encoder's share of finetune_lr in the fine-tuned protocol (DepthModel.encoder_lr_scale)
+    encoder_lr_scale: float = 1.0
     val_every: int = 25
     val_images: int = 32
     # one kernel per Adam step instead of torch's per-tensor loop on the CPU: the
@@ -165,7 +167,7 @@ class DemoSettings:
         for name in _POSITIVE_INTS:
             _check_int(name, getattr(self, name), 1)
         _check_int("num_workers", self.num_workers, 0)
-        for name in ("pretrain_lr", "finetune_lr"):
+        for name in ("pretrain_lr", "finetune_lr", "encoder_lr_scale"):
             _check_positive(name, getattr(self, name))
         if len(self.input_size) != 2 or min(self.input_size) < 16:
             raise ConfigError(f"input_size must be H W with H, W >= 16, got {list(self.input_size)}")
