@@ -102,6 +102,7 @@ def finetune(cfg: FinetuneConfig, resume: str | None = None, *, dataset: Any = N
     ckpt_path = resolve_resume(resume, run_dir)
     check_launcher(cfg.trainer)
     check_resume_world(ckpt_path, cfg.trainer)
+    _check_resume_optimizer(ckpt_path, cfg.model)
     pl.seed_everything(cfg.trainer.seed, workers=True, verbose=False)
     if dataset is None:
         base = open_labeled(d.path, "train", synthetic_images=d.synthetic_images, synthetic_size=d.synthetic_size,
@@ -146,6 +147,18 @@ def finetune(cfg: FinetuneConfig, resume: str | None = None, *, dataset: Any = N
     if trainer.is_global_zero:
         atomic_write_json(run_dir / "result.json", result)
     return result
+
+
+def _check_resume_optimizer(ckpt_path: str | None, model: dict[str, Any]) -> None:
+    """Refuse, before the run record is rewritten, a resume whose optimizer would not be the checkpoint's."""
+    from grmc_plugin.depth.model import optimizer_settings_changed
+    from grmc_plugin.errors import CheckpointError
+    from grmc_plugin.training import load_checkpoint
+
+    if ckpt_path:
+        problem = optimizer_settings_changed(load_checkpoint(ckpt_path, mmap=True).get("hyper_parameters") or {}, model)
+        if problem:
+            raise CheckpointError(f"{ckpt_path}: {problem}")
 
 
 def _validation_loader(cfg: FinetuneConfig, dataset: Any = None) -> DataLoader | None:

@@ -99,11 +99,11 @@ def test_sigkill_then_resume_equals_uninterrupted(image_folder, tmp_path):
     _assert_identical(_weights(full), _weights(run))
 
 
-def _ft_cfg(run_dir, steps):
+def _ft_cfg(run_dir, steps, **model):
     from grmc_plugin.config import FinetuneConfig
 
     return FinetuneConfig.from_dict({
-        "model": {"encoder": "random", "arch": "resnet18", "head": "fcrn"},
+        "model": {"encoder": "random", "arch": "resnet18", "head": "fcrn", **model},
         "data": {"num_labels": 6, "batch_size": 2, "num_workers": 0, "synthetic_images": 12,
                  "synthetic_size": [32, 48]},
         "trainer": {"run_dir": str(run_dir), "max_steps": steps, "device": "cpu", "progress_bar": False,
@@ -122,6 +122,32 @@ def test_finetune_resume_mid_epoch_matches_uninterrupted_run(tmp_path):
     assert full["global_step"] == split["global_step"] == 5
     _assert_identical(full["state_dict"], split["state_dict"])
     assert (tmp_path / "full" / "labeled_subset.txt").read_text() == (tmp_path / "split" / "labeled_subset.txt").read_text()
+
+
+def test_finetune_resume_keeps_the_encoder_lr_scale_and_refuses_another(tmp_path):
+    from grmc_plugin.errors import CheckpointError
+    from grmc_plugin.finetuning import finetune
+
+    finetune(_ft_cfg(tmp_path / "full", steps=3, encoder_lr_scale=0.5))
+    finetune(_ft_cfg(tmp_path / "split", steps=2, encoder_lr_scale=0.5))
+    last = tmp_path / "split" / "checkpoints" / "last.ckpt"
+    before, record = last.read_bytes(), (tmp_path / "split" / "config.yaml").read_text()
+    for model in ({}, {"encoder_lr_scale": 0.25}, {"freeze_encoder": True}):  # 2 groups -> 1, a new lr, no encoder
+        with pytest.raises(CheckpointError, match=f"{last}: checkpoint was fine-tuned with model"):
+            finetune(_ft_cfg(tmp_path / "split", steps=3, **model), resume="auto")
+        assert last.read_bytes() == before  # refused before a step was taken or a checkpoint written,
+        assert (tmp_path / "split" / "config.yaml").read_text() == record  # and before the run record changed
+    # a model resumed by hand (Lightning's fit with ckpt_path) gets the same refusal from the model
+    from grmc_plugin.depth import DepthModel
+
+    with pytest.raises(CheckpointError, match="model.encoder_lr_scale=0.5, this run has 1.0"):
+        DepthModel(encoder="random", arch="resnet18", head="fcrn").on_load_checkpoint(torch.load(last, weights_only=True))
+    finetune(_ft_cfg(tmp_path / "split", steps=3, encoder_lr_scale=0.5), resume="auto")
+    full = torch.load(tmp_path / "full" / "checkpoints" / "last.ckpt", weights_only=True)
+    split = torch.load(last, weights_only=True)
+    assert split["global_step"] == 3 and [g["lr"] for g in split["optimizer_states"][0]["param_groups"]] == \
+        pytest.approx([0.5e-4, 1e-4])
+    _assert_identical(full["state_dict"], split["state_dict"])
 
 
 def test_last_checkpoint_is_the_final_step_even_off_the_save_interval(image_folder, tmp_path):

@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 import os
 import warnings
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 import pytorch_lightning as pl
@@ -27,7 +27,7 @@ from torch import nn
 
 from grmc_plugin.depth.encoders import IMAGENET_PREFIX, build_encoder, normalization
 from grmc_plugin.depth.heads import OUTPUT_KINDS, create_head, default_arch_for, default_loss_for, get_head
-from grmc_plugin.errors import ConfigError
+from grmc_plugin.errors import CheckpointError, ConfigError
 from grmc_plugin.losses import depth_to_inverse, get_loss, inverse_to_depth
 
 __all__ = ["DepthNet", "DepthModel", "predict_depth", "resize_like"]
@@ -134,6 +134,21 @@ class DepthNet(nn.Module):
         if output_size is not None:
             depth = resize_like(depth, output_size)
         return depth
+
+
+def optimizer_settings_changed(saved: Mapping[str, Any], ours: Mapping[str, Any]) -> str | None:
+    """Why a run with hyper-parameters ``ours`` cannot resume a checkpoint saved with ``saved`` (``None``: it can).
+
+    A resumed run's optimizer state is restored group by group, each with the lr
+    it saved: another parameter split would be a traceback from torch, another
+    encoder lr scale silently ignored (the saved lr wins).
+    """
+    for key, default in (("freeze_encoder", False), ("encoder_lr_scale", 1.0)):
+        then, now = saved.get(key, default), ours.get(key, default)
+        if then != now:
+            return (f"checkpoint was fine-tuned with model.{key}={then!r}, this run has {now!r}: its optimizer "
+                    "state holds other parameter groups; resume with the same setting, or start a new run")
+    return None
 
 
 def _as_net(model: nn.Module) -> DepthNet:
@@ -315,6 +330,11 @@ class DepthModel(pl.LightningModule):
             hp["encoder"] = "random"
             hp["arch"] = self.arch
             hp["input_standardize"] = self.input_standardize
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        problem = optimizer_settings_changed(checkpoint.get(self.CHECKPOINT_HYPER_PARAMS_KEY) or {}, self.hparams)
+        if problem:
+            raise CheckpointError(problem)
 
     def forward(self, image01: torch.Tensor) -> torch.Tensor:
         return self.net(image01)
