@@ -83,6 +83,7 @@ def seed_values(file: Path, data: dict[str, Any], method: str, protocol: str, la
 
 
 def check_same_scenes(a: tuple[Path, dict[str, Any]], b: tuple[Path, dict[str, Any]]) -> None:
+    """Refuse two runs whose seeds did not label and score the same scenes (``SCENE_SETTINGS``)."""
     sa, sb = a[1]["settings"], b[1]["settings"]
     for key in SCENE_SETTINGS:
         if sa.get(key) != sb.get(key):
@@ -101,8 +102,12 @@ def compare(spec_a: str, spec_b: str, labels: int | None = None,
         if not common:
             raise CompareError(f"{a[0]} and {b[0]} share no label budget; pass --labels")
         labels = min(common)
-    name_a, name_b = f"{method_a} ({Path(run_a).name}, {proto_a})", f"{method_b} ({Path(run_b).name}, {proto_b})"
+    name_a, name_b = f"{method_a} ({run_a}, {proto_a})", f"{method_b} ({run_b}, {proto_b})"
     lines = []
+    pre_a, pre_b = (run[1]["settings"].get("pretrain_seeds") for run in (a, b))
+    if pre_a != pre_b:  # allowed (e.g. one long pretraining against two short ones), but say so
+        lines.append(f"note: the runs pretrained with seeds {pre_a} and {pre_b}, so a fine-tuning seed may start "
+                     "from another pretraining seed in each")
     for metric in metrics:
         va = seed_values(a[0], a[1], method_a, proto_a, labels, metric)
         vb = seed_values(b[0], b[1], method_b, proto_b, labels, metric)

@@ -1,4 +1,4 @@
-"""``benchmarks/compare_runs.py``: cells of two demo runs paired by fine-tuning seed, and refused when not comparable."""
+"""``benchmarks/compare_runs.py``: cells of two demo runs paired by fine-tuning seed, refused when not comparable."""
 
 from __future__ import annotations
 
@@ -39,11 +39,15 @@ def test_pairs_by_seed_across_runs_and_says_no_significant_difference(tmp_path, 
     b = _run(tmp_path, "b", {("random", "finetune"): [0.47, 0.48, 0.46, 0.49, 0.47]})
     lines = cr.compare(f"{a}:grmc", f"{b}:random", metrics=["d1"])
     # diffs 0.03 0.04 0.03 0.02 0.03: mean +0.030, t interval [+0.021, +0.039] (sd 0.0071, t 2.776), 5 of 5
-    assert lines == ["100 labels, seeds 0, 1, 2, 3, 4: grmc (a, finetune) is significantly better than random "
-                     "(b, finetune) in d1 (grmc (a, finetune) - random (b, finetune) d1 = +0.030 [95 % CI +0.021, "
-                     "+0.039], 5 of 5 seeds higher for grmc (a, finetune))"]
+    assert lines == [f"100 labels, seeds 0, 1, 2, 3, 4: grmc ({a}, finetune) is significantly better than random "
+                     f"({b}, finetune) in d1 (grmc ({a}, finetune) - random ({b}, finetune) d1 = +0.030 [95 % CI "
+                     f"+0.021, +0.039], 5 of 5 seeds higher for grmc ({a}, finetune))"]
     frozen = cr.compare(f"{a}/report/results.json:grmc:frozen", f"{b}:random", labels=100, metrics=["d1"])[0]
-    assert "grmc (results.json, frozen) is significantly worse" in frozen
+    assert f"grmc ({a}/report/results.json, frozen) is significantly worse" in frozen
+    # other pretraining seeds are allowed (one long pretraining against two short ones), and said
+    single = _run(tmp_path, "single", {("random", "finetune"): [0.47, 0.48, 0.46, 0.49, 0.47]}, pretrain_seeds=[0])
+    note, verdict = cr.compare(f"{a}:grmc", f"{single}:random", metrics=["d1"])
+    assert note.startswith("note: the runs pretrained with seeds [0, 1] and [0]") and "+0.030" in verdict
     noisy = _run(tmp_path, "c", {("random", "finetune"): [0.40, 0.60, 0.45, 0.55, 0.50]})
     assert cr.compare(f"{a}:grmc", f"{noisy}:random", metrics=["d1"])[0].startswith(
         "100 labels, seeds 0, 1, 2, 3, 4: no significant difference")
@@ -68,7 +72,7 @@ def test_refuses_runs_that_are_not_comparable_naming_the_file(tmp_path, capsys):
     other = _run(tmp_path, "test", {("random", "finetune"): [0.5] * 5}, eval_split="validation")
     with pytest.raises(cr.CompareError, match="eval_split is 'test' and 'validation'"):
         cr.compare(f"{a}:grmc", f"{other}:random")
-    with pytest.raises(cr.CompareError, match=r"no moco / finetune cells with 100 labels; it has grmc / finetune / 100"):
+    with pytest.raises(cr.CompareError, match=r"no moco / finetune cells with 100 labels; it has grmc / finetune"):
         cr.compare(f"{a}:moco", f"{a}:grmc")
     with pytest.raises(cr.CompareError, match="no such file"):
         cr.compare(f"{tmp_path / 'nothing'}:grmc", f"{a}:grmc")

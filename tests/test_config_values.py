@@ -73,7 +73,8 @@ NO_UPPER = {
         "num_exemplars", "num_train", "num_val"},
     "subset_seed is hashed with each sample name (data.labels), so any integer orders the samples": {"subset_seed"},
     "a rate, scale or strength with no natural maximum": {
-        "lr", "encoder_lr_scale", "weight_decay", "temperature", "cj_strength", "cj_bright", "cj_contrast", "cj_sat", "sigmas",
+        "lr", "encoder_lr_scale", "weight_decay", "temperature",
+        "cj_strength", "cj_bright", "cj_contrast", "cj_sat", "sigmas",
         "hsv_power", "hsv_scale"},
     "high: Canny compares it with Sobel gradient magnitudes (up to 2040 for 8-bit images), not the 0-255 range": {
         "high"},

@@ -445,6 +445,23 @@ def test_demo_runs_end_to_end_and_writes_every_figure(tmp_path, monkeypatch):
                                                    for m in METRIC_NAMES], row
 
 
+def test_demo_keeps_a_full_run_timing_written_before_a_setting_existed(tmp_path):
+    import dataclasses
+
+    from grmc_plugin.experiments.demo import _jsonable, _previous_full_run
+
+    s = DemoSettings().resolved()
+    settings = _jsonable(dataclasses.asdict(s))
+    full = {"wall_s": 873.1}
+    old = {k: v for k, v in settings.items() if k != "encoder_lr_scale"}  # a results.json from before the key
+    (tmp_path / "results.json").write_text(json.dumps({"settings": old, "timing": {"full_run": full}}))
+    assert _previous_full_run(tmp_path / "results.json", s) == full  # it ran at the default
+    assert _previous_full_run(tmp_path / "results.json", dataclasses.replace(s, encoder_lr_scale=0.3)) is None
+    other = {**settings, "finetune_lr": 3e-4}
+    (tmp_path / "results.json").write_text(json.dumps({"settings": other, "timing": {"full_run": full}}))
+    assert _previous_full_run(tmp_path / "results.json", s) is None
+
+
 def test_demo_pairs_fine_tuning_seeds_with_pretraining_seeds_in_turn():
     s = DemoSettings(seeds=(0, 1, 2, 3, 4), pretrain_seeds=(0, 1)).resolved()
     assert [s.pretrain_seed_for(k) for k in s.seeds] == [0, 1, 0, 1, 0]

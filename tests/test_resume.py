@@ -137,11 +137,17 @@ def test_finetune_resume_keeps_the_encoder_lr_scale_and_refuses_another(tmp_path
             finetune(_ft_cfg(tmp_path / "split", steps=3, **model), resume="auto")
         assert last.read_bytes() == before  # refused before a step was taken or a checkpoint written,
         assert (tmp_path / "split" / "config.yaml").read_text() == record  # and before the run record changed
-    # a model resumed by hand (Lightning's fit with ckpt_path) gets the same refusal from the model
+    # a model resumed by hand, with Lightning's fit(ckpt_path=...), gets the same refusal from the model
+    import pytorch_lightning as pl
+
     from grmc_plugin.depth import DepthModel
 
+    samples = [{"image": torch.rand(3, 32, 48), "depth": torch.rand(1, 32, 48) * 5 + 0.5} for _ in range(4)]
+    trainer = pl.Trainer(max_steps=3, accelerator="cpu", logger=False, enable_checkpointing=False,
+                         enable_progress_bar=False, enable_model_summary=False)
     with pytest.raises(CheckpointError, match="model.encoder_lr_scale=0.5, this run has 1.0"):
-        DepthModel(encoder="random", arch="resnet18", head="fcrn").on_load_checkpoint(torch.load(last, weights_only=True))
+        trainer.fit(DepthModel(encoder="random", arch="resnet18", head="fcrn"),
+                    torch.utils.data.DataLoader(samples, batch_size=2), ckpt_path=str(last))
     finetune(_ft_cfg(tmp_path / "split", steps=3, encoder_lr_scale=0.5), resume="auto")
     full = torch.load(tmp_path / "full" / "checkpoints" / "last.ckpt", weights_only=True)
     split = torch.load(last, weights_only=True)

@@ -332,6 +332,8 @@ class DepthModel(pl.LightningModule):
             hp["input_standardize"] = self.input_standardize
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        # Lightning calls this before it restores the optimizer, except under FSDP (optimizer first);
+        # grmc finetune checks the same before fitting (finetuning._check_resume_optimizer).
         problem = optimizer_settings_changed(checkpoint.get(self.CHECKPOINT_HYPER_PARAMS_KEY) or {}, self.hparams)
         if problem:
             raise CheckpointError(problem)

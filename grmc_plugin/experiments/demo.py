@@ -336,8 +336,10 @@ def _previous_full_run(path: Path, s: DemoSettings) -> dict | None:
         return None
     same = old.get("settings", {})
     mine = _jsonable(dataclasses.asdict(s))
+    # a setting added after that run was written ran at its default there
+    defaults = _jsonable(dataclasses.asdict(DemoSettings()))
     keys = set(mine) - {"progress", "out"}
-    if any(same.get(k) != mine[k] for k in keys):
+    if any(same.get(k, defaults[k]) != mine[k] for k in keys):
         return None
     return (old.get("timing") or {}).get("full_run")
 

@@ -329,7 +329,8 @@ def _demo_notes(s: DemoSettings, timing: Mapping[str, Any], verdict: Mapping[str
         "on the synthetic validation scenes",
         f"- fine-tuning (every init alike): labels {', '.join(map(str, s.labels))} of {s.train_images} training "
         f"scenes (the same labeled subset for every init of a seed), {s.finetune_steps} steps, batch "
-        f"{s.finetune_batch_size}, {'fused ' if s.fused_adam else ''}Adam lr {s.finetune_lr:g} ({s.finetune_lr_schedule})"
+        f"{s.finetune_batch_size}, {'fused ' if s.fused_adam else ''}Adam lr {s.finetune_lr:g} "
+        f"({s.finetune_lr_schedule})"
         + (f", the encoder at {s.encoder_lr_scale:g} x that lr" if s.encoder_lr_scale != 1 else "") + "; "
         f"seeds {', '.join(map(str, s.seeds))}; "
         f"validation d1 every {s.val_every} steps on {s.val_images} validation scenes"
