@@ -132,7 +132,9 @@ def test_finetune_resume_keeps_the_encoder_lr_scale_and_refuses_another(tmp_path
     finetune(_ft_cfg(tmp_path / "split", steps=2, encoder_lr_scale=0.5))
     last = tmp_path / "split" / "checkpoints" / "last.ckpt"
     before, record = last.read_bytes(), (tmp_path / "split" / "config.yaml").read_text()
-    for model in ({}, {"encoder_lr_scale": 0.25}, {"freeze_encoder": True}):  # 2 groups -> 1, a new lr, no encoder
+    # 2 groups -> 1, a new scale, no encoder, a new lr, another schedule: none would take effect on resume
+    for model in ({}, {"encoder_lr_scale": 0.25}, {"freeze_encoder": True}, {"encoder_lr_scale": 0.5, "lr": 2e-4},
+                  {"encoder_lr_scale": 0.5, "lr_schedule": "cosine"}):
         with pytest.raises(CheckpointError, match=f"{last}: checkpoint was fine-tuned with model"):
             finetune(_ft_cfg(tmp_path / "split", steps=3, **model), resume="auto")
         assert last.read_bytes() == before  # refused before a step was taken or a checkpoint written,

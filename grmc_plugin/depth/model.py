@@ -136,18 +136,26 @@ class DepthNet(nn.Module):
         return depth
 
 
+#: DepthModel arguments that the optimizer and its schedule are built from
+OPTIMIZER_SETTINGS = ("lr", "freeze_encoder", "encoder_lr_scale", "fused_adam", "lr_schedule")
+
+
 def optimizer_settings_changed(saved: Mapping[str, Any], ours: Mapping[str, Any]) -> str | None:
     """Why a run with hyper-parameters ``ours`` cannot resume a checkpoint saved with ``saved`` (``None``: it can).
 
-    A resumed run's optimizer state is restored group by group, each with the lr
-    it saved: another parameter split would be a traceback from torch, another
-    encoder lr scale silently ignored (the saved lr wins).
+    Lightning restores a resumed run's optimizer and lr schedule from the
+    checkpoint, each parameter group with the lr it saved: another split of the
+    parameters would be a traceback from torch, another lr, scale, schedule or
+    kernel silently ignored.
     """
-    for key, default in (("freeze_encoder", False), ("encoder_lr_scale", 1.0)):
-        then, now = saved.get(key, default), ours.get(key, default)
+    import inspect
+
+    defaults = {n: p.default for n, p in inspect.signature(DepthModel.__init__).parameters.items()}
+    for key in OPTIMIZER_SETTINGS:
+        then, now = saved.get(key, defaults[key]), ours.get(key, defaults[key])
         if then != now:
-            return (f"checkpoint was fine-tuned with model.{key}={then!r}, this run has {now!r}: its optimizer "
-                    "state holds other parameter groups; resume with the same setting, or start a new run")
+            return (f"checkpoint was fine-tuned with model.{key}={then!r}, this run has {now!r}: the resumed "
+                    "optimizer would keep the checkpoint's; resume with the same setting, or start a new run")
     return None
 
 
