@@ -19,7 +19,7 @@ from typing import Any, Sequence
 
 from grmc_plugin.errors import ConfigError
 
-__all__ = ["check_size", "check_range", "check_prob"]
+__all__ = ["check_size", "check_range", "check_prob", "check_positive"]
 
 
 def _integral(v: Any) -> bool:
@@ -66,3 +66,9 @@ def check_prob(name: str, value: Any) -> None:
     """A probability in [0, 1]."""
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= 1:
         raise ConfigError(f"{name} must be a probability in [0, 1], got {value!r}")
+
+
+def check_positive(name: str, value: Any, hint: str = "") -> None:
+    """A finite number > 0 (not a bool, not a string); ``hint`` goes into the message after "number"."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < float("inf"):
+        raise ConfigError(f"{name} must be a positive number{hint}, got {value!r}")

@@ -14,7 +14,6 @@ that into metres. ``DepthModel`` is the Lightning module used for fine-tuning;
 
 from __future__ import annotations
 
-import math
 import os
 import warnings
 from typing import Any, Mapping, Sequence
@@ -25,6 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from grmc_plugin.checks import check_positive
 from grmc_plugin.depth.encoders import IMAGENET_PREFIX, build_encoder, normalization
 from grmc_plugin.depth.heads import OUTPUT_KINDS, create_head, default_arch_for, default_loss_for, get_head
 from grmc_plugin.errors import CheckpointError, ConfigError
@@ -303,10 +303,7 @@ class DepthModel(pl.LightningModule):
             raise ConfigError(f"need 0 < min_depth < max_depth, got min_depth={min_depth}, max_depth={max_depth}")
         if lr <= 0:
             raise ConfigError(f"lr must be positive, got {lr}")
-        if isinstance(encoder_lr_scale, bool) or not isinstance(encoder_lr_scale, (int, float)) or \
-                not 0 < encoder_lr_scale < math.inf:
-            raise ConfigError(f"encoder_lr_scale must be a positive number (freeze_encoder: true trains no encoder "
-                              f"weight), got {encoder_lr_scale!r}")
+        check_positive("encoder_lr_scale", encoder_lr_scale, " (freeze_encoder: true trains no encoder weight)")
         if freeze_encoder and encoder_lr_scale != 1:
             raise ConfigError(f"encoder_lr_scale={encoder_lr_scale!r} with freeze_encoder: true: a frozen encoder "
                               "has no lr; set one or the other")

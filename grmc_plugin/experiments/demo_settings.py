@@ -12,6 +12,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from grmc_plugin.checks import check_positive
 from grmc_plugin.errors import ConfigError
 from grmc_plugin.experiments.cells import paired_pretrain_seed
 
@@ -38,11 +39,6 @@ def _same(value: Any, default: Any) -> bool:
 def _check_int(name: str, value: Any, low: int) -> None:
     if isinstance(value, bool) or not isinstance(value, int) or value < low:
         raise ConfigError(f"{name} must be an integer >= {low}, got {value!r}")
-
-
-def _check_positive(name: str, value: Any) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < float("inf"):
-        raise ConfigError(f"{name} must be a positive number, got {value!r}")
 
 
 def _int_tuple(name: str, values: Any) -> tuple[int, ...]:
@@ -168,7 +164,7 @@ class DemoSettings:
             _check_int(name, getattr(self, name), 1)
         _check_int("num_workers", self.num_workers, 0)
         for name in ("pretrain_lr", "finetune_lr", "encoder_lr_scale"):
-            _check_positive(name, getattr(self, name))
+            check_positive(name, getattr(self, name))
         if len(self.input_size) != 2 or min(self.input_size) < 16:
             raise ConfigError(f"input_size must be H W with H, W >= 16, got {list(self.input_size)}")
         import timm
