@@ -246,6 +246,11 @@ def test_table2_markdown_gives_paired_intervals_and_the_factor_only_for_a_signif
     md = benchmark_markdown(noisy, s, desc, "shift")
     assert "no significant difference between grmc and random" in md
     assert "not given: grmc is not significantly better than random" in md
+    assert "The paper's claim is not reproduced at 1 % of the labels" in md
+    # +0.05 on every seed is significant, but not the paper's size; +0.12 on every seed (above moco) is
+    assert "The paper's claim is not reproduced at 1 %" in benchmark_markdown(clear, s, desc, "shift")
+    big = rows("random", 0.40) + rows("rotation", 0.39) + rows("moco", 0.41) + rows("grmc", 0.52)
+    assert "The paper's claim is reproduced at 1 % of the labels" in benchmark_markdown(big, s, desc, "shift")
 
 
 def test_rerun_skips_finished_cells_and_redoes_only_unfinished_ones(quick_run, monkeypatch):
@@ -481,11 +486,19 @@ def test_demo_verdict_uses_intervals_and_says_no_significant_difference():
     assert c["mean"] == pytest.approx((0.05 - 0.01 + 0.08) / 3)
     assert "no significant difference between grmc and random" in v["text"] and "**" not in v["text"]
     assert v["label_efficiency"] is None
+    assert v["claim"]["reproduced"] is False and "The paper's claim is not reproduced at 10 labels" in v["text"]
     # consistently ahead on every seed: significant, and random's curve gives the efficiency sentence
     clear = rows("grmc", (0.60, 0.62, 0.58)) + rows("random", (0.50, 0.51, 0.49)) + rows("random", (0.65,) * 3, 30)
     w = ex.demo_verdict(clear, s)
     assert w["comparisons"][0]["favours_method"] and "grmc is significantly better than random" in w["text"]
     assert "random needs" in w["label_efficiency"]
+    assert w["claim"]["reproduced"] is True and "The paper's claim is reproduced at 10 labels" in w["text"]
+    # a smoke run decides nothing: no verdict and no claim check
+    tiny_s = DemoSettings(seeds=(0, 1, 2), tiny=True).resolved()
+    n = tiny_s.labels[0]
+    tiny = ex.demo_verdict(rows("grmc", (0.60, 0.62, 0.58), n) + rows("random", (0.50, 0.51, 0.49), n), tiny_s)
+    assert tiny["comparisons"][0]["favours_method"]
+    assert tiny["claim"] is None and "claim" not in tiny["text"].replace("no verdict, claim check", "")
 
 
 def test_demo_verdict_compares_every_protocol_with_the_image_blind_prior():

@@ -38,3 +38,34 @@ def test_one_seed_gives_no_interval_and_no_verdict():
     assert d.verdict("grmc", "random").startswith("not enough seeds")
     with pytest.raises(ValueError, match="no common seeds"):
         paired_difference({0: 0.5}, {1: 0.4})
+
+
+def _diff(gains, base=0.45):
+    return paired_difference({k: base + g for k, g in enumerate(gains)}, {k: base for k in range(len(gains))})
+
+
+@pytest.mark.parametrize("grmc_random, grmc_moco, reproduced", [
+    ((0.11, 0.12, 0.13), (0.01, 0.02, 0.00), True),      # the paper's size, seeds agree, level with moco
+    ((0.10, 0.10, 0.10), None, True),                    # exactly the threshold, no moco in the run
+    ((0.06, 0.07, 0.08), (0.01, 0.02, 0.00), False),     # significant, but a seventh of the paper's effect
+    ((0.30, -0.05, 0.05), (0.01, 0.02, 0.00), False),    # mean +0.10 but the interval contains 0
+    ((0.11, 0.12, 0.13), (-0.02, -0.01, -0.03), False),  # beats random by enough, but below moco
+])
+def test_claim_check_needs_the_paper_size_gain_with_agreeing_seeds_and_grmc_at_least_moco(
+        grmc_random, grmc_moco, reproduced):
+    from grmc_plugin.experiments.claim import claim_check
+
+    claim = claim_check(_diff(grmc_random), _diff(grmc_moco) if grmc_moco else None, "10 labels")
+    assert claim["reproduced"] is reproduced
+    word = "is reproduced" if reproduced else "is not reproduced"
+    assert claim["text"].startswith(f"The paper's claim {word} at 10 labels") and "+0.129" in claim["text"]
+    assert _diff(grmc_random).interval_text() in claim["text"] and "**" not in claim["text"]
+    assert ("grmc - moco = " in claim["text"]) is (grmc_moco is not None)
+
+
+def test_claim_check_without_an_interval_decides_nothing():
+    from grmc_plugin.experiments.claim import claim_check
+
+    for one in (None, _diff((0.2,))):
+        claim = claim_check(one, None, "1 % of the labels")
+        assert claim["reproduced"] is None and claim["text"].startswith("The paper's claim cannot be decided")

@@ -31,7 +31,8 @@ image-blind label-mean prior), and write a report (Figs. 3-5 of the paper, a lab
 
 The modules: :mod:`~grmc_plugin.experiments.paper` (the tables' methods,
 heads, label fractions and the paper's numbers), :mod:`~grmc_plugin.experiments.efficiency`
-(label efficiency), :mod:`~grmc_plugin.experiments.cells` (resumable cells and
+(label efficiency), :mod:`~grmc_plugin.experiments.claim` (whether a run reproduces the paper's
+claim), :mod:`~grmc_plugin.experiments.cells` (resumable cells and
 their data), :mod:`~grmc_plugin.experiments.benchmark` (the grid),
 :mod:`~grmc_plugin.experiments.tables` (``results.md``),
 :mod:`~grmc_plugin.experiments.prior` (the image-blind baseline) and

@@ -38,11 +38,12 @@ from grmc_plugin.experiments.cells import (
     _write_csv,
     materialize_unlabeled,
 )
+from grmc_plugin.experiments.claim import claim_check
 from grmc_plugin.experiments.demo_report import _demo_figures, _write_demo_index
 from grmc_plugin.experiments.demo_settings import DemoSettings
 from grmc_plugin.experiments.efficiency import label_efficiency
 from grmc_plugin.experiments.parallel import job_count, run_in_workers, torch_threads, worker_state
-from grmc_plugin.experiments.stats import paired_difference
+from grmc_plugin.experiments.stats import PairedDifference, paired_difference
 from grmc_plugin.experiments.paper import VALIDATION_SPLIT
 from grmc_plugin.experiments.tables import _demo_notes, demo_markdown, demo_table
 from grmc_plugin.io import atomic_write_json
@@ -369,6 +370,7 @@ def demo_verdict(results: Sequence[Mapping[str, Any]], s: DemoSettings) -> dict[
     labels = s.labels[0]
     comparisons: list[dict[str, Any]] = []
     lines: list[str] = []
+    finetuned: dict[tuple[str, str], PairedDifference] = {}
     for protocol in s.protocols:
         def d1(method: str) -> dict[int, float]:
             return {r["seed"]: r["d1"] for r in results if r["method"] == method and r["labels"] == labels
@@ -379,22 +381,28 @@ def demo_verdict(results: Sequence[Mapping[str, Any]], s: DemoSettings) -> dict[
             if not (set(ours) & set(base)):
                 continue
             diff = paired_difference(ours, base, metric="d1")
+            if protocol == "finetune":
+                finetuned[method, baseline] = diff
             comparisons.append({"protocol": protocol, "method": method, "baseline": baseline,
                                 **dataclasses.asdict(diff), "significant": diff.significant,
                                 "favours_method": diff.favours_method, "text": diff.verdict(method, baseline)})
             lines.append(f"- {protocol}, {labels} labels: {diff.verdict(method, baseline)}")
-    efficiency = None
+    efficiency = claim = None
     if s.tiny:
         text = ("Smoke run (--tiny): a few steps on a handful of tiny images; the numbers mean nothing, "
-                "so no verdict and no label-efficiency factor are given.")
+                "so no verdict, claim check or label-efficiency factor is given.")
     else:
         text = (f"Paired over {len(s.seeds)} fine-tuning seeds (pretraining seeds {', '.join(map(str, s.pretrain_seeds))})"
                 f", d1 at the smallest budget, mean difference with its 95 % t interval:\n\n" + "\n".join(lines))
         efficiency = _demo_efficiency(results, s, comparisons)
         if efficiency:
             text += f"\n\nLabel efficiency (d1, means over seeds): {efficiency}."
+        scenes = "validation" if s.eval_split == "validation" else "test"
+        claim = claim_check(finetuned.get(("grmc", "random")), finetuned.get(("grmc", "moco")),
+                            f"{labels} labels, fine-tuned, on the synthetic {scenes} scenes")
+        text += f"\n\n{claim['text']}"
     return {"labels": labels, "seeds": list(s.seeds), "comparisons": comparisons, "label_efficiency": efficiency,
-            "smoke": s.tiny, "text": text}
+            "claim": claim, "smoke": s.tiny, "text": text}
 
 
 def _demo_efficiency(results: Sequence[Mapping[str, Any]], s: DemoSettings,

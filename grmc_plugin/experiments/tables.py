@@ -13,8 +13,9 @@ from typing import TYPE_CHECKING, Any, Mapping, Sequence
 import numpy as np
 
 from grmc_plugin.experiments.cells import scoring_text
+from grmc_plugin.experiments.claim import claim_check
 from grmc_plugin.experiments.efficiency import _fmt, _fraction_key, _pct, label_efficiency
-from grmc_plugin.experiments.stats import paired_difference
+from grmc_plugin.experiments.stats import PairedDifference, paired_difference
 from grmc_plugin.experiments.paper import (
     _HEAD_TITLES,
     PAPER_TABLE1,
@@ -169,7 +170,7 @@ def _table2_lines(rows: Rows, s: BenchmarkSettings) -> list[str]:
     lines += ["", "Paired differences in d1 (same fine-tuning seed, labels and steps), mean and 95 % t interval "
               "over seeds:", "", "| comparison " + header, "|---|" + "---|" * len(fractions), *diffs["lines"], "",
               _scored_line(clip_min=s.clip_min), ""]
-    lines += [f"Verdict at the smallest budget: {diffs['verdict']}"]
+    lines += [f"Verdict at the smallest budget: {diffs['verdict']}", "", diffs["claim"]["text"]]
     eff = _table2_efficiency(t2, fractions) if diffs["grmc_better"] else (
         "not given: grmc is not significantly better than random at the smallest budget")
     lines += ["", f"Label efficiency (d1, mean over seeds): {eff}."]
@@ -186,6 +187,7 @@ def _table2_differences(t2: Rows, methods: Sequence[str], fractions: Sequence[fl
     pairs += [("grmc", m) for m in methods if m not in ("grmc", "random", "prior") and "grmc" in methods]
     pairs += [(m, "prior") for m in methods if m != "prior" and "prior" in methods]
     lines, verdicts, grmc_better = [], [], False
+    smallest: dict[tuple[str, str], PairedDifference] = {}
     for method, baseline in pairs:
         cells = []
         for f in fractions:
@@ -199,10 +201,13 @@ def _table2_differences(t2: Rows, methods: Sequence[str], fractions: Sequence[fl
             cells.append(d.interval_text() + (" ✓" if d.favours_method else (" ✗" if d.significant else "")))
             if f == min(fractions):
                 verdicts.append(d.verdict(method, baseline))
+                smallest[method, baseline] = d
                 grmc_better |= (method, baseline) == ("grmc", "random") and d.favours_method
         lines.append(f"| {method} - {baseline} | " + " | ".join(cells) + " |")
     verdict = "; ".join(verdicts) if verdicts else "no paired results"
-    return {"lines": lines, "verdict": verdict, "grmc_better": grmc_better}
+    claim = claim_check(smallest.get(("grmc", "random")), smallest.get(("grmc", "moco")),
+                        f"{_pct(min(fractions))} of the labels" if fractions else "the smallest budget")
+    return {"lines": lines, "verdict": verdict, "grmc_better": grmc_better, "claim": claim}
 
 
 def _table3_lines(rows: Rows, s: BenchmarkSettings, eval_desc: Mapping[str, str], zero_shot: str) -> list[str]:
