@@ -127,7 +127,9 @@ class ProbeConfig:
     data: ``None`` (no probe), ``"synthetic"`` (held-out synthetic validation
         scenes, never the demo's training or test scenes) or any labeled
         dataset the project reads (an NYU Depth v2 file, a Make3D folder).
-    split: the split of ``data`` to read (e.g. ``test`` for ``nyu_test.zip``).
+    split: the split of ``data`` to read: ``train`` (default), so that a
+        setting chosen on the probe is never chosen on the test images;
+        ``test`` probes ``nyu_test.zip`` or a test split anyway.
     every_n_steps, num_train, num_val, input_size: see ``DepthProbe``
         (``input_size`` ``None``: the method's training crop).
     depth_scale, invalid_value: how an ``rgb/`` + ``depth/`` folder stores
@@ -135,7 +137,7 @@ class ProbeConfig:
     """
 
     data: str | None = None
-    split: str = "test"
+    split: str = "train"
     every_n_steps: int = 50
     num_train: int = 64
     num_val: int = 32
@@ -473,8 +475,10 @@ class FinetuneDataConfig:
     input_size: resize every sample to [H, W]; ``None`` keeps the native size.
     val_data: a labeled set to validate on while training (``"synthetic"``:
         the synthetic validation scenes; or a depth file / folder, read at
-        ``val_split``), first ``val_images`` samples, every
-        ``trainer.val_every_n_steps`` steps; ``None``: no validation.
+        ``val_split``: ``train`` by default, so settings are not chosen on the
+        test split), ``val_images`` samples spread over it, every
+        ``trainer.val_every_n_steps`` steps; ``None``: no validation. On the
+        training file's own train split the labeled subset is left out.
     depth_scale / invalid_value: how an ``rgb/`` + ``depth/`` folder stores
         depth (16-bit PNG value / ``depth_scale`` = metres; 1000 = mm, 256 KITTI,
         5000 TUM; pixels equal to ``invalid_value`` are missing). Other formats
@@ -493,7 +497,7 @@ class FinetuneDataConfig:
     synthetic_images: int = 1000
     synthetic_size: list[int] = field(default_factory=lambda: [96, 128])
     val_data: str | None = None
-    val_split: str = "test"
+    val_split: str = "train"
     val_images: int = 64
     depth_scale: float = 1000.0
     invalid_value: float = 0.0

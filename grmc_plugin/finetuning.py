@@ -125,7 +125,7 @@ def finetune(cfg: FinetuneConfig, resume: str | None = None, *, dataset: Any = N
         num_workers=d.num_workers,
         drop_last=False,
     )
-    val_loader = _validation_loader(cfg, val_dataset)
+    val_loader = _validation_loader(cfg, val_dataset, labeled if labeled is not base else None)
     model = build_checked(DepthModel, cfg.model)
     trainer = build_trainer(cfg.trainer, run_dir, [RunStateCallback(sampler)])
     if trainer.is_global_zero:
@@ -161,8 +161,14 @@ def _check_resume_optimizer(ckpt_path: str | None, model: dict[str, Any]) -> Non
             raise CheckpointError(f"{ckpt_path}: {problem}")
 
 
-def _validation_loader(cfg: FinetuneConfig, dataset: Any = None) -> DataLoader | None:
-    """The validation DataLoader of a run with ``trainer.val_every_n_steps`` (``None`` without)."""
+def _validation_loader(cfg: FinetuneConfig, dataset: Any = None, labeled: Any = None) -> DataLoader | None:
+    """The validation DataLoader of a run with ``trainer.val_every_n_steps`` (``None`` without).
+
+    ``labeled``: the run's labeled subset (``None``: every training sample is
+    labeled). When ``data.val_data`` is the training file's own train split,
+    the validation samples are drawn from the rest of it, so the curve never
+    scores an image the network trains on.
+    """
     from grmc_plugin.data.depth_datasets import open_validation_set
     from grmc_plugin.data.transforms_depth import DepthEvalTransform
 
@@ -176,10 +182,22 @@ def _validation_loader(cfg: FinetuneConfig, dataset: Any = None) -> DataLoader |
     if dataset is None:
         size = tuple(d.input_size or d.synthetic_size)
         dataset = open_validation_set(d.val_data, split=d.val_split, num_images=d.val_images, size=size,
-                                      depth_options=d.depth_options())
+                                      depth_options=d.depth_options(), exclude=_trained_indices(d, labeled))
     # the eval transform resizes to the training input size, so validation sees what training sees
     return DataLoader(TransformedDataset(dataset, DepthEvalTransform(size=d.input_size)),
                       batch_size=min(16, len(dataset)), shuffle=False, num_workers=0)
+
+
+def _trained_indices(d: Any, labeled: Any) -> list[int]:
+    """The train-split indices the run trains on, when it validates on that same split of the same file."""
+    if d.val_data in (None, "synthetic") or d.path is None or d.val_split != "train" \
+            or Path(d.val_data).resolve() != Path(d.path).resolve():
+        return []
+    if labeled is None:
+        raise ConfigError(f"data.val_data is the training file's train split ({d.val_data}) and every sample of it "
+                          "is labeled, so validation would score the training images: set data.label_fraction / "
+                          "data.num_labels, or validate on another set")
+    return list(labeled.indices)
 
 
 def load_depth_model(path: str | os.PathLike, map_location: str = "cpu"):

@@ -112,20 +112,26 @@ def test_evaluate_make3d_and_synthetic_defaults(tmp_path, capsys):
     assert "3 of 3 images scored" in capsys.readouterr().out
 
 
-def test_finetune_validation_curve_and_frozen_encoder(nyu, tmp_path):
+def test_finetune_validation_curve_and_frozen_encoder(nyu, tmp_path, capsys):
     import csv
 
     data_zip, test_zip, _ = nyu
     run = tmp_path / "frozen"
     assert main(["finetune", "--data", str(data_zip), "--arch", "resnet18", "--num-labels", "4", "--max-steps", "4",
                  "--batch-size", "2", "--run-dir", str(run), "--set", "model.freeze_encoder=true",
-                 "--set", f"data.val_data={test_zip}", "--set", "data.val_images=2",
+                 "--set", f"data.val_data={data_zip}", "--set", "data.val_images=2",
                  "--set", "trainer.val_every_n_steps=2", *FAST]) == 0
     rows = list(csv.DictReader(open(next(run.glob("logs/*/metrics.csv")))))
     val_steps = [int(r["step"]) for r in rows if r.get("val/d1")]
     assert len(val_steps) == 2 and all(0 <= float(r["val/d1"]) <= 1 for r in rows if r.get("val/d1"))
     ckpt = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)
     assert ckpt["hyper_parameters"]["freeze_encoder"] is True
+    # the test file has only a test split: the default (train) is refused in one line naming the file
+    assert main(["finetune", "--data", str(data_zip), "--arch", "resnet18", "--num-labels", "4", "--max-steps", "1",
+                 "--run-dir", str(tmp_path / "on_test"), "--set", f"data.val_data={test_zip}",
+                 "--set", "trainer.val_every_n_steps=1", *FAST]) == 2
+    err = capsys.readouterr().err
+    assert str(test_zip) in err and "split must be 'test'" in err and "Traceback" not in err
 
 
 @pytest.mark.parametrize(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -203,6 +204,10 @@ def test_cpu_profile_plans_table2_with_five_seeds_on_two_pretraining_seeds():
     assert cfg["model"]["bn_splits"] == 4 and cfg["model"]["lr_schedule"] == "constant"
     assert cfg["model"]["proj_batch_norm"] is True
     assert cfg["probe"]["data"] == "synthetic"
+    # on NYU the probe reads the training file's train split, never the test file the tables score
+    nyu = dataclasses.replace(s, nyu="nyu_data.zip", nyu_test="nyu_test.zip")
+    assert _pretrain_config(nyu, "grmc", "resnet18", 0, Path("r"), "data", 2400)["probe"] == {
+        "data": "nyu_data.zip", "split": "train", "every_n_steps": s.probe_every}
     from grmc_plugin.experiments.grid import _finetune_config
 
     # the profile fine-tunes with fused Adam; the other presets' cells keep their recorded settings

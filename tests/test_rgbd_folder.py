@@ -250,8 +250,9 @@ def test_validation_folder_is_read_at_the_training_scale(tmp_path):
     from grmc_plugin.finetuning import _validation_loader
 
     root, truth = make_folder(tmp_path / "tum", scale=5000.0, invalid=7)
-    cfg = FinetuneConfig.from_dict({"data": {"path": str(root), "val_data": str(root), "depth_scale": 5000.0,
-                                             "invalid_value": 7, "num_workers": 0},
+    # no train.txt / test.txt: every item is in both splits, so the test split is the whole folder too
+    cfg = FinetuneConfig.from_dict({"data": {"path": str(root), "val_data": str(root), "val_split": "test",
+                                             "depth_scale": 5000.0, "invalid_value": 7, "num_workers": 0},
                                     "trainer": {"val_every_n_steps": 1}})
     batch = next(iter(_validation_loader(cfg)))
     depth, mask = batch["depth"][0, 0].numpy(), batch["mask"][0, 0].numpy()

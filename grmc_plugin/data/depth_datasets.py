@@ -25,7 +25,7 @@ import inspect
 import os
 import zipfile
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Collection, Mapping
 
 from torch.utils.data import Dataset
 
@@ -174,12 +174,19 @@ def open_depth_dataset(
 SYNTHETIC_VALIDATION_SEED = 1
 
 
-def open_validation_set(data: str, *, split: str = "test", num_images: int | None = None,
-                        size: tuple[int, int] = (96, 128), depth_options: Mapping[str, float] | None = None) -> Dataset:
+def open_validation_set(data: str, *, split: str = "train", num_images: int | None = None,
+                        size: tuple[int, int] = (96, 128), depth_options: Mapping[str, float] | None = None,
+                        exclude: Collection[int] = ()) -> Dataset:
     """A labeled set to validate or probe on: ``"synthetic"`` (validation scenes) or any depth file/folder.
 
-    ``num_images`` keeps the first N samples (all when ``None``; the synthetic
-    scenes need it). ``split`` applies to files (e.g. ``test`` for ``nyu_test.zip``).
+    ``num_images`` keeps N samples spread evenly over the file (all when
+    ``None``; the synthetic scenes need it): NYU's files are sorted by scene,
+    so the first N frames would be one or two rooms. ``split`` applies to
+    files; the default ``train`` keeps settings chosen on this set off the
+    test split (``nyu_test.zip`` has only ``test``: ask for it to validate
+    there anyway, and expect the test scores then to be optimistic).
+    ``exclude``: sample indices of the file's split never to pick (the
+    labeled subset, when fine-tuning validates on its own training file).
     ``depth_options`` (``depth_scale``, ``invalid_value``) apply when ``data``
     is an ``rgb/`` + ``depth/`` folder, the one format that stores depth at a
     scale; other formats know their own units.
@@ -193,10 +200,19 @@ def open_validation_set(data: str, *, split: str = "test", num_images: int | Non
                              cache=True)
     options = dict(depth_options or {}) if is_rgbd_folder(Path(data)) else {}
     dataset = open_depth_dataset(data, split=split, **options)
-    return dataset if num_images is None or num_images >= len(dataset) else _first(dataset, num_images)
+    skip = set(exclude)
+    if not skip and (num_images is None or num_images >= len(dataset)):
+        return dataset
+    return _spread(dataset, num_images, skip)
 
 
-def _first(dataset: Dataset, n: int) -> Dataset:
+def _spread(dataset: Dataset, n: int | None, exclude: set[int]) -> Dataset:
+    """``n`` samples (all when ``None``) evenly spaced over ``dataset``'s indices outside ``exclude``, in order."""
     from grmc_plugin.data.labels import LabeledSubset
 
-    return LabeledSubset(dataset, list(range(n)))
+    keep = [i for i in range(len(dataset)) if i not in exclude]
+    if n is not None and n < len(keep):
+        # distinct, because len(keep) / n > 1; in index order, so a probe's first
+        # num_train and next num_val come from different stretches of a sorted file
+        keep = [keep[k * len(keep) // n] for k in range(n)]
+    return LabeledSubset(dataset, keep)

@@ -74,8 +74,9 @@ def _pretrain_config(s: BenchmarkSettings, method: str, arch: str, seed: int, ru
     cfg = {"method": method, "model": model,
            "data": {"path": data_path, "num_workers": int(s.num_workers)}, "trainer": trainer}
     if s.probe_every:
-        # the probe reads the synthetic validation scenes, or the NYU test file when there is one
-        probe = {"data": "synthetic"} if not s.nyu else {"data": s.nyu_test or s.nyu, "split": "test"}
+        # the synthetic validation scenes, or NYU's train split: a probe on the test file would
+        # let a setting be chosen on the images Tables 1 and 2 report
+        probe = {"data": "synthetic"} if not s.nyu else {"data": s.nyu, "split": "train"}
         cfg["probe"] = {**probe, "every_n_steps": int(s.probe_every)}
     return cfg
 

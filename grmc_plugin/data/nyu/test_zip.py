@@ -72,7 +72,8 @@ class NYUTestZip(_NYUBase):
         if split != "test":
             raise DataFormatError(
                 f"{path}: nyu_test.zip holds only the 654 Eigen test images; split must be 'test', got {split!r} "
-                "(train on nyu_data.zip or the labeled .mat)"
+                "(train on nyu_data.zip or the labeled .mat; to probe or validate on these test images anyway, "
+                "ask for split 'test', and expect their test scores then to be optimistic)"
             )
         super().__init__(path, split, load_depth, max_depth)
         p = self.path
