@@ -98,8 +98,9 @@ class DemoSettings:
     bn_splits: int = 4  # single-device shuffle-BN: 4 groups of 8 with their own BN statistics
     # Without BatchNorm in the projection head the queries of a batch had a mean
     # cosine of 0.93-0.98 throughout pretraining (a shared component dominates
-    # pooled ReLU features), the loss rose and the probe never moved; with it the
-    # loss falls after the queue fills and the probe improves (benchmarks/README.md).
+    # pooled ReLU features) and the loss rose; with it the queries stay apart and
+    # grmc's loss falls after the queue fills. Its probe moves within the demo's
+    # 125 steps only by about its noise, and clearly with 900 (benchmarks/README.md).
     proj_batch_norm: bool = True
     pretrain_seeds: Sequence[int] = (0, 1)
     pretrain_methods: Sequence[str] = ("grmc", "moco")
