@@ -37,21 +37,12 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from grmc_plugin.runtime import cpu_model
+
 DEFAULTS = dict(arch="resnet18", batch_size=32, input_size=(128, 128))
 
 
 # ----------------------------------------------------------------------------- machine
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def machine_lines(device: torch.device | None = None) -> list[str]:
     """One-line-per-fact description of the machine and the library versions."""
     import cv2

@@ -6,7 +6,8 @@ Usage::
         [--labels N] [--metrics d1 rel]
 
 ``RUN`` is a demo's ``--out`` directory (or its ``report/results.json``);
-``PROTOCOL`` is ``finetune`` (the default) or ``frozen``. Prints, per metric,
+``PROTOCOL`` is ``finetune`` (the default) or ``frozen``; ``RUN:prior`` is the
+image-blind label-mean prior, which has no protocol. Prints, per metric,
 ``A - B`` paired by fine-tuning seed with its 95 % t interval and the verdict
 sentence the demo itself prints (``grmc_plugin.experiments.stats``).
 
@@ -64,6 +65,8 @@ def parse_cell(spec: str) -> tuple[str, str, str]:
         protocol, (head, _, last) = last, head.rpartition(":")
     if not head or not last:
         raise CompareError(f"{spec!r}: expected RUN:METHOD or RUN:METHOD:PROTOCOL (protocol finetune or frozen)")
+    if last == "prior" and protocol == "finetune":  # the label-mean prior trains nothing: its rows have no protocol
+        protocol = "prior"
     return head, last, protocol
 
 

@@ -4,18 +4,22 @@
     ('cpu', 'cpu')
     >>> progress_bar(10, "evaluate", enabled=False, iterable=[1, 2])
     [1, 2]
+    >>> sorted(numerics_environment())[:3]
+    ['cpu', 'cpu_kernels', 'cuda_device']
 """
 
 from __future__ import annotations
 
+import platform
 import sys
+from importlib import metadata
 from typing import Any, Iterable
 
 import torch
 
 from grmc_plugin.errors import ConfigError
 
-__all__ = ["resolve_device", "accelerator_for", "progress_bar"]
+__all__ = ["resolve_device", "accelerator_for", "progress_bar", "cpu_model", "numerics_environment", "environment_text"]
 
 
 def resolve_device(name: str) -> str:
@@ -52,3 +56,50 @@ def progress_bar(total: int, desc: str, enabled: bool = True, iterable: Iterable
     except ImportError:  # pragma: no cover - tqdm ships with Lightning
         return iterable
     return tqdm(iterable, total=total, desc=desc, file=sys.stderr, dynamic_ncols=True)
+
+
+#: the packages whose versions a run's numbers depend on, by distribution name
+_NUMERICS_PACKAGES = ("torch", "timm", "lightly", "pytorch-lightning", "numpy", "opencv-python-headless")
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo`` on Linux), else what :mod:`platform` knows."""
+    try:  # Linux names the CPU here; platform.processor() is often empty there
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def numerics_environment() -> dict[str, Any]:
+    """What a run's last digits depend on besides its settings: package versions, CPU and its kernels.
+
+    The same code, settings and seeds give other float sums on a CPU whose
+    kernels torch picks differently (AVX2 vs AVX-512) or with another library
+    build, so a results file records this next to its numbers: a table that
+    does not reproduce can then be told apart from a bug.
+    """
+    versions = {}
+    for name in _NUMERICS_PACKAGES:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = None
+    return {"python": platform.python_version(), "platform": f"{platform.system()} {platform.machine()}",
+            "cpu": cpu_model(), "cpu_kernels": torch.backends.cpu.get_cpu_capability(),
+            "cuda_device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+            "packages": versions}
+
+
+def environment_text(env: dict[str, Any]) -> str:
+    """One line for a report: ``Python 3.11.7, Linux x86_64, <cpu> (torch CPU kernels AVX512), torch 2.14.1, ...``."""
+    found = env.get("packages", {})
+    # in one order, whatever order a results.json round trip gave the keys
+    order = [k for k in _NUMERICS_PACKAGES if k in found] + sorted(set(found) - set(_NUMERICS_PACKAGES))
+    packages = ", ".join(f"{k} {found[k]}" for k in order if found[k])
+    gpu = f", GPU {env['cuda_device']}" if env.get("cuda_device") else ""
+    return (f"Python {env.get('python')}, {env.get('platform')}, {env.get('cpu')} (torch CPU kernels "
+            f"{env.get('cpu_kernels')}){gpu}; {packages}")

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import importlib.util
+from pathlib import Path
+from types import ModuleType
+
 import numpy as np
 import pytorch_lightning as pl
 from torch.utils.data import DataLoader, Dataset
@@ -60,3 +64,11 @@ def tiny_model(**kw):
     args = dict(arch="resnet18", input_size=(32, 32), batch_size=4, queue_size=16, proj_hidden_dim=64, proj_out_dim=16)
     args.update(kw)
     return GradMoCo(**args)
+
+
+def load_script(path: Path) -> ModuleType:
+    """A stand-alone script (``benchmarks/*.py``, not a package) imported as a module."""
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

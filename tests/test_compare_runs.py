@@ -2,20 +2,17 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import pytest
+from helpers import load_script
 
 SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "compare_runs.py"
 
 
 def _module():
-    spec = importlib.util.spec_from_file_location("compare_runs", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script(SCRIPT)
 
 
 def _run(root: Path, name: str, d1: dict[tuple[str, str], list[float]], **settings) -> Path:
@@ -48,6 +45,11 @@ def test_pairs_by_seed_across_runs_and_says_no_significant_difference(tmp_path, 
     single = _run(tmp_path, "single", {("random", "finetune"): [0.47, 0.48, 0.46, 0.49, 0.47]}, pretrain_seeds=[0])
     note, verdict = cr.compare(f"{a}:grmc", f"{single}:random", metrics=["d1"])
     assert note.startswith("note: the runs pretrained with seeds [0, 1] and [0]") and "+0.030" in verdict
+    # an init against the demo's image-blind prior (rows with protocol "prior"), in the same run
+    with_prior = _run(tmp_path, "p", {("grmc", "finetune"): [0.50, 0.52, 0.49, 0.51, 0.50],
+                                      ("prior", "prior"): [0.47, 0.48, 0.46, 0.49, 0.47]})
+    assert "d1 = +0.030 [95 % CI +0.021, +0.039]" in cr.compare(f"{with_prior}:grmc", f"{with_prior}:prior",
+                                                                metrics=["d1"])[0]
     noisy = _run(tmp_path, "c", {("random", "finetune"): [0.40, 0.60, 0.45, 0.55, 0.50]})
     assert cr.compare(f"{a}:grmc", f"{noisy}:random", metrics=["d1"])[0].startswith(
         "100 labels, seeds 0, 1, 2, 3, 4: no significant difference")
@@ -61,6 +63,7 @@ def test_parse_cell_splits_from_the_right():
     assert cr.parse_cell("runs/x:grmc") == ("runs/x", "grmc", "finetune")
     assert cr.parse_cell("runs/x:grmc:frozen") == ("runs/x", "grmc", "frozen")
     assert cr.parse_cell("C:/runs/x:moco") == ("C:/runs/x", "moco", "finetune")
+    assert cr.parse_cell("runs/x:prior") == ("runs/x", "prior", "prior")  # its rows have no protocol
     for bad in ("runs/x", ":grmc", "runs/x:"):
         with pytest.raises(cr.CompareError, match="RUN:METHOD"):
             cr.parse_cell(bad)

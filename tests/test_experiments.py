@@ -23,6 +23,7 @@ from grmc_plugin.experiments import (
     run_demo,
 )
 from grmc_plugin.metrics import METRIC_NAMES
+from grmc_plugin.runtime import environment_text, numerics_environment
 
 PAPER_RANDOM_D1 = {0.01: 0.469, 0.03: 0.530, 0.05: 0.623, 0.10: 0.685}
 
@@ -177,6 +178,10 @@ def test_quick_benchmark_writes_results_md_and_csv(quick_run):
         table = list(csv.DictReader(fh))
     assert len(table) == 12 + 8 + 4 + 4  # Table 1, Table 2 (+ its 4 prior rows), Table 3
     assert "| prior | d1 |" in md and "`prior`: the per-pixel geometric mean" in md
+    # the set-up the last digits depend on, in both files
+    saved = json.loads((out / "results.json").read_text())["environment"]
+    assert saved["packages"]["torch"] == torch.__version__.split("+")[0]
+    assert f"Software and CPU of this invocation: Python {saved['python']}" in md and saved["cpu_kernels"] in md
     assert set(METRIC_NAMES) <= set(table[0])
     grmc_t1 = next(r for r in table if r["table"] == "1" and r["method"] == "grmc" and r["head"] == "fcrn")
     row = next(r for r in result["rows"] if r["table"] == 1 and r["method"] == "grmc" and r["head"] == "fcrn")
@@ -445,6 +450,11 @@ def test_demo_runs_end_to_end_and_writes_every_figure(tmp_path, monkeypatch):
                                   finetune_lr_schedule="cosine"))
     assert again["trained"] == 0 and again["skipped"] == 2 + 16
     assert [r["d1"] for r in again["results"]] == [r["d1"] for r in result["results"]]
+    # the report names its set-up (the full run's is kept with its timing), a rerun's only where they differ
+    env = json.loads((report / "results.json").read_text())["timing"]["environment"]
+    assert env == result["timing"]["full_run"]["environment"] == numerics_environment()
+    again_md = Path(again["index"]).with_suffix(".md").read_text()
+    assert f"- software and CPU: {environment_text(env)}" in again_md and "another set-up" not in again_md
     # the cells in one process, one after the other: the workers' numbers to the last bit
     serial = run_demo(DemoSettings(out=str(tmp_path / "serial"), tiny=True, progress=False, jobs=1,
                                    finetune_lr_schedule="cosine"))
@@ -453,6 +463,33 @@ def test_demo_runs_end_to_end_and_writes_every_figure(tmp_path, monkeypatch):
     for row in serial["results"]:
         assert [row[m] for m in METRIC_NAMES] == [ours[row["method"], row["labels"], row["seed"]][m]
                                                    for m in METRIC_NAMES], row
+
+
+def test_demo_timing_names_the_set_up_that_trained_the_cells_when_a_rerun_differs():
+    from grmc_plugin.experiments.tables import _timing_lines
+
+    here = numerics_environment()
+    there = {**here, "cpu_kernels": "AVX2", "packages": {**here["packages"], "torch": "2.2.0"}}
+    timing = {"wall_s": 3.0, "cpu_count": 2, "torch_threads": 1, "skipped_runs": 19,
+              "compute_s_of_all_runs": 1195.0, "environment": here,
+              "full_run": {"wall_s": 666.0, "load_avg_start": None, "load_avg_end": None, "environment": there}}
+    lines = _timing_lines(timing)
+    assert f"- software and CPU: {environment_text(here)}" in lines
+    assert lines[-1] == f"- the cells were trained on another set-up: {environment_text(there)}"
+    assert "AVX2" in lines[-1] and "torch 2.2.0" in lines[-1]
+    assert "another set-up" not in "\n".join(_timing_lines({**timing, "full_run": {**timing["full_run"],
+                                                                                    "environment": here}}))
+
+
+def test_numerics_environment_reports_this_interpreter_torch_and_its_cpu_kernels():
+    env = numerics_environment()
+    assert env["packages"]["torch"] == torch.__version__.split("+")[0]
+    assert env["cpu_kernels"] == torch.backends.cpu.get_cpu_capability() and env["cpu"]
+    assert env["cuda_device"] is None or torch.cuda.is_available()
+    text = environment_text(env)
+    assert text.startswith(f"Python {env['python']}, ") and f"torch {env['packages']['torch']}" in text
+    assert f"(torch CPU kernels {env['cpu_kernels']})" in text
+    json.dumps(env)  # results.json holds it
 
 
 def test_demo_keeps_a_full_run_timing_written_before_a_setting_existed(tmp_path):

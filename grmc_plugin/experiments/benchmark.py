@@ -36,6 +36,7 @@ from grmc_plugin.experiments.parallel import fill_cells, job_count, torch_thread
 from grmc_plugin.experiments.tables import benchmark_markdown
 from grmc_plugin.io import atomic_write, atomic_write_json
 from grmc_plugin.registry import get_method
+from grmc_plugin.runtime import numerics_environment
 
 __all__ = ["BenchmarkSettings", "run_benchmark"]
 
@@ -311,8 +312,9 @@ def run_benchmark(settings: BenchmarkSettings) -> dict[str, Any]:
         if progress is not None:
             progress.close()
 
-    markdown = benchmark_markdown(rows, s, evals.descriptions, evals.zero_shot)
-    paths = _write_benchmark_outputs(out, rows, markdown, s)
+    environment = numerics_environment()
+    markdown = benchmark_markdown(rows, s, evals.descriptions, evals.zero_shot, environment)
+    paths = _write_benchmark_outputs(out, rows, markdown, s, environment)
     cells = run.cells
     return {"rows": rows, "markdown": markdown, "paths": paths, "trained": cells.trained,
             "skipped": cells.skipped - ran_in_workers, "evaluated": cells.evaluated, "failed": run.failed,
@@ -326,10 +328,12 @@ _CSV_COLUMNS = ("table", "head", "arch", "method", "label_fraction", "num_labele
                 "d1", "d2", "d3", "rel", "sq_rel", "rms", "rms_log", "log10", "num_images", "eval_data", "run_dir")
 
 
-def _write_benchmark_outputs(out: Path, rows: list[dict], markdown: str, s: BenchmarkSettings) -> dict[str, str]:
+def _write_benchmark_outputs(out: Path, rows: list[dict], markdown: str, s: BenchmarkSettings,
+                             environment: Mapping[str, Any] | None = None) -> dict[str, str]:
     md = atomic_write(out / "results.md", lambda p: p.write_text(markdown, encoding="utf-8"))
     csv_path = _write_csv(out / "results.csv", rows, _CSV_COLUMNS)
     settings = {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(s).items()}
     settings["imagenet_weights"] = s.imagenet_files()
-    js = atomic_write_json(out / "results.json", {"settings": settings, "preset": s.preset, "rows": rows})
+    js = atomic_write_json(out / "results.json", {"settings": settings, "preset": s.preset, "rows": rows,
+                                                "environment": environment})
     return {"markdown": str(md), "csv": str(csv_path), "json": str(js)}

@@ -48,6 +48,7 @@ from grmc_plugin.experiments.paper import VALIDATION_SPLIT
 from grmc_plugin.experiments.tables import _demo_notes, demo_markdown, demo_table
 from grmc_plugin.io import atomic_write_json
 from grmc_plugin.registry import get_method
+from grmc_plugin.runtime import numerics_environment
 
 __all__ = ["DemoSettings", "run_demo", "demo_markdown", "demo_table", "demo_verdict"]
 
@@ -320,10 +321,11 @@ def _demo_timing(s: DemoSettings, cells: _Cells, out: Path, report: Path, starte
     timing = {"wall_s": round(wall, 1), "load_avg_start": load_start, "load_avg_end": _load_avg(),
               "cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
               "trained_runs": cells.trained, "skipped_runs": cells.skipped,
-              "compute_s_of_all_runs": round(_demo_compute_seconds(out), 1)}
+              "compute_s_of_all_runs": round(_demo_compute_seconds(out), 1),
+              "environment": numerics_environment()}
     previous = _previous_full_run(report / "results.json", s)
     if cells.trained and not cells.skipped:
-        timing["full_run"] = {k: timing[k] for k in ("wall_s", "load_avg_start", "load_avg_end")}
+        timing["full_run"] = {k: timing[k] for k in ("wall_s", "load_avg_start", "load_avg_end", "environment")}
     elif previous:
         timing["full_run"] = previous
     return timing

@@ -27,6 +27,7 @@ from grmc_plugin.experiments.paper import (
     ZERO_SHOT_METRICS,
     _arch_for,
 )
+from grmc_plugin.runtime import environment_text
 
 if TYPE_CHECKING:
     from grmc_plugin.experiments.benchmark import BenchmarkSettings
@@ -42,9 +43,16 @@ PRIOR_NOTE = ("`prior`: the per-pixel geometric mean of the seed's labeled depth
               "it beats this row.")
 
 
-def benchmark_markdown(rows: Rows, s: BenchmarkSettings, eval_desc: Mapping[str, str], zero_shot: str) -> str:
-    """``results.md``: the paper's three tables filled with this run's numbers."""
+def benchmark_markdown(rows: Rows, s: BenchmarkSettings, eval_desc: Mapping[str, str], zero_shot: str,
+                       environment: Mapping[str, Any] | None = None) -> str:
+    """``results.md``: the paper's three tables filled with this run's numbers.
+
+    ``environment`` (:func:`grmc_plugin.runtime.numerics_environment`) is
+    named under the settings: another CPU or library build moves the last digits.
+    """
     lines = _header_lines(s, eval_desc)
+    if environment:
+        lines[-1:-1] = [f"Software and CPU of this invocation: {environment_text(environment)}."]
     if 1 in s.tables:
         lines += _table1_lines(rows, s)
     if 2 in s.tables and "densedepth" in s.heads:
@@ -368,4 +376,11 @@ def _timing_lines(timing: Mapping[str, Any]) -> list[str]:
         lines.append(f"- the invocation that ran every cell took {full['wall_s']:.0f} s "
                      f"({full['wall_s'] / 60:.1f} min), load average {full['load_avg_start']} -> "
                      f"{full['load_avg_end']}")
+    env = timing.get("environment")
+    if env:
+        # the last digits depend on these, so a rerun elsewhere can be compared with this one
+        lines.append(f"- software and CPU: {environment_text(env)}")
+        trained_on = (full or {}).get("environment")
+        if resumed and trained_on and trained_on != env:
+            lines.append(f"- the cells were trained on another set-up: {environment_text(trained_on)}")
     return lines
