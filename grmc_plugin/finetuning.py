@@ -2,7 +2,7 @@
 
 A fine-tuning run directory holds::
 
-    config.yaml, environment.json     resolved config, versions and seed
+    config.yaml, environment.json     resolved config, versions, CPU and seed
     labeled_subset.txt                the labeled samples used (with --label-fraction / --num-labels)
     checkpoints/last.ckpt             the DepthModel (``grmc evaluate --model`` takes it)
     logs/version_N/metrics.csv        Lightning CSV logs

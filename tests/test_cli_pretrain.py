@@ -35,6 +35,7 @@ def test_pretrain_on_a_folder_writes_checkpoint_and_timm_loadable_encoder(image_
     assert resolved["model"]["arch"] == "resnet18" and resolved["trainer"]["max_steps"] == 2
     env = json.loads((run / "environment.json").read_text())
     assert env["torch"] == torch.__version__ and env["seed"] == 0
+    assert env["cpu_kernels"] == torch.backends.cpu.get_cpu_capability() and env["cpu"]
     out = capsys.readouterr().out
     assert "exported encoder" in out
 
