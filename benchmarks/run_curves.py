@@ -66,9 +66,9 @@ def finetune_curves(out: Path, labels: int | None = None) -> list[str]:
                         if "val/d1" in values:
                             per_step.setdefault(step, []).append(values["val/d1"])
                 if per_step:
-                    cells = " ".join(f"{s}:{mean(v):.3f}" + ("" if len(v) == max(map(len, per_step.values()))
-                                                             else f"(n={len(v)})") for s, v in sorted(per_step.items()))
                     seeds = max(map(len, per_step.values()))
+                    cells = " ".join(f"{s}:{mean(v):.3f}" + ("" if len(v) == seeds else f"(n={len(v)})")
+                                     for s, v in sorted(per_step.items()))
                     lines.append(f"{protocol:8s} {method_dir.name:8s} {n:4d} labels, {seeds} seeds, val/d1 at step: "
                                  + cells)
     return lines

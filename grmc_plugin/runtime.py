@@ -19,7 +19,7 @@ import torch
 
 from grmc_plugin.errors import ConfigError
 
-__all__ = ["resolve_device", "accelerator_for", "progress_bar", "cpu_model", "numerics_environment", "environment_text"]
+__all__ = ["resolve_device", "accelerator_for", "progress_bar", "cpu_model", "cpu_record", "numerics_environment", "environment_text"]
 
 
 def resolve_device(name: str) -> str:
@@ -74,6 +74,11 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+def cpu_record() -> dict[str, str]:
+    """``{"cpu": model name, "cpu_kernels": the kernels torch picked}``: a CPU run's last digits depend on both."""
+    return {"cpu": cpu_model(), "cpu_kernels": torch.backends.cpu.get_cpu_capability()}
+
+
 def numerics_environment() -> dict[str, Any]:
     """What a run's last digits depend on besides its settings: package versions, CPU and its kernels.
 
@@ -89,8 +94,7 @@ def numerics_environment() -> dict[str, Any]:
         except metadata.PackageNotFoundError:
             versions[name] = None
     return {"python": platform.python_version(), "platform": f"{platform.system()} {platform.machine()}",
-            "cpu": cpu_model(), "cpu_kernels": torch.backends.cpu.get_cpu_capability(),
-            "cuda_device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+            **cpu_record(), "cuda_device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
             "packages": versions}
 
 

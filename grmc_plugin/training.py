@@ -28,7 +28,7 @@ from torch.utils.data import DataLoader, Dataset
 from grmc_plugin.config import PretrainConfig, ProbeConfig, TrainerConfig
 from grmc_plugin.errors import CheckpointError, ConfigError, DataFormatError, GrmcError
 from grmc_plugin.io import atomic_write, atomic_write_bytes, atomic_write_json
-from grmc_plugin.runtime import accelerator_for, cpu_model
+from grmc_plugin.runtime import accelerator_for, cpu_record
 
 __all__ = ["AtomicCheckpointIO", "open_unlabeled", "build_trainer", "build_strategy", "check_launcher", "check_resume_world",
            "build_probe", "pretrain", "load_checkpoint", "accelerator_for"]
@@ -392,9 +392,7 @@ def environment(seed: int) -> dict[str, Any]:
         "opencv": cv2.__version__,
         "numpy": numpy.__version__,
         "platform": platform.platform(),
-        # the last digits of a CPU run depend on the kernels torch picked (AVX2, AVX512, ...)
-        "cpu": cpu_model(),
-        "cpu_kernels": torch.backends.cpu.get_cpu_capability(),
+        **cpu_record(),  # the kernels torch picked (AVX2, AVX512, ...) move a CPU run's last digits
         "cuda": torch.version.cuda if torch.cuda.is_available() else None,
         "seed": seed,
         "argv": sys.argv,
