@@ -304,6 +304,11 @@ BAD_FLAGS = [
     ("demo-pretrain-steps-0", [*DEMO, "--pretrain-steps", "0"], "pretrain_steps"),
     ("demo-tiny-pretrain-steps-0", [*DEMO, "--tiny", "--pretrain-steps", "0"], "pretrain_steps"),
     ("demo-finetune-steps-negative", [*DEMO, "--finetune-steps", "-1"], "finetune_steps"),
+    ("demo-finetune-epochs-0", [*DEMO, "--finetune-epochs", "0"], "finetune_epochs"),
+    ("demo-train-images-0", [*DEMO, "--train-images", "0"], "train_images"),
+    ("demo-train-images-below-the-labels", [*DEMO, "--train-images", "50"], "labels"),
+    ("demo-methods-unknown", [*DEMO, "--methods", "random", "nosuch"], "methods"),
+    ("demo-methods-not-moco-family", [*DEMO, "--methods", "rotation"], "MoCo-family"),
     ("demo-input-size-too-small", [*DEMO, "--input-size", "8", "8"], "input_size"),
     ("demo-num-workers-negative", [*DEMO, "--num-workers", "-1"], "num_workers"),
     ("demo-arch-unknown", [*DEMO, "--arch", "nosuch"], "arch"),
@@ -459,5 +464,5 @@ def test_demo_encoder_lr_scale_reaches_every_fine_tuned_init_and_not_the_frozen_
 
     timing = dict(wall_s=1.0, cpu_count=2, torch_threads=1, skipped_runs=0, compute_s_of_all_runs=0.0)
     notes = _demo_notes(s, timing, {"text": "v"}, "synthetic test split")
-    assert "Adam lr 0.001 (constant), the encoder at 0.3 x that lr; seeds" in notes
+    assert "Adam lr 0.001 (cosine), the encoder at 0.3 x that lr; seeds" in notes
     assert "the encoder at" not in _demo_notes(_demo_settings().resolved(), timing, {"text": "v"}, "test")

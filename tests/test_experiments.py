@@ -406,13 +406,11 @@ def test_demo_runs_end_to_end_and_writes_every_figure(tmp_path, monkeypatch):
     html = (report / "index.html").read_text()
     for name in names:
         assert name in md and name in html
-    # one row per (protocol, init, budget): random and grmc at both budgets, moco at the smallest only;
-    # the frozen readout at the smallest budget only
+    # one row per (protocol, init, budget): every init at both budgets; the frozen readout at the smallest only
     rows = [[c.strip() for c in line.split("|")[1:3]] for line in result["table"].splitlines()[2:]]
-    assert rows == [["finetune", "random"], ["finetune", "grmc"], ["finetune", "moco"], ["finetune", "random"],
-                    ["finetune", "grmc"], ["frozen", "random"], ["frozen", "grmc"], ["frozen", "moco"],
-                    ["no training", "prior (image-blind)"], ["no training", "prior (image-blind)"]]
-    assert len(result["results"]) == 10 * 2  # x 2 seeds
+    assert rows == [["finetune", "random"], ["finetune", "grmc"], ["finetune", "moco"]] * 2 + [
+        ["frozen", "random"], ["frozen", "grmc"], ["frozen", "moco"]] + [["no training", "prior (image-blind)"]] * 2
+    assert len(result["results"]) == 11 * 2  # x 2 seeds
     # the image-blind prior of a seed sees exactly the labels that seed's fine-tuning runs trained on
     from grmc_plugin.data.labels import read_subset_file, select_labeled_subset
     from grmc_plugin.experiments.cells import _synthetic
@@ -433,11 +431,11 @@ def test_demo_runs_end_to_end_and_writes_every_figure(tmp_path, monkeypatch):
     assert "val/d1" in next(ft).read_text()
     # a smoke run says so and decides nothing
     verdict = result["verdict"]
-    assert verdict["smoke"] and verdict["label_efficiency"] is None
+    assert verdict["smoke"] and verdict["label_efficiency"] == [] and verdict["calibration"] is None
     assert verdict["text"].startswith("Smoke run") and verdict["text"] in md and "significant" not in verdict["text"]
     assert result["timing"]["wall_s"] > 0 and "load average" in md
     # a rerun reuses every finished run
-    assert result["trained"] == 2 + 16 and result["skipped"] == 0
+    assert result["trained"] == 2 + 18 and result["skipped"] == 0
     assert (result["timing"]["jobs"], result["timing"]["torch_threads"]) == (2, 1)
     assert "2 worker process(es), 1 torch thread(s) per cell" in md and "fused Adam" in md
     for marker in (tmp_path / "demo").glob("*/*/**/cell.json"):
@@ -448,7 +446,7 @@ def test_demo_runs_end_to_end_and_writes_every_figure(tmp_path, monkeypatch):
             assert cell["config"]["model"]["lr_schedule"] == "cosine", marker
     again = run_demo(DemoSettings(out=str(tmp_path / "demo"), tiny=True, progress=False, frozen_readout=True,
                                   finetune_lr_schedule="cosine"))
-    assert again["trained"] == 0 and again["skipped"] == 2 + 16
+    assert again["trained"] == 0 and again["skipped"] == 2 + 18
     assert [r["d1"] for r in again["results"]] == [r["d1"] for r in result["results"]]
     # the report names its set-up (the full run's is kept with its timing), a rerun's only where they differ
     env = json.loads((report / "results.json").read_text())["timing"]["environment"]
@@ -458,7 +456,7 @@ def test_demo_runs_end_to_end_and_writes_every_figure(tmp_path, monkeypatch):
     # the cells in one process, one after the other: the workers' numbers to the last bit
     serial = run_demo(DemoSettings(out=str(tmp_path / "serial"), tiny=True, progress=False, jobs=1,
                                    finetune_lr_schedule="cosine"))
-    assert serial["timing"]["jobs"] == 1 and serial["trained"] == 2 + 10
+    assert serial["timing"]["jobs"] == 1 and serial["trained"] == 2 + 12
     ours = {(r["method"], r["labels"], r["seed"]): r for r in result["results"] if r["protocol"] != "frozen"}
     for row in serial["results"]:
         assert [row[m] for m in METRIC_NAMES] == [ours[row["method"], row["labels"], row["seed"]][m]
@@ -527,13 +525,16 @@ def test_demo_verdict_uses_intervals_and_says_no_significant_difference():
     assert c["method"] == "grmc" and c["baseline"] == "random" and c["wins"] == 2 and not c["significant"]
     assert c["mean"] == pytest.approx((0.05 - 0.01 + 0.08) / 3)
     assert "no significant difference between grmc and random" in v["text"] and "**" not in v["text"]
-    assert v["label_efficiency"] is None
+    (eff,) = v["label_efficiency"]  # printed at every budget below the largest, win or not
+    assert eff["labels"] == 10 and eff["measurable"]
     assert v["claim"]["reproduced"] is False and "The paper's claim is not reproduced at 10 labels" in v["text"]
     # consistently ahead on every seed: significant, and random's curve gives the efficiency sentence
     clear = rows("grmc", (0.60, 0.62, 0.58)) + rows("random", (0.50, 0.51, 0.49)) + rows("random", (0.65,) * 3, 30)
     w = ex.demo_verdict(clear, s)
     assert w["comparisons"][0]["favours_method"] and "grmc is significantly better than random" in w["text"]
-    assert "random needs" in w["label_efficiency"]
+    # random crosses grmc's 0.60 two thirds of the way from 10 to 30 labels in log-labels: 3^(2/3) = 2.08x
+    assert w["label_efficiency"][0]["factor"] == pytest.approx(3 ** (2 / 3), rel=1e-6)
+    assert w["label_efficiency"][0]["low"] > 1
     assert w["claim"]["reproduced"] is True and "The paper's claim is reproduced at 10 labels" in w["text"]
     # a smoke run decides nothing: no verdict and no claim check
     tiny_s = DemoSettings(seeds=(0, 1, 2), tiny=True).resolved()
@@ -597,10 +598,10 @@ def test_demo_fine_tuning_lr_schedule_reaches_the_cell_config_only_when_set():
     from grmc_plugin.cli import build_parser, demo_settings_from_args
     from grmc_plugin.experiments.demo import _finetune_config
 
-    default = _finetune_config(DemoSettings().resolved(), "finetune", "random", 10, 0, Path("r"))
-    assert "lr_schedule" not in default["model"]
-    args = build_parser().parse_args(["demo", "--finetune-lr-schedule", "cosine"])
-    cosine = demo_settings_from_args(args).resolved()
+    args = build_parser().parse_args(["demo", "--finetune-lr-schedule", "constant"])
+    constant = _finetune_config(demo_settings_from_args(args).resolved(), "finetune", "random", 10, 0, Path("r"))
+    assert "lr_schedule" not in constant["model"]
+    cosine = DemoSettings().resolved()  # the default
     assert _finetune_config(cosine, "finetune", "random", 10, 0, Path("r"))["model"]["lr_schedule"] == "cosine"
 
 

@@ -228,3 +228,26 @@ def test_a_batch_of_three_views_is_refused():
     x = torch.randn(4, 3, 32, 32)
     with pytest.raises(ValueError, match="exactly two views"):
         tiny_model().training_step(([x, x, x], torch.zeros(4), ["a"] * 4), 0)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("bn_splits, warns", [(1, True), (2, False)])
+def test_shuffle_bn_on_one_device_without_groups_warns_that_it_does_nothing(photos, bn_splits, warns):
+    import warnings
+
+    model = tiny_model(batch_size=4, bn_splits=bn_splits)
+    assert model.hparams.shuffle_bn
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        cpu_trainer(max_steps=1).fit(model, loader_for(model, small_images(photos)))
+    said = [str(w.message) for w in caught if "shuffle_bn" in str(w.message)]
+    assert (said == ["shuffle_bn on one device with bn_splits 1 does nothing: set model.bn_splits (e.g. 8 for "
+                     "groups of 8) to emulate it, or train on several devices"]) if warns else not said
+
+
+def test_shipped_nyu_configs_emulate_shuffle_bn_on_one_device():
+    from grmc_plugin.config import PretrainConfig
+
+    for name in ("grmc_resnet50_nyu", "grmc_densenet161_nyu", "grmc_resnet50_nyu_paper"):
+        model = PretrainConfig.from_yaml(name).model
+        assert model["shuffle_bn"] and model["batch_size"] % model["bn_splits"] == 0 and model["bn_splits"] > 1

@@ -22,6 +22,7 @@ model:
   crop_scale: [0.5, 1.0]
   hflip_prob: 0.5
   shuffle_bn: true
+  bn_splits: 8            # one device: 8 groups of 8 with their own BatchNorm (ignored under DDP)
 data:
   path: null          # set with --data: nyu_data.zip, nyu_depth_v2_labeled.mat or an image folder
   num_workers: 8

@@ -45,12 +45,13 @@ _PRESETS: dict[str, dict[str, Any]] = {
     # fine-tuning Adam 1e-4, batch 4 at the native resolution (epochs: DenseDepth's 20).
     "nyu": dict(input_size=None, pretrain_batch_size=64, queue_size=16384, key_momentum=0.999,
                 pretrain_steps=None, pretrain_epochs=200, finetune_batch_size=4, finetune_steps=None,
-                finetune_epochs=20, finetune_lr=1e-4, num_workers=8, checkpoint_every=2000),
+                finetune_epochs=20, finetune_lr=1e-4, num_workers=8, checkpoint_every=2000,
+                bn_splits=8),  # one device: shuffle-BN as 8 groups of 8 (ignored under DDP)
     # CPU-sized, on the embedded synthetic scenes: hours on a laptop for the full grid.
     "synthetic": dict(input_size=(96, 128), pretrain_batch_size=32, queue_size=1024, key_momentum=0.99,
                       pretrain_steps=1000, pretrain_epochs=None, finetune_batch_size=8, finetune_steps=500,
                       finetune_epochs=None, finetune_lr=1e-4, synthetic_unlabeled=2000, synthetic_train=1000,
-                      synthetic_test=200, num_workers=2, checkpoint_every=500),
+                      synthetic_test=200, num_workers=2, checkpoint_every=500, bn_splits=4),
     # --profile cpu: Table 2 (1 / 3 / 5 / 10 % labels; random, rotation, moco, grmc) on the
     # embedded scenes, 5 fine-tuning seeds on 2 pretraining seeds, with --jobs 2 on 2 cores (the
     # README gives the measured wall time). The demo's settings, chosen on the validation scenes
@@ -69,7 +70,8 @@ _PRESETS: dict[str, dict[str, Any]] = {
     "quick": dict(arch="resnet18", input_size=(32, 32), pretrain_batch_size=8, queue_size=16, key_momentum=0.99,
                   pretrain_steps=3, pretrain_epochs=None, finetune_batch_size=4, finetune_steps=3,
                   finetune_epochs=None, finetune_lr=1e-4, synthetic_unlabeled=16, synthetic_train=200, synthetic_test=8,
-                  num_workers=0, checkpoint_every=500, share_pretraining=True, keep_checkpoints=False, threads=1),
+                  num_workers=0, checkpoint_every=500, share_pretraining=True, keep_checkpoints=False, threads=1,
+                  bn_splits=2),
 }
 
 

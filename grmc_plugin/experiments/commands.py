@@ -19,7 +19,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 from grmc_plugin.errors import ConfigError
 from grmc_plugin.experiments.benchmark import BenchmarkSettings, run_benchmark
@@ -147,7 +147,15 @@ def _demo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--encoder-lr-scale", type=float, default=d.encoder_lr_scale,
                    help="fine-tuning: the encoder's lr is --finetune-lr x this, the head's --finetune-lr "
                         "(every init; not the frozen readout)")
+    p.add_argument("--finetune-epochs", type=int, default=d.finetune_epochs,
+                   help="train each budget this many epochs of its labels, at least --finetune-steps steps "
+                        "(default: --finetune-steps for every budget)")
     p.add_argument("--labels", nargs="+", type=int, default=list(d.labels), help="label budgets (counts)")
+    p.add_argument("--train-images", type=int, default=d.train_images,
+                   help="the pool of labeled training scenes the budgets are drawn from")
+    p.add_argument("--methods", nargs="+", default=None, metavar="METHOD",
+                   help="initialisations to fine-tune at every budget (default: "
+                        f"{' '.join(d.methods)}); the MoCo-family ones are pretrained")
     p.add_argument("--validation", action="store_true",
                    help="score on a validation split of training-distribution scenes instead of the test split")
     p.add_argument("--frozen-readout", action="store_true",
@@ -160,7 +168,18 @@ def _demo_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def demo_settings_from_args(args: argparse.Namespace) -> DemoSettings:
-    return DemoSettings(out=args.out, seeds=tuple(args.seeds), pretrain_seeds=tuple(args.pretrain_seeds),
+    methods: dict[str, Any] = {}
+    if args.methods:
+        from grmc_plugin.registry import get_method, list_methods
+
+        import grmc_plugin.methods  # noqa: F401 - the built-in methods register on import
+
+        chosen = tuple(dict.fromkeys(args.methods))
+        known = [m for m in chosen if m in list_methods()]
+        methods = dict(curve_methods=chosen, smallest_only_methods=(),
+                       pretrain_methods=tuple(m for m in known if get_method(m).requires_training))
+    return DemoSettings(**methods, finetune_epochs=args.finetune_epochs, train_images=args.train_images,
+                        out=args.out, seeds=tuple(args.seeds), pretrain_seeds=tuple(args.pretrain_seeds),
                         frozen_readout=args.frozen_readout, arch=args.arch, input_size=tuple(args.input_size),
                         pretrain_steps=args.pretrain_steps, pretrain_lr=args.pretrain_lr,
                         finetune_steps=args.finetune_steps, finetune_lr=args.finetune_lr,
@@ -185,8 +204,9 @@ def add_demo_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
     """Add ``grmc demo`` (the main job on the embedded synthetic scenes, CPU-sized, with a report)."""
     p = subparsers.add_parser(
         "demo", help="pretrain grmc and moco, fine-tune with few labels, evaluate and write a report (CPU, minutes)",
-        description="The main job on the embedded synthetic scenes in 13-18 minutes on 2 CPU cores: "
-                    "grmc vs moco vs random initialisation with few labels, over several seeds.")
+        description="The main job on the embedded synthetic scenes in about 15 minutes on 2 CPU cores: "
+                    "grmc vs moco vs random initialisation at two label budgets, over several seeds, next to "
+                    "the image-blind prior, with the instrument's calibration and the claim check.")
     _demo_arguments(p)
     p.set_defaults(func=cmd_demo)
     return p

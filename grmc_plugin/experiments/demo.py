@@ -18,7 +18,6 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Mapping, NamedTuple, Sequence
 
-import numpy as np
 
 from grmc_plugin.experiments.cells import (
     _advance,
@@ -41,7 +40,8 @@ from grmc_plugin.experiments.cells import (
 from grmc_plugin.experiments.claim import claim_check
 from grmc_plugin.experiments.demo_report import _demo_figures, _write_demo_index
 from grmc_plugin.experiments.demo_settings import DemoSettings
-from grmc_plugin.experiments.efficiency import label_efficiency
+from grmc_plugin.experiments.calibration import calibration_check
+from grmc_plugin.experiments.efficiency import EfficiencyInterval, efficiency_interval
 from grmc_plugin.experiments.parallel import job_count, run_in_workers, torch_threads, worker_state
 from grmc_plugin.experiments.stats import PairedDifference, paired_difference
 from grmc_plugin.experiments.paper import VALIDATION_SPLIT
@@ -88,9 +88,11 @@ def run_demo(settings: DemoSettings | None = None) -> dict[str, Any]:
     cells = _Cells(out, progress)
     jobs, threads = _jobs_and_threads(s)
     try:
-        cells.note("rendering synthetic scenes")
-        folder = materialize_unlabeled(out / "data" / "unlabeled", s.unlabeled_images, s.input_size,
-                                       num_workers=min(2, s.num_workers))
+        folder = None  # no pretraining (e.g. --methods random): nothing to render
+        if s.pretrain_methods:
+            cells.note("rendering synthetic scenes")
+            folder = materialize_unlabeled(out / "data" / "unlabeled", s.unlabeled_images, s.input_size,
+                                           num_workers=min(2, s.num_workers))
         eval_set, eval_name = _demo_eval_set(s)
         _advance(progress)
         ran_in_workers = _fill_in_workers(s, cells, folder, runs, jobs, threads) if jobs > 1 else 0
@@ -198,12 +200,13 @@ def _demo_pretrain(s: DemoSettings, cells: _Cells,
 
 def _finetune_config(s: DemoSettings, protocol: str, encoder: str, labels: int, seed: int,
                      run_dir: Path) -> dict[str, Any]:
-    steps, every = _steps_multiple(s.finetune_steps, s.finetune_steps)
+    steps, every = _steps_multiple(s.finetune_steps_for(labels), s.finetune_steps_for(labels))
     return {
         "model": {"encoder": encoder, "arch": s.arch, "head": s.head, "lr": s.finetune_lr,
                   "freeze_encoder": protocol == "frozen", "fused_adam": s.fused_adam,
                   # only when set: the cells of runs without it keep their recorded settings
                   **({"lr_schedule": s.finetune_lr_schedule} if s.finetune_lr_schedule != "constant" else {}),
+                  **({"decoder_width": s.decoder_width} if s.decoder_width != 0.5 else {}),
                   **({"encoder_lr_scale": s.encoder_lr_scale}
                      if s.encoder_lr_scale != 1 and protocol != "frozen" else {})},
         "data": {"num_labels": labels, "subset_seed": seed, "batch_size": s.finetune_batch_size,
@@ -211,7 +214,7 @@ def _finetune_config(s: DemoSettings, protocol: str, encoder: str, labels: int, 
                  "val_data": "synthetic", "val_images": s.val_images},
         "trainer": {"run_dir": str(run_dir), "max_steps": steps, "max_epochs": 10**6, "seed": seed,
                     "device": s.device, "progress_bar": False, "checkpoint_every_n_steps": every,
-                    "log_every_n_steps": max(1, min(10, steps // 5)), "val_every_n_steps": s.val_every},
+                    "log_every_n_steps": max(1, min(10, steps // 5)), "val_every_n_steps": s.val_every_for(labels)},
     }
 
 
@@ -229,8 +232,8 @@ def _finetune_run(s: DemoSettings, cells: _Cells, run: tuple[str, str, int, int]
     key = _encoder_key(s, method, seed)
     encoder = get_method(method).depth_encoder() if key is None else encoders[key]
     cfg = _finetune_config(s, protocol, encoder, labels, seed, run_dir)
-    # the report's figures use the first seed at the smallest budget
-    keep = s.keep_checkpoints == "all" or (seed == s.seeds[0] and labels == s.labels[0])
+    # the report's figures use the first seed at the figure budget
+    keep = s.keep_checkpoints == "all" or (seed == s.seeds[0] and labels == s.figure_budget)
     state = _finetune_cell(cells, run_dir, cfg, {"eval": evaluate_fn}, keep_checkpoint=keep, train_sets=train_sets)
     metrics = state["evals"]["eval"]
     return dict(protocol=protocol, method=method, labels=labels, fraction=labels / s.train_images, seed=seed,
@@ -389,36 +392,57 @@ def demo_verdict(results: Sequence[Mapping[str, Any]], s: DemoSettings) -> dict[
                                 **dataclasses.asdict(diff), "significant": diff.significant,
                                 "favours_method": diff.favours_method, "text": diff.verdict(method, baseline)})
             lines.append(f"- {protocol}, {labels} labels: {diff.verdict(method, baseline)}")
-    efficiency = claim = None
+    efficiency: list[dict[str, Any]] = []
+    claim = calibration = None
     if s.tiny:
         text = ("Smoke run (--tiny): a few steps on a handful of tiny images; the numbers mean nothing, "
                 "so no verdict, claim check or label-efficiency factor is given.")
     else:
         text = (f"Paired over {len(s.seeds)} fine-tuning seeds (pretraining seeds {', '.join(map(str, s.pretrain_seeds))})"
                 f", d1 at the smallest budget, mean difference with its 95 % t interval:\n\n" + "\n".join(lines))
-        efficiency = _demo_efficiency(results, s, comparisons)
+        calibration = _demo_calibration(results)
+        if calibration is not None:
+            text += f"\n\n{calibration['text']}"
+        intervals = _demo_efficiency(results, s)
+        efficiency = [{"labels": n, "factor": e.estimate.factor, "low": e.low, "high": e.high,
+                       "measurable": e.measurable, "text": e.text(_labels_unit)} for n, e in intervals.items()]
         if efficiency:
-            text += f"\n\nLabel efficiency (d1, means over seeds): {efficiency}."
+            text += "\n\nLabel efficiency (labels random needs to match grmc's d1, interpolated on random's " \
+                    "curve):\n\n" + "\n".join(f"- grmc at {e['labels']} labels: {e['text']}" for e in efficiency)
         scenes = "validation" if s.eval_split == "validation" else "test"
-        claim = claim_check(finetuned.get(("grmc", "random")), finetuned.get(("grmc", "moco")),
-                            f"{labels} labels, fine-tuned, on the synthetic {scenes} scenes")
-        text += f"\n\n{claim['text']}"
+        if "grmc" in s.methods:
+            claim = claim_check(finetuned.get(("grmc", "random")), finetuned.get(("grmc", "moco")),
+                                f"{labels} labels, fine-tuned, on the synthetic {scenes} scenes",
+                                intervals.get(labels), _labels_unit)
+            text += f"\n\n{claim['text']}"
     return {"labels": labels, "seeds": list(s.seeds), "comparisons": comparisons, "label_efficiency": efficiency,
-            "claim": claim, "smoke": s.tiny, "text": text}
+            "calibration": calibration, "claim": claim, "smoke": s.tiny, "text": text}
 
 
-def _demo_efficiency(results: Sequence[Mapping[str, Any]], s: DemoSettings,
-                     comparisons: Sequence[Mapping[str, Any]]) -> str | None:
-    """random's label-efficiency sentence, only where grmc is significantly better and random has a curve."""
-    win = any(c["protocol"] == "finetune" and c["method"] == "grmc" and c["baseline"] == "random"
-              and c["favours_method"] for c in comparisons)
-    curve: dict[int, list[float]] = {}
-    for r in results:
-        if r["method"] == "random" and r.get("protocol", "finetune") == "finetune":
-            curve.setdefault(r["labels"], []).append(r["d1"])
-    ours = [r["d1"] for r in results if r["method"] == "grmc" and r["labels"] == s.labels[0]
-            and r.get("protocol", "finetune") == "finetune"]
-    if not win or len(curve) < 2 or not ours:
+def _labels_unit(n: float) -> str:
+    return f"{n:.0f} labels"
+
+
+def _demo_calibration(results: Sequence[Mapping[str, Any]]) -> dict[str, Any] | None:
+    """Whether the run's instrument could see (random and the prior only), where it has two or more budgets."""
+    try:
+        return calibration_check(results).to_dict()
+    except ValueError:  # one budget, or no random init: nothing to calibrate on
         return None
-    eff = label_efficiency({k: float(np.mean(v)) for k, v in curve.items()}, float(np.mean(ours)), s.labels[0])
-    return eff.describe("random", "grmc", unit=lambda n: f"{n:.0f} labels")
+
+
+def _demo_efficiency(results: Sequence[Mapping[str, Any]], s: DemoSettings) -> dict[int, EfficiencyInterval]:
+    """grmc's label-efficiency factor over random at every budget below the largest (fine-tuned, by seed)."""
+    def by_seed(method: str, labels: int) -> dict[int, float]:
+        return {r["seed"]: r["d1"] for r in results if r["method"] == method and r["labels"] == labels
+                and r.get("protocol", "finetune") == "finetune" and r["d1"] is not None}
+
+    curve = {n: by_seed("random", n) for n in s.labels}
+    if len(s.labels) < 2 or not all(curve.values()):
+        return {}
+    out = {}
+    for n in s.labels[:-1]:
+        ours = by_seed("grmc", n)
+        if ours:
+            out[n] = efficiency_interval(curve, ours, n)
+    return out

@@ -44,25 +44,25 @@ def _demo_figures(s: DemoSettings, report: Path, encoders: Mapping[tuple[str, in
     figures["Fig. 3: image, Sobel magnitude, Canny mask and gradient field (the GRMC key)"] = plot_gradient_field(
         scene, report / "fig3_gradient_field.png")
 
-    seed0, smallest, pseed0 = s.seeds[0], s.labels[0], s.pretrain_seed_for(s.seeds[0])
-    ckpts = {m: out / "finetune" / m / f"labels{smallest}" / f"seed{seed0}" / "checkpoints" / "last.ckpt"
-             for m in dict.fromkeys((*s.curve_methods, *s.smallest_only_methods))}
+    seed0, budget, pseed0 = s.seeds[0], s.figure_budget, s.pretrain_seed_for(s.seeds[0])
+    ckpts = {m: out / "finetune" / m / f"labels{budget}" / f"seed{seed0}" / "checkpoints" / "last.ckpt"
+             for m in s.methods}
     models = {m: load_depth_model(p) for m, p in ckpts.items() if p.is_file()}
 
     kernels: dict[str, Any] = {}
     for method in s.pretrain_methods:
         kernels[f"{method}: after pretraining"] = create_encoder(encoders[method, pseed0])
         if method in models:
-            kernels[f"{method}: after fine-tuning ({smallest} labels)"] = models[method].net
+            kernels[f"{method}: after fine-tuning ({budget} labels)"] = models[method].net
     if "random" in models:
-        kernels[f"random: after fine-tuning ({smallest} labels)"] = models["random"].net
+        kernels[f"random: after fine-tuning ({budget} labels)"] = models["random"].net
     figures["Fig. 5: first-layer kernels after pretraining and after fine-tuning"] = plot_first_layer_kernels(
         kernels, report / "fig5_kernels.png")
 
     picks = list(range(min(4, len(eval_set))))
     samples = [eval_set[i] for i in picks]
     preds = {m: [predict_depth(model, smp["rgb"]) for smp in samples] for m, model in models.items()}
-    figures[f"Fig. 4: RGB, ground truth and predictions ({smallest} labels, seed {seed0})"] = plot_predictions(
+    figures[f"Fig. 4: RGB, ground truth and predictions ({budget} labels, seed {seed0})"] = plot_predictions(
         [smp["rgb"] for smp in samples], [np.where(smp["mask"], smp["depth"], 0.0) for smp in samples], preds,
         report / "fig4_predictions.png", names=[smp["name"].rsplit("/", 1)[-1] for smp in samples])
     figures.update(_demo_curves(s, report, pretrain_dirs, results, out))
@@ -91,12 +91,13 @@ def _demo_curves(s: DemoSettings, report: Path, pretrain_dirs: Mapping[tuple[str
             figures[title] = plot_training_curves(logs, report / "pretraining_curves.png",
                                                   keys=("train/loss", "probe/d1"))
     for protocol in s.protocols:
-        runs = {m: out / protocol / m / f"labels{s.labels[0]}" / f"seed{s.seeds[0]}"
+        n = s.figure_budget if protocol == "finetune" else s.labels[0]  # the frozen readout runs the smallest only
+        runs = {m: out / protocol / m / f"labels{n}" / f"seed{s.seeds[0]}"
                 for m in dict.fromkeys((*s.curve_methods, *s.smallest_only_methods))}
         logs = {m: p for m, d in runs.items() if (p := _latest_metrics(d)) is not None}
         with contextlib.suppress(ValueError):
             if logs:
-                figures[f"Fine-tuning ({protocol}, {s.labels[0]} labels, seed {s.seeds[0]}): validation d1 and "
+                figures[f"Fine-tuning ({protocol}, {n} labels, seed {s.seeds[0]}): validation d1 and "
                         "training loss"] = plot_training_curves(logs, report / f"{protocol}_curves.png",
                                                                 keys=("val/d1", "train/loss"), similarity=False)
     return figures

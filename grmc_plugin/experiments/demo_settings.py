@@ -23,7 +23,7 @@ __all__ = ["DemoSettings"]
 _TINY: dict[str, Any] = dict(
     input_size=(32, 32), unlabeled_images=8, pretrain_steps=2, pretrain_batch_size=4, queue_size=8, bn_splits=2,
     probe_every=1, train_images=20, labels=(2, 4), finetune_steps=2, finetune_batch_size=2, val_every=1,
-    val_images=4, seeds=(0, 1), pretrain_seeds=(0,), test_images=4)
+    val_images=4, seeds=(0, 1), pretrain_seeds=(0,), test_images=4, finetune_epochs=1)
 #: counts that must be >= 1 (checked before the modulo checks that would divide by them)
 _POSITIVE_INTS = ("unlabeled_images", "pretrain_steps", "pretrain_batch_size", "queue_size", "bn_splits",
                   "probe_every", "train_images", "finetune_steps", "finetune_batch_size", "val_every", "val_images",
@@ -47,6 +47,26 @@ def _int_tuple(name: str, values: Any) -> tuple[int, ...]:
             isinstance(v, bool) or not isinstance(v, (int, np.integer)) for v in values):
         raise ConfigError(f"{name} must be a list of integers, got {values!r}")
     return tuple(int(v) for v in values)
+
+
+def _check_methods(s: "DemoSettings") -> None:
+    """Every fine-tuned init is registered, and what the demo pretrains is a MoCo-family method it can configure."""
+    from grmc_plugin.registry import get_method, list_methods
+
+    import grmc_plugin.methods  # noqa: F401 - the built-in methods register on import
+
+    known = list_methods()
+    bad = [m for m in (*s.methods, *s.pretrain_methods) if m not in known]
+    if bad or not s.methods:
+        raise ConfigError(f"methods must be registered methods, got {bad or []}; registered: {', '.join(known)}")
+    # the demo pretrains with one set of MoCo settings (queue, key momentum, shuffle-BN groups)
+    bad = [m for m in s.pretrain_methods if not get_method(m).uses_queue]
+    if bad:
+        raise ConfigError(f"grmc demo pretrains MoCo-family methods only (queue, key momentum); {bad} is not one: "
+                          "use grmc benchmark for it")
+    missing = [m for m in s.methods if get_method(m).requires_training and m not in s.pretrain_methods]
+    if missing:
+        raise ConfigError(f"methods {missing} are fine-tuned but not in pretrain_methods")
 
 
 @dataclass
@@ -77,9 +97,9 @@ class DemoSettings:
     out: str = "runs/demo"
     arch: str = "resnet18"
     head: str = "densedepth"
-    # NYU's 3:4 aspect at 3/20 of its size: 3x3 deepest features, ~0.6 s per
-    # pretraining step of 32 on 2 cores.
-    input_size: Sequence[int] = (72, 96)
+    # NYU's 3:4 aspect at 1/10 of its size: the two calibrated budgets fit the demo's 15 minutes on
+    # 2 cores only at this size, and random init learned from labels alike at 72x96 (calibrate.py)
+    input_size: Sequence[int] = (48, 64)
     # rendered once (~25 s); more distinct images than queue slots x 4, so the
     # queue rarely holds an older key of the query's own image (a false negative)
     unlabeled_images: int = 2400
@@ -106,18 +126,28 @@ class DemoSettings:
     pretrain_methods: Sequence[str] = ("grmc", "moco")
     probe_every: int = 50
     train_images: int = 1000
-    labels: Sequence[int] = (10,)  # 1 % of the training scenes, the paper's smallest budget
-    curve_methods: Sequence[str] = ("random", "grmc")
-    smallest_only_methods: Sequence[str] = ("moco",)
+    # 1 % of the training scenes (the paper's smallest budget; random init sits at the prior there)
+    # and 10 %, where random init beats the prior on the validation scenes (benchmarks/calibrate.py)
+    labels: Sequence[int] = (10, 100)
+    curve_methods: Sequence[str] = ("random", "grmc", "moco")  # fine-tuned at every budget
+    smallest_only_methods: Sequence[str] = ()  # fine-tuned at the smallest budget only
     # chosen on the validation scenes: at Adam 1e-3 (constant) the mean validation d1
     # of every init with 10 labels levels off by steps 100-125 and only wobbles
     # after (two 200-step runs: random 0.432 / 0.447 / 0.440 at steps 124 / 149 /
     # 199, grmc 0.441 / 0.418 / 0.422, moco 0.452 / 0.428 / 0.421); at the paper's
     # 1e-4 it was still rising at 150. 150 steps keep ~25 steps of plateau and fit the budget.
     finetune_steps: int = 150
+    # None: every budget trains ``finetune_steps``. An integer: each budget trains that many epochs of
+    # its labeled set, as the paper does (20 for DenseDepth), and never fewer than ``finetune_steps``
+    # steps, so a larger budget is not scored after fewer updates per label than a smaller one.
+    finetune_epochs: int | None = 20
     finetune_batch_size: int = 8
     finetune_lr: float = 1e-3
-    finetune_lr_schedule: str = "constant"  # or "cosine" (DepthModel.lr_schedule)
+    # decayed to ~0 at the last step, so a run is scored where it settled, not wherever its last
+    # batches left it ("constant" keeps the lr)
+    finetune_lr_schedule: str = "cosine"
+    # the depth head's channels / the deepest encoder channels (DepthModel.decoder_width)
+    decoder_width: float = 0.5
     # the encoder's share of finetune_lr in the fine-tuned protocol (DepthModel.encoder_lr_scale)
     encoder_lr_scale: float = 1.0
     val_every: int = 25
@@ -126,7 +156,7 @@ class DemoSettings:
     # same update, ~20 % of a one-thread fine-tuning step saved (DepthModel.fused_adam)
     fused_adam: bool = True
     frozen_readout: bool = False
-    seeds: Sequence[int] = (0, 1, 2, 3, 4)
+    seeds: Sequence[int] = (0, 1, 2, 3)  # two per pretraining seed
     test_images: int = 100
     eval_split: str = "test"
     num_workers: int = 0
@@ -164,7 +194,7 @@ class DemoSettings:
         for name in _POSITIVE_INTS:
             _check_int(name, getattr(self, name), 1)
         _check_int("num_workers", self.num_workers, 0)
-        for name in ("pretrain_lr", "finetune_lr", "encoder_lr_scale"):
+        for name in ("pretrain_lr", "finetune_lr", "encoder_lr_scale", "decoder_width"):
             check_positive(name, getattr(self, name))
         if len(self.input_size) != 2 or min(self.input_size) < 16:
             raise ConfigError(f"input_size must be H W with H, W >= 16, got {list(self.input_size)}")
@@ -182,6 +212,9 @@ class DemoSettings:
             # the upper bound is numpy's, which Lightning's seed_everything enforces with a traceback
             if not seeds or len(set(seeds)) != len(seeds) or not all(0 <= v <= _MAX_SEED for v in seeds):
                 raise ConfigError(f"{name} must be distinct integers in [0, {_MAX_SEED}], got {list(seeds)}")
+        _check_methods(self)
+        if self.finetune_epochs is not None:
+            _check_int("finetune_epochs", self.finetune_epochs, 1)
         for name in ("jobs", "threads"):
             value = getattr(self, name)
             if value is not None:
@@ -206,6 +239,28 @@ class DemoSettings:
     def protocols(self) -> tuple[str, ...]:
         """``finetune`` (everything trains) and, with ``frozen_readout``, ``frozen`` (the head alone)."""
         return ("finetune", "frozen") if self.frozen_readout else ("finetune",)
+
+    @property
+    def methods(self) -> tuple[str, ...]:
+        """Every initialisation the demo fine-tunes, in table order."""
+        return tuple(dict.fromkeys((*self.curve_methods, *self.smallest_only_methods)))
+
+    @property
+    def figure_budget(self) -> int:
+        """The budget whose first-seed networks Figs. 4-5 and the fine-tuning curves show: the largest,
+        where the networks have learned most from the labels."""
+        return self.labels[-1]
+
+    def finetune_steps_for(self, labels: int) -> int:
+        """Optimizer steps of a fine-tuning run with ``labels`` labeled scenes (see ``finetune_epochs``)."""
+        if self.finetune_epochs is None:
+            return self.finetune_steps
+        per_epoch = -(-labels // min(self.finetune_batch_size, labels))
+        return max(self.finetune_steps, self.finetune_epochs * per_epoch)
+
+    def val_every_for(self, labels: int) -> int:
+        """Validation interval of a run with ``labels`` labels: ``val_every``, or a sixth of a longer run."""
+        return max(self.val_every, self.finetune_steps_for(labels) // 6)
 
     def pretrain_seed_for(self, seed: int) -> int:
         """The pretraining seed whose encoders fine-tuning seed ``seed`` starts from."""

@@ -13,7 +13,7 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["LabelEfficiency", "label_efficiency"]
+__all__ = ["EfficiencyInterval", "LabelEfficiency", "efficiency_interval", "label_efficiency"]
 
 
 @dataclass(frozen=True)
@@ -100,6 +100,80 @@ def label_efficiency(
             frac = math.exp(math.log(f0) + t * (math.log(f1) - math.log(f0)))
             return LabelEfficiency(float(target), at, frac / at, frac, max_factor, higher_is_better)
     return LabelEfficiency(float(target), at, None, None, max_factor, higher_is_better)
+
+
+@dataclass(frozen=True)
+class EfficiencyInterval:
+    """A label-efficiency factor with its bootstrap interval over seeds.
+
+    ``estimate`` is the factor of the seed means; ``low`` / ``high`` are the
+    percentile interval over resampled seeds, where a resample whose baseline
+    never reaches the method counts as ``inf`` (the curve ends first) and one
+    where the baseline already matches it at the same budget counts as 1.
+    """
+
+    estimate: LabelEfficiency
+    low: float
+    high: float
+    level: float
+    resamples: int
+
+    @property
+    def measurable(self) -> bool:
+        """Whether the method's mean lies within the baseline's measured range (a factor can be interpolated)."""
+        return self.estimate.factor is not None
+
+    @property
+    def above_one(self) -> bool:
+        """Whether the whole interval lies above 1x (the method needs fewer labels on every resample but the tail)."""
+        return self.low > 1.0
+
+    def text(self, unit: Callable[[float], str] | None = None) -> str:
+        """``2.3x [1.4x, > 10x]``, or ``not measurable (...)`` when the method is above the baseline's range."""
+        unit = unit or _pct
+        e = self.estimate
+        if not self.measurable:
+            return (f"not measurable: the method's d1 {e.target:.3f} at {unit(e.at)} is above the baseline's at every "
+                    f"budget up to {unit(e.at * e.max_factor)}")
+
+        def bound(v: float) -> str:
+            return f"> {e.max_factor:g}x" if math.isinf(v) else f"{v:.1f}x"
+
+        return f"{e.text} [{bound(self.low)}, {bound(self.high)}] ({100 * self.level:g} % bootstrap over seeds)"
+
+
+def efficiency_interval(baseline: Mapping[float, Mapping[int, float]], method: Mapping[int, float], at: float, *,
+                        resamples: int = 2000, level: float = 0.95, seed: int = 0) -> EfficiencyInterval:
+    """:func:`label_efficiency` of a method's mean over seeds, with a bootstrap interval over those seeds.
+
+    ``baseline`` maps each budget to ``{seed: value}``; ``method`` is
+    ``{seed: value}`` at budget ``at``. Seeds are resampled jointly (the same
+    seed index for the method and every budget of the baseline, since a seed
+    fixes the labeled subset), so the interval carries both curves' spread.
+
+        >>> base = {10: {0: 0.40, 1: 0.42, 2: 0.41}, 30: {0: 0.50, 1: 0.52, 2: 0.51}}
+        >>> efficiency_interval(base, {0: 0.45, 1: 0.47, 2: 0.46}, 10).estimate.text
+        '1.6x'
+    """
+    seeds = sorted(set(method).intersection(*(set(v) for v in baseline.values())))
+    if not seeds:
+        raise ValueError("efficiency_interval: the method and the baseline share no seed")
+    budgets = sorted(baseline)
+    table = np.array([[baseline[b][s] for b in budgets] for s in seeds], dtype=np.float64)
+    ours = np.array([method[s] for s in seeds], dtype=np.float64)
+
+    def factor(rows: np.ndarray) -> LabelEfficiency:
+        return label_efficiency(dict(zip(budgets, table[rows].mean(0))), float(ours[rows].mean()), at)
+
+    estimate = factor(np.arange(len(seeds)))
+    rng = np.random.default_rng(seed)
+    draws = []
+    for _ in range(int(resamples)):
+        e = factor(rng.integers(0, len(seeds), len(seeds)))
+        draws.append(math.inf if e.factor is None else max(1.0, e.factor))
+    tail = 100 * (1 - level) / 2
+    low, high = (float(np.percentile(draws, q, method="lower" if q < 50 else "higher")) for q in (tail, 100 - tail))
+    return EfficiencyInterval(estimate, low, high, float(level), int(resamples))
 
 
 def _pct(fraction: float | None) -> str:

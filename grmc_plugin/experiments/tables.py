@@ -341,9 +341,9 @@ def _demo_notes(s: DemoSettings, timing: Mapping[str, Any], verdict: Mapping[str
         f"pretraining seeds {', '.join(map(str, s.pretrain_seeds))}; online depth probe every {s.probe_every} steps "
         "on the synthetic validation scenes",
         f"- fine-tuning (every init alike): labels {', '.join(map(str, s.labels))} of {s.train_images} training "
-        f"scenes (the same labeled subset for every init of a seed), {s.finetune_steps} steps, batch "
+        f"scenes (the same labeled subset for every init of a seed), {_length_text(s)}, batch "
         f"{s.finetune_batch_size}, {'fused ' if s.fused_adam else ''}Adam lr {s.finetune_lr:g} "
-        f"({s.finetune_lr_schedule})"
+        f"({s.finetune_lr_schedule})" + (f", decoder width {s.decoder_width:g}" if s.decoder_width != 0.5 else "")
         + (f", the encoder at {s.encoder_lr_scale:g} x that lr" if s.encoder_lr_scale != 1 else "") + "; "
         f"seeds {', '.join(map(str, s.seeds))}; "
         f"validation d1 every {s.val_every} steps on {s.val_images} validation scenes"
@@ -356,6 +356,14 @@ def _demo_notes(s: DemoSettings, timing: Mapping[str, Any], verdict: Mapping[str
         "the fine-tuning validation curves), never on the test split.",
     ]
     return "\n".join(lines)
+
+
+def _length_text(s: DemoSettings) -> str:
+    """How long each budget fine-tunes, e.g. ``20 epochs of its labels, at least 150 steps (150, 260 steps)``."""
+    if s.finetune_epochs is None:
+        return f"{s.finetune_steps} steps"
+    steps = ", ".join(str(s.finetune_steps_for(n)) for n in s.labels)
+    return f"{s.finetune_epochs} epochs of its labels, at least {s.finetune_steps} steps ({steps} steps)"
 
 
 def _timing_lines(timing: Mapping[str, Any]) -> list[str]:

@@ -24,6 +24,7 @@ own layout ``((query, key), targets, filenames)``::
 from __future__ import annotations
 
 import copy
+import warnings
 from typing import Any, Callable, Sequence
 
 import torch
@@ -244,6 +245,10 @@ class MoCoBase(PretrainMethod):
 
     def on_train_start(self) -> None:
         world = self.trainer.world_size
+        if self.hparams.shuffle_bn and world == 1 and int(self.hparams.bn_splits) == 1:
+            # one BatchNorm over the whole key batch sees the same statistics in any order
+            warnings.warn("shuffle_bn on one device with bn_splits 1 does nothing: set model.bn_splits (e.g. 8 for "
+                          "groups of 8) to emulate it, or train on several devices", UserWarning, stacklevel=2)
         if self.queue_size % (self.batch_size * world) != 0:
             raise ConfigError(
                 f"queue_size ({self.queue_size}) must be a multiple of the global batch "
