@@ -156,7 +156,7 @@ class DemoSettings:
     # same update, ~20 % of a one-thread fine-tuning step saved (DepthModel.fused_adam)
     fused_adam: bool = True
     frozen_readout: bool = False
-    seeds: Sequence[int] = (0, 1, 2, 3)  # two per pretraining seed
+    seeds: Sequence[int] = (0, 1, 2)  # three fit the demo's 15 minutes with every init at both budgets
     test_images: int = 100
     eval_split: str = "test"
     num_workers: int = 0
