@@ -1,4 +1,4 @@
-"""The main job on the embedded synthetic scenes (same as ``grmc demo``): about 15 minutes on 2 CPU cores.
+"""The main job on the embedded synthetic scenes (same as ``grmc demo``): 15-17 minutes on 2 CPU cores.
 
 Pretrains grmc and moco on synthetic images, fine-tunes a DenseDepth head from grmc, moco and random
 initialisation with 10 and 100 labels (20 epochs each) over three seeds, evaluates next to an

@@ -204,7 +204,7 @@ def add_demo_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
     """Add ``grmc demo`` (the main job on the embedded synthetic scenes, CPU-sized, with a report)."""
     p = subparsers.add_parser(
         "demo", help="pretrain grmc and moco, fine-tune with few labels, evaluate and write a report (CPU, minutes)",
-        description="The main job on the embedded synthetic scenes in about 15 minutes on 2 CPU cores: "
+        description="The main job on the embedded synthetic scenes, sized for 2 CPU cores: "
                     "grmc vs moco vs random initialisation at two label budgets, over several seeds, next to "
                     "the image-blind prior, with the instrument's calibration and the claim check.")
     _demo_arguments(p)

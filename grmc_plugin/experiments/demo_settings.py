@@ -97,7 +97,7 @@ class DemoSettings:
     out: str = "runs/demo"
     arch: str = "resnet18"
     head: str = "densedepth"
-    # NYU's 3:4 aspect at 1/10 of its size: the two calibrated budgets fit the demo's 15 minutes on
+    # NYU's 3:4 aspect at 1/10 of its size: the two calibrated budgets come near the 15-minute target on
     # 2 cores only at this size, and random init learned from labels alike at 72x96 (calibrate.py)
     input_size: Sequence[int] = (48, 64)
     # rendered once (~25 s); more distinct images than queue slots x 4, so the
@@ -156,7 +156,7 @@ class DemoSettings:
     # same update, ~20 % of a one-thread fine-tuning step saved (DepthModel.fused_adam)
     fused_adam: bool = True
     frozen_readout: bool = False
-    seeds: Sequence[int] = (0, 1, 2)  # three fit the demo's 15 minutes with every init at both budgets
+    seeds: Sequence[int] = (0, 1, 2)  # three keep every init at both budgets near the 15-minute target
     test_images: int = 100
     eval_split: str = "test"
     num_workers: int = 0

@@ -152,8 +152,8 @@ def efficiency_interval(baseline: Mapping[float, Mapping[int, float]], method: M
     fixes the labeled subset), so the interval carries both curves' spread.
 
         >>> base = {10: {0: 0.40, 1: 0.42, 2: 0.41}, 30: {0: 0.50, 1: 0.52, 2: 0.51}}
-        >>> efficiency_interval(base, {0: 0.45, 1: 0.47, 2: 0.46}, 10).estimate.text
-        '1.6x'
+        >>> efficiency_interval(base, {0: 0.45, 1: 0.47, 2: 0.46}, 10).estimate.text  # halfway: 3 ** 0.5
+        '1.7x'
     """
     seeds = sorted(set(method).intersection(*(set(v) for v in baseline.values())))
     if not seeds:
