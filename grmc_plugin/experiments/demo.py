@@ -18,7 +18,6 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Mapping, NamedTuple, Sequence
 
-
 from grmc_plugin.experiments.cells import (
     _advance,
     _all_metrics,
@@ -201,6 +200,7 @@ def _demo_pretrain(s: DemoSettings, cells: _Cells,
 def _finetune_config(s: DemoSettings, protocol: str, encoder: str, labels: int, seed: int,
                      run_dir: Path) -> dict[str, Any]:
     steps, every = _steps_multiple(s.finetune_steps_for(labels), s.finetune_steps_for(labels))
+    log_every, val_every = max(1, min(10, steps // 5)), s.val_every_for(labels)
     return {
         "model": {"encoder": encoder, "arch": s.arch, "head": s.head, "lr": s.finetune_lr,
                   "freeze_encoder": protocol == "frozen", "fused_adam": s.fused_adam,
@@ -214,7 +214,7 @@ def _finetune_config(s: DemoSettings, protocol: str, encoder: str, labels: int, 
                  "val_data": "synthetic", "val_images": s.val_images},
         "trainer": {"run_dir": str(run_dir), "max_steps": steps, "max_epochs": 10**6, "seed": seed,
                     "device": s.device, "progress_bar": False, "checkpoint_every_n_steps": every,
-                    "log_every_n_steps": max(1, min(10, steps // 5)), "val_every_n_steps": s.val_every_for(labels)},
+                    "log_every_n_steps": log_every, "val_every_n_steps": val_every},
     }
 
 
