@@ -14,6 +14,7 @@ import typing
 import pytest
 
 from grmc_plugin.cli import main
+from grmc_plugin.errors import ConfigError
 from grmc_plugin.config import (
     FINETUNE_TRAINER_DEFAULTS,
     DataConfig,
@@ -363,6 +364,26 @@ def test_benchmark_pretrain_batch_size_sets_the_pretraining_batch_only(flag, tmp
     ours, theirs = (_finetune_config(x, "random", "resnet18", "densedepth", 0, tmp_path / "f", 0.5, 100)
                     for x in (s, default))
     assert ours == theirs and ours["data"]["batch_size"] == default.finetune_batch_size  # fine-tuning is untouched
+
+
+def test_benchmark_calibrated_protocol_flags_reach_each_fine_tuning_cell(tmp_path):
+    from grmc_plugin.experiments.grid import _finetune_config
+
+    s = _benchmark_settings("--finetune-epochs", "2", "--finetune-min-steps", "7", "--finetune-lr", "3e-4",
+                            "--finetune-lr-schedule", "cosine", "--decoder-width", "0.25", "--frozen-readout",
+                            "--largest-budget-methods", "random")
+    assert (s.finetune_lr, s.frozen_readout, s.largest_budget_methods) == (3e-4, True, ("random",))
+    cfg = _finetune_config(s, "random", "resnet18", "densedepth", 0, tmp_path / "f", 0.5, 100, frozen=True)
+    assert cfg["trainer"]["max_steps"] == 2 * 25  # 2 epochs of 100 labels at batch 4, above the 7-step floor
+    assert {k: cfg["model"][k] for k in ("lr", "lr_schedule", "decoder_width", "freeze_encoder")} == {
+        "lr": 3e-4, "lr_schedule": "cosine", "decoder_width": 0.25, "freeze_encoder": True}
+    assert _finetune_config(s, "random", "resnet18", "densedepth", 0, tmp_path / "f", 0.01, 2)["trainer"][
+        "max_steps"] == 7  # 2 epochs of 2 labels would be 2 steps
+    for flags, flag in ((["--decoder-width", "0"], "--decoder-width"), (["--finetune-min-steps", "0"],
+                                                                         "--finetune-min-steps"),
+                        (["--largest-budget-methods", "nope"], "largest_budget_methods")):
+        with pytest.raises(ConfigError, match=flag):
+            _benchmark_settings(*flags)
 
 
 def test_benchmark_negative_pretrain_batch_size_blames_that_flag(tmp_path, capsys, monkeypatch):

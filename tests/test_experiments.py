@@ -199,8 +199,12 @@ def test_cpu_profile_plans_table2_with_five_seeds_on_two_pretraining_seeds():
     s = BenchmarkSettings(profile="cpu").resolved()
     assert s.preset == "cpu" and not s.smoke and s.tables == (2,) and s.finetune_lr == 1e-3
     plan = _plan(s)
-    assert len(plan.finetunes) == 4 * 4 * 5  # random/rotation/moco/grmc x 1/3/5/10 % x 5 seeds
+    # random/rotation/moco/grmc x 1/10 % x 5 seeds, the frozen readout at 1 %, and random alone at 100 %
+    assert len(plan.finetunes) == 4 * 2 * 5 + 4 * 5 + 5
     assert {c["method"] for c in plan.finetunes} == {"random", "rotation", "moco", "grmc"}
+    assert {c["method"] for c in plan.finetunes if c["fraction"] == 1.0} == {"random"}
+    frozen = [c for c in plan.finetunes if c.get("protocol") == "frozen"]
+    assert len(frozen) == 20 and {c["fraction"] for c in frozen} == {0.01}
     assert plan.pre_methods == ["grmc", "moco", "rotation"] and plan.pre_seeds == [0, 1]
     assert [_pretrain_seed_for(s, plan, k) for k in s.seeds] == [0, 1, 0, 1, 0]
     from grmc_plugin.experiments.benchmark import _pretrain_config
@@ -217,7 +221,15 @@ def test_cpu_profile_plans_table2_with_five_seeds_on_two_pretraining_seeds():
 
     # the profile fine-tunes with fused Adam; the other presets' cells keep their recorded settings
     ft = _finetune_config(s, "random", "resnet18", "densedepth", 0, Path("r"), 0.01, 10)
-    assert ft["model"]["fused_adam"] is True and ft["trainer"]["max_steps"] == 200
+    assert ft["model"]["fused_adam"] is True and ft["model"]["lr_schedule"] == "cosine"
+    # 20 epochs of each budget's labels at batch 8, never fewer than 150 steps
+    assert ft["trainer"]["max_steps"] == 150 and "freeze_encoder" not in ft["model"]
+    assert _finetune_config(s, "random", "resnet18", "densedepth", 0, Path("r"), 0.1, 100)["trainer"][
+        "max_steps"] == 20 * 13
+    assert _finetune_config(s, "random", "resnet18", "densedepth", 0, Path("r"), 1.0, 1000)["trainer"][
+        "max_steps"] == 20 * 125
+    assert _finetune_config(s, "grmc", "resnet18", "densedepth", 0, Path("r"), 0.01, 10, frozen=True)["model"][
+        "freeze_encoder"] is True
     other = _finetune_config(BenchmarkSettings(quick=True).resolved(), "random", "resnet18", "densedepth", 0,
                              Path("r"), 0.01, 2)
     assert "fused_adam" not in other["model"]
@@ -244,18 +256,29 @@ def test_table2_markdown_gives_paired_intervals_and_the_factor_only_for_a_signif
     clear = rows("random", 0.40) + rows("rotation", 0.39) + rows("moco", 0.41) + rows("grmc", 0.45)
     md = benchmark_markdown(clear, s, desc, "shift")
     assert "| grmc - random | +0.050 [95 % CI +0.050, +0.050] ✓" in md
-    assert "grmc is significantly better than random" in md and "Label efficiency (d1, mean over seeds): " in md
-    assert "not given" not in md and "**" not in md.split("## Table 2")[1]
-    assert "Fine-tuning: fused Adam lr 0.001, batch 8, 200 steps." in md
+    assert "grmc is significantly better than random" in md and "**" not in md.split("## Table 2")[1]
+    # random's mean curve 0.425 / 0.47 / 0.92: grmc's 0.475 at 1 % is matched at ~10.3 % of the labels
+    assert "Label efficiency (the labels random init needs to match grmc's d1" in md
+    assert "- grmc at 1 %: 10.3x [" in md and "- grmc at 10 %: " in md
+    assert ("Fine-tuning: fused Adam lr 0.001 (cosine decay), batch 8, 20 epochs of each budget's labels (at least "
+            "150 steps); at the largest budget only random; the frozen readout trains the head alone") in md
+    assert "Calibration of this run" not in md  # it needs the prior's rows
     # with the image-blind prior's rows: a row of its own, and every init against it
     prior = [dict(r, method="prior", d1=0.44 + 0.01 * r["seed"]) for r in rows("random", 0.0)]
     md = benchmark_markdown(clear + prior, s, desc, "shift")
     assert "| prior | d1 |" in md and "| grmc - prior |" in md and "| random - prior |" in md
     assert "| prior - random |" not in md and "| grmc - random | +0.050 [95 % CI +0.050, +0.050] ✓" in md
+    # random rises 0.425 -> 0.92 and starts near the prior's 0.46: the run's own calibration holds
+    assert "Calibration of this run" in md and "| (a) |" in md and "the instrument can see" in md
+    # the frozen readout's rows: a table and paired differences of their own
+    frozen = [dict(r, protocol="frozen", d1=r["d1"] - 0.1) for r in clear if r["label_fraction"] == 0.01]
+    md = benchmark_markdown(clear + prior + frozen, s, desc, "shift")
+    assert "### Frozen encoder, 1 % (10 labels)" in md
+    assert "grmc is significantly better than random" in md.split("### Frozen encoder")[1]
+    assert "| random | d1 | 0.425 ± 0.016 |" in md  # the fine-tuned table never mixes in the frozen rows
     noisy = rows("random", 0.40) + rows("rotation", 0.39) + rows("moco", 0.41) + rows("grmc", 0.38, step=0.06)
     md = benchmark_markdown(noisy, s, desc, "shift")
     assert "no significant difference between grmc and random" in md
-    assert "not given: grmc is not significantly better than random" in md
     assert "The paper's claim is not reproduced at 1 % of the labels" in md
     # +0.05 on every seed is significant, but not the paper's size; +0.12 on every seed (above moco) is
     assert "The paper's claim is not reproduced at 1 %" in benchmark_markdown(clear, s, desc, "shift")

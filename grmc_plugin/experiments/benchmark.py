@@ -52,18 +52,21 @@ _PRESETS: dict[str, dict[str, Any]] = {
                       pretrain_steps=1000, pretrain_epochs=None, finetune_batch_size=8, finetune_steps=500,
                       finetune_epochs=None, finetune_lr=1e-4, synthetic_unlabeled=2000, synthetic_train=1000,
                       synthetic_test=200, num_workers=2, checkpoint_every=500, bn_splits=4),
-    # --profile cpu: Table 2 (1 / 3 / 5 / 10 % labels; random, rotation, moco, grmc) on the
-    # embedded scenes, 5 fine-tuning seeds on 2 pretraining seeds, with --jobs 2 on 2 cores (the
-    # README gives the measured wall time). The demo's settings, chosen on the validation scenes
-    # (see DemoSettings), with 300 pretraining steps and 200 fine-tuning steps (the demo's 150 were
-    # chosen at 10 labels only); fused Adam as in the demo: the same update, ~20 % less time per cell.
+    # --profile cpu: Table 2 on the embedded scenes, on the protocol calibrated with random init and the
+    # prior alone on the validation scenes (benchmarks/calibrate.py): 1 / 10 / 100 % of a 1000-scene pool,
+    # 48x64, each budget 20 epochs of its labels (at least 150 steps), Adam 1e-3 with cosine decay; random,
+    # rotation, moco, grmc at 1 and 10 %, 5 fine-tuning seeds on 2 pretraining seeds, the frozen-encoder
+    # readout beside. 100 % (2500 steps a cell) is random init's alone: the top of the curve that the
+    # calibration and the label-efficiency factor read, within ~90 min on 2 cores.
     "cpu": dict(arch="resnet18", tables=(2,), table2_methods=("random", "rotation", "moco", "grmc"),
                 methods=("random", "rotation", "moco", "grmc"), seeds=(0, 1, 2, 3, 4), pretrain_seeds=(0, 1),
-                input_size=(72, 96), pretrain_batch_size=32, queue_size=512, key_momentum=0.99,
-                pretrain_lr_schedule="constant", bn_splits=4, proj_batch_norm=True, probe_every=50, pretrain_steps=300,
-                pretrain_epochs=None, finetune_batch_size=8, finetune_steps=200, finetune_epochs=None,
-                finetune_lr=1e-3, fused_adam=True, synthetic_unlabeled=2400, synthetic_train=1000,
-                synthetic_test=100, num_workers=0, checkpoint_every=500, jobs=0, threads=1),
+                label_fractions=(0.01, 0.1, 1.0), input_size=(48, 64), pretrain_batch_size=32, queue_size=512,
+                key_momentum=0.99, pretrain_lr_schedule="constant", bn_splits=4, proj_batch_norm=True,
+                probe_every=50, pretrain_steps=300, pretrain_epochs=None, finetune_batch_size=8,
+                largest_budget_methods=("random",), finetune_steps=None, finetune_epochs=20, finetune_min_steps=150,
+                finetune_lr=1e-3,
+                finetune_lr_schedule="cosine", frozen_readout=True, fused_adam=True, synthetic_unlabeled=2400,
+                synthetic_train=1000, synthetic_test=100, num_workers=0, checkpoint_every=500, jobs=0, threads=1),
     # Every cell of every table in a few CPU minutes; the numbers mean nothing. 200
     # training scenes make 1 % two labels: at 32x32 the deepest features are 1x1, and
     # BatchNorm cannot train on a batch of one such map.
@@ -124,6 +127,8 @@ class BenchmarkSettings:
     pretrain_seeds: Sequence[int] | None = None
     table2_methods: Sequence[str] | None = None
     label_fractions: Sequence[float] = LABEL_FRACTIONS
+    # the inits Table 2 fine-tunes at its largest label fraction (None: every init of table2_methods)
+    largest_budget_methods: Sequence[str] | None = None
     share_pretraining: bool | None = None
     keep_checkpoints: bool | None = None
     input_size: Sequence[int] | None = None
@@ -140,6 +145,12 @@ class BenchmarkSettings:
     finetune_steps: int | None = None
     finetune_epochs: int | None = None
     finetune_lr: float = 1e-4
+    finetune_lr_schedule: str | None = None  # "constant" (None) or "cosine" decay over each cell's steps
+    # with finetune_epochs: the fewest steps of any budget (a tiny budget's epochs are a few steps)
+    finetune_min_steps: int | None = None
+    decoder_width: float | None = None  # depth head channels / deepest encoder channels (None: the head's 0.5)
+    # also train the head alone on every frozen encoder at the smallest budget (the frozen-encoder protocol)
+    frozen_readout: bool | None = None
     # Adam's update as one kernel per step (DepthModel.fused_adam); None: off, except in --profile cpu
     fused_adam: bool | None = None
     synthetic_unlabeled: int | None = None
@@ -182,15 +193,22 @@ class BenchmarkSettings:
         values = dataclasses.asdict(self)
         values["imagenet_weights"] = self.imagenet_weights  # asdict would copy a Mapping into a dict anyway
         defaults = {f.name: f.default for f in dataclasses.fields(BenchmarkSettings)}
+        given = {k for k, v in values.items() if v is not None and v != defaults[k]}
         for key, value in _PRESETS[self.preset].items():
             if values.get(key) is None or (self.profile and values[key] == defaults[key]):
                 values[key] = value
+        # a length the caller gave in epochs (steps) replaces the preset's in steps (epochs)
+        for stage in ("pretrain", "finetune"):
+            for ours, theirs in (("epochs", "steps"), ("steps", "epochs")):
+                if f"{stage}_{ours}" in given and f"{stage}_{theirs}" not in given:
+                    values[f"{stage}_{theirs}"] = None
         if self.nyu and self.quick:
             raise ConfigError("--quick runs on synthetic data; it cannot be combined with --nyu")
-        for key in ("tables", "methods", "seeds", "pretrain_seeds", "table2_methods"):
+        for key in ("tables", "methods", "seeds", "pretrain_seeds", "table2_methods", "largest_budget_methods"):
             if values[key] is not None:
                 values[key] = tuple(values[key])
         values["share_pretraining"] = bool(values["share_pretraining"])
+        values["frozen_readout"] = bool(values["frozen_readout"])
         values["keep_checkpoints"] = True if values["keep_checkpoints"] is None else bool(values["keep_checkpoints"])
         values["input_size"] = tuple(values["input_size"]) if values["input_size"] is not None else None
         values["jobs"] = 1 if values["jobs"] is None else values["jobs"]
@@ -218,9 +236,10 @@ class BenchmarkSettings:
             if seeds is not None and (not seeds or len(set(seeds)) != len(seeds)
                                       or any(not 0 <= s <= 2**32 - 1 for s in seeds)):
                 raise ConfigError(f"{name} must be distinct integers in [0, {2**32 - 1}], got {list(seeds)}")
-        bad = [m for m in (self.table2_methods or ()) if m not in known]
+        bad = [m for m in (*(self.table2_methods or ()), *(self.largest_budget_methods or ())) if m not in known]
         if bad:
-            raise ConfigError(f"table2_methods: unknown method(s) {bad}; registered: {', '.join(known)}")
+            raise ConfigError(f"table2_methods / largest_budget_methods: unknown method(s) {bad}; "
+                              f"registered: {', '.join(known)}")
         bad = [f for f in self.label_fractions if not 0 < f <= 1]
         if bad:
             hint = " (give fractions: 0.01 for 1 %)" if any(1 < f <= 100 for f in bad) else ""
@@ -240,7 +259,8 @@ class BenchmarkSettings:
         for flag, value in (("--pretrain-batch-size", self.pretrain_batch_size),
                             ("--finetune-batch-size", self.finetune_batch_size), ("--queue-size", self.queue_size),
                             ("--pretrain-steps", self.pretrain_steps), ("--pretrain-epochs", self.pretrain_epochs),
-                            ("--finetune-steps", self.finetune_steps), ("--finetune-epochs", self.finetune_epochs)):
+                            ("--finetune-steps", self.finetune_steps), ("--finetune-epochs", self.finetune_epochs),
+                            ("--finetune-min-steps", self.finetune_min_steps)):
             if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
                 raise ConfigError(f"{flag} must be a positive integer, got {value!r}")
         if self.num_workers is not None and (isinstance(self.num_workers, bool) or not isinstance(self.num_workers, int)
@@ -253,6 +273,11 @@ class BenchmarkSettings:
                 self.queue_size % self.pretrain_batch_size):
             raise ConfigError(f"--queue-size ({self.queue_size}) must be a multiple of the pretraining batch "
                               f"({self.pretrain_batch_size})")
+        if self.finetune_lr_schedule not in (None, "constant", "cosine"):
+            raise ConfigError(f"--finetune-lr-schedule must be 'constant' or 'cosine', got {self.finetune_lr_schedule!r}")
+        if self.decoder_width is not None and (isinstance(self.decoder_width, bool) or not isinstance(
+                self.decoder_width, (int, float)) or not 0 < self.decoder_width <= 8):
+            raise ConfigError(f"--decoder-width must be in (0, 8], got {self.decoder_width!r}")
         if self.protocol not in _PROTOCOLS:
             raise ConfigError(f"--protocol must be one of {', '.join(_PROTOCOLS)}, got {self.protocol!r}")
         if self.protocol == "paper" and self.pretrain_lr_schedule not in (None, "step"):
@@ -326,8 +351,8 @@ def run_benchmark(settings: BenchmarkSettings) -> dict[str, Any]:
 # ======================================================================================
 # results files
 # ======================================================================================
-_CSV_COLUMNS = ("table", "head", "arch", "method", "label_fraction", "num_labeled", "seed", "eval_set", "status",
-                "d1", "d2", "d3", "rel", "sq_rel", "rms", "rms_log", "log10", "num_images", "eval_data", "run_dir")
+_CSV_COLUMNS = ("table", "head", "arch", "method", "protocol", "label_fraction", "num_labeled", "seed", "eval_set",
+                "status", "d1", "d2", "d3", "rel", "sq_rel", "rms", "rms_log", "log10", "num_images", "eval_data", "run_dir")
 
 
 def _write_benchmark_outputs(out: Path, rows: list[dict], markdown: str, s: BenchmarkSettings,

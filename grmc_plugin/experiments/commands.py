@@ -55,8 +55,9 @@ def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quick", action="store_true",
                    help="smoke run: tiny settings on synthetic data, every cell in minutes, no verdict")
     p.add_argument("--profile", choices=["cpu"], default=None,
-                   help="cpu: Table 2 on the embedded scenes (1/3/5/10 %% labels; random, rotation, moco, grmc; "
-                        "5 fine-tuning seeds on 2 pretraining seeds), resumable")
+                   help="cpu: Table 2 on the embedded scenes with the calibrated protocol (1/10/100 %% of 1000 "
+                        "labels, 20 epochs each, cosine lr; random, rotation, moco, grmc, random alone at 100 %%; "
+                        "5 fine-tuning seeds on 2 pretraining seeds; frozen readout), resumable")
     p.add_argument("--protocol", choices=["ours", "paper"], default="ours", help="paper: the paper's and its "
                    "authors' choices where ours differ, for every method (README, The paper's protocol)")
     p.add_argument("--tables", nargs="+", type=int, default=[1, 2, 3], choices=[1, 2, 3])
@@ -67,6 +68,8 @@ def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pretrain-seeds", nargs="+", type=int,
                    help="pretraining seeds; fine-tuning seed i starts from pretraining seed i mod their number")
     p.add_argument("--label-fractions", nargs="+", type=float, default=list(LABEL_FRACTIONS))
+    p.add_argument("--largest-budget-methods", nargs="+",
+                   help="the inits Table 2 fine-tunes at its largest fraction (default: all; --profile cpu: random)")
     p.add_argument("--share-pretraining", action="store_true", default=None,
                    help="pretrain once (first seed) and fine-tune every seed from it")
     p.add_argument("--input-size", nargs=2, type=int, metavar=("H", "W"))
@@ -78,6 +81,15 @@ def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--finetune-batch-size", type=int)
     p.add_argument("--finetune-steps", type=int)
     p.add_argument("--finetune-epochs", type=int)
+    p.add_argument("--finetune-min-steps", type=int,
+                   help="with --finetune-epochs: the fewest steps of any budget (--profile cpu: 150)")
+    p.add_argument("--finetune-lr", type=float, help="fine-tuning Adam lr (default 1e-4; --profile cpu: 1e-3)")
+    p.add_argument("--finetune-lr-schedule", choices=["constant", "cosine"],
+                   help="constant (default) or cosine decay over each cell's steps (--profile cpu: cosine)")
+    p.add_argument("--decoder-width", type=float,
+                   help="depth head channels / deepest encoder channels (default 0.5)")
+    p.add_argument("--frozen-readout", action="store_true", default=None,
+                   help="also train the head alone on every frozen encoder at the smallest budget (--profile cpu: on)")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
     p.add_argument("--num-workers", type=int)
     _add_jobs_flags(p, "--profile cpu: 0", "--profile cpu: 1")
@@ -100,12 +112,17 @@ def benchmark_settings_from_args(args: argparse.Namespace) -> BenchmarkSettings:
         imagenet_weights=_imagenet_arg(args.imagenet_weights), quick=args.quick, profile=args.profile,
         tables=tuple(args.tables), pretrain_seeds=tuple(args.pretrain_seeds) if args.pretrain_seeds else None,
         methods=tuple(args.methods), heads=tuple(args.heads), arch=args.arch, seeds=tuple(args.seeds),
-        label_fractions=tuple(args.label_fractions), share_pretraining=args.share_pretraining,
+        label_fractions=tuple(args.label_fractions),
+        largest_budget_methods=tuple(args.largest_budget_methods) if args.largest_budget_methods else None,
+        share_pretraining=args.share_pretraining,
         input_size=tuple(args.input_size) if args.input_size else None,
         pretrain_batch_size=args.pretrain_batch_size, queue_size=args.queue_size,
         pretrain_steps=args.pretrain_steps, pretrain_epochs=args.pretrain_epochs,
         finetune_batch_size=args.finetune_batch_size, finetune_steps=args.finetune_steps,
-        finetune_epochs=args.finetune_epochs, device=args.device, num_workers=args.num_workers,
+        finetune_epochs=args.finetune_epochs, finetune_min_steps=args.finetune_min_steps,
+        finetune_lr_schedule=args.finetune_lr_schedule, decoder_width=args.decoder_width,
+        frozen_readout=args.frozen_readout, **({"finetune_lr": args.finetune_lr} if args.finetune_lr else {}),
+        device=args.device, num_workers=args.num_workers,
         progress=not args.no_progress, jobs=args.jobs, threads=args.threads, protocol=args.protocol,
     )
 

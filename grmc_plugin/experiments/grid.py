@@ -97,7 +97,7 @@ def _protocol_pretrain(s: BenchmarkSettings, cls: type, model: Mapping[str, Any]
 
 
 def _finetune_config(s: BenchmarkSettings, encoder: str, arch: str, head: str, seed: int, run_dir: Path,
-                     fraction: float | None, num_labeled: int) -> dict:
+                     fraction: float | None, num_labeled: int, frozen: bool = False) -> dict:
     data: dict[str, Any] = {"path": s.nyu, "batch_size": int(s.finetune_batch_size), "subset_seed": int(seed),
                             "label_fraction": fraction}
     if s.nyu:
@@ -109,12 +109,20 @@ def _finetune_config(s: BenchmarkSettings, encoder: str, arch: str, head: str, s
         total = s.finetune_steps
     else:  # epochs -> steps, so that the last step lands on a checkpoint (see _steps_multiple)
         total = int(s.finetune_epochs) * math.ceil(num_labeled / min(int(s.finetune_batch_size), num_labeled))
+        total = max(total, int(s.finetune_min_steps or 1))
     steps, every = _steps_multiple(total, s.checkpoint_every)
     trainer.update(max_steps=steps, max_epochs=10**6, checkpoint_every_n_steps=every,
                    log_every_n_steps=max(1, min(10, steps // 5)))
     model = {"encoder": encoder, "arch": arch, "head": head, "lr": float(s.finetune_lr)}
-    if s.fused_adam:  # only when on: the cells of runs without it keep their recorded settings
+    # each only when set: the cells of runs without it keep their recorded settings
+    if s.fused_adam:
         model["fused_adam"] = True
+    if s.finetune_lr_schedule not in (None, "constant"):
+        model["lr_schedule"] = s.finetune_lr_schedule
+    if s.decoder_width is not None:
+        model["decoder_width"] = float(s.decoder_width)
+    if frozen:
+        model["freeze_encoder"] = True
     model.update(s.protocol_switches["finetune"].get(head, {}))
     return {"model": model, "data": data, "trainer": trainer}
 
@@ -159,9 +167,15 @@ def _plan(s: BenchmarkSettings) -> _Plan:
         for method in (m for m in s.table2_methods or TABLE2_METHODS if m in s.methods):
             for fraction in sorted(s.label_fractions):
                 for seed in s.seeds:
-                    if fraction >= 1.0:
+                    if fraction >= 1.0 and 1 in s.tables:
                         continue  # the 100 % point is Table 1's cell
+                    if fraction == max(s.label_fractions) and len(s.label_fractions) > 1 and (
+                            s.largest_budget_methods is not None and method not in s.largest_budget_methods):
+                        continue
                     ft_cells.append(dict(head="densedepth", method=method, fraction=fraction, seed=seed, tables=[2]))
+                    if s.frozen_readout and fraction == min(s.label_fractions):
+                        ft_cells.append(dict(head="densedepth", method=method, fraction=fraction, seed=seed,
+                                             tables=[2], protocol="frozen"))
     archs = {head: _arch_for(head, s.arch) for head in s.heads}
     pre_methods = sorted({c["method"] for c in ft_cells if get_method(c["method"]).requires_training})
     if s.pretrain_seeds:
@@ -295,12 +309,17 @@ def _prior_rows(run: _Run) -> list[dict[str, Any]]:
     base = dict(table=2, head="densedepth", arch=_arch_for("densedepth", s.arch), method="prior", eval_set="test",
                 eval_data=run.evals.descriptions["test"], status="ok", run_dir="")
     rows = []
-    for fraction in sorted(f for f in s.label_fractions if f < 1.0):
+    for fraction in sorted(table2_fractions(s)):
         n = count_labels(len(train), fraction=fraction)
         for _, seed, m in _synthetic_prior_scores(train, [n], s.seeds, dataset, s.device, clip_min=s.clip_min):
             rows.append(dict(base, label_fraction=fraction, num_labeled=n, seed=seed, num_images=m.get("num_images"),
                              **{k: m.get(k) for k in _all_metrics()}))
     return rows
+
+
+def table2_fractions(s: BenchmarkSettings) -> list[float]:
+    """Table 2's label fractions: all of ``label_fractions``, less 100 % when Table 1 (every label) is run too."""
+    return sorted(f for f in s.label_fractions if f < 1.0 or 1 not in s.tables)
 
 
 def _pretrain_seed_for(s: BenchmarkSettings, plan: _Plan, seed: int) -> int:
@@ -338,16 +357,20 @@ def _finetune_cell_rows(run: _Run, cell: Mapping[str, Any], encoders: Mapping[tu
     base = dict(head=head, arch=arch, method=method, label_fraction=fraction, num_labeled=n_lab, seed=seed)
     sets = (["test"] if (1 in cell["tables"] or 2 in cell["tables"]) else []) + (
         [run.evals.zero_shot] if 3 in cell["tables"] else [])
-    run_dir = run.out / "finetune" / f"{head}-{arch}" / method / _fraction_key(fraction) / f"seed{seed}"
+    protocol = cell.get("protocol", "finetune")
+    frozen = protocol == "frozen"
+    base["protocol"] = protocol
+    run_dir = (run.out / "finetune" / (f"{head}-{arch}-frozen" if frozen else f"{head}-{arch}") / method
+               / _fraction_key(fraction) / f"seed{seed}")
     state = None
-    label = f"fine-tune {head}/{method}/{_fraction_key(fraction)}/seed {seed}"
+    label = f"{'frozen readout' if frozen else 'fine-tune'} {head}/{method}/{_fraction_key(fraction)}/seed {seed}"
     encoder, status = _cell_encoder(run, encoders, method, arch, seed)
     if encoder is not None and str(run_dir) in run.given_up:  # failed in a worker process: not tried twice
         encoder, status = None, f"failed: {run.given_up[str(run_dir)]}"
         run.failed.append(f"{label}: {run.given_up[str(run_dir)]}")
     if encoder is not None:
-        run.cells.note(f"fine-tune {head} / {method} / {_fraction_key(fraction)} / seed {seed}")
-        cfg = _finetune_config(s, encoder, arch, head, seed, run_dir, fraction, n_lab)
+        run.cells.note(label)
+        cfg = _finetune_config(s, encoder, arch, head, seed, run_dir, fraction, n_lab, frozen=frozen)
         try:
             state = _finetune_cell(run.cells, run_dir, cfg, {k: run.evals.evaluators[k] for k in sets},
                                    keep_checkpoint=bool(s.keep_checkpoints), train_sets=run.train_sets)

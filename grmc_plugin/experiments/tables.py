@@ -10,11 +10,10 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
-import numpy as np
 
 from grmc_plugin.experiments.cells import scoring_text
 from grmc_plugin.experiments.claim import claim_check
-from grmc_plugin.experiments.efficiency import _fmt, _fraction_key, _pct, label_efficiency
+from grmc_plugin.experiments.efficiency import EfficiencyInterval, _fmt, _fraction_key, _pct, efficiency_interval
 from grmc_plugin.experiments.stats import PairedDifference, paired_difference
 from grmc_plugin.experiments.paper import (
     _HEAD_TITLES,
@@ -27,6 +26,7 @@ from grmc_plugin.experiments.paper import (
     ZERO_SHOT_METRICS,
     _arch_for,
 )
+from grmc_plugin.experiments.grid import table2_fractions
 from grmc_plugin.runtime import environment_text
 
 if TYPE_CHECKING:
@@ -94,8 +94,12 @@ def _header_lines(s: BenchmarkSettings, eval_desc: Mapping[str, str]) -> list[st
         + (f", shuffle-BN as {s.bn_splits} groups" if s.bn_splits else "")
         + (", BatchNorm in the projection head" if s.proj_batch_norm else "")
         + (f", online depth probe every {s.probe_every} steps" if s.probe_every else "") + ".",
-        f"Fine-tuning: {'fused ' if s.fused_adam else ''}Adam lr {s.finetune_lr:g}, batch {s.finetune_batch_size}, " +
-        (f"{s.finetune_steps} steps" if s.finetune_steps else f"{s.finetune_epochs} epochs") + ".",
+        f"Fine-tuning: {'fused ' if s.fused_adam else ''}Adam lr {s.finetune_lr:g}"
+        + (f" ({s.finetune_lr_schedule} decay)" if s.finetune_lr_schedule not in (None, "constant") else "")
+        + f", batch {s.finetune_batch_size}, " + _finetune_length(s)
+        + (f", decoder width {s.decoder_width:g}" if s.decoder_width is not None else "")
+        + (f"; at the largest budget only {', '.join(s.largest_budget_methods)}" if s.largest_budget_methods else "")
+        + ("; the frozen readout trains the head alone, at the smallest budget" if s.frozen_readout else "") + ".",
         "Protocol: " + ("the paper's (RGB query in [0, 1], lr x0.1 every 30 epochs, DenseDepth loss without its "
                         "gradient term, predictions clipped at 0.1 m), for every method alike."
                         if s.protocol == "paper" else "ours (README, \"The paper's protocol\", lists where it differs)."),
@@ -103,6 +107,13 @@ def _header_lines(s: BenchmarkSettings, eval_desc: Mapping[str, str]) -> list[st
         "",
     ]
     return lines
+
+
+def _finetune_length(s: BenchmarkSettings) -> str:
+    if s.finetune_steps:
+        return f"{s.finetune_steps} steps"
+    least = f" (at least {s.finetune_min_steps} steps)" if s.finetune_min_steps else ""
+    return f"{s.finetune_epochs} epochs of each budget's labels{least}"
 
 
 def _scored_line(zero_shot: str | None = None, clip_min: float = 1e-3) -> str:
@@ -152,9 +163,10 @@ def _table1_lines(rows: Rows, s: BenchmarkSettings) -> list[str]:
 def _table2_lines(rows: Rows, s: BenchmarkSettings) -> list[str]:
     from grmc_plugin.depth import DEFAULT_ARCH
 
-    fractions = sorted(f for f in s.label_fractions if f < 1.0)
+    fractions = table2_fractions(s)
     arch = _arch_for("densedepth", s.arch)
-    t2 = [r for r in rows if r["table"] == 2]
+    t2 = [r for r in rows if r["table"] == 2 and r.get("protocol", "finetune") == "finetune"]
+    frozen = [r for r in rows if r["table"] == 2 and r.get("protocol") == "frozen"]
     # the image-blind label-mean prior (experiments.prior), on the embedded scenes: a row, and every init against it
     prior = ["prior"] if any(r["method"] == "prior" for r in t2) else []
     methods = [m for m in (s.table2_methods or TABLE2_METHODS) if m in s.methods] + prior
@@ -174,22 +186,83 @@ def _table2_lines(rows: Rows, s: BenchmarkSettings) -> list[str]:
     if s.smoke:
         return lines + ["", "Smoke run (`--quick`): a few steps on tiny images; the numbers mean nothing, so no "
                         "comparison, verdict or label-efficiency factor is given.", ""]
-    diffs = _table2_differences(t2, methods, fractions)
+    intervals = _table2_intervals(t2, fractions)
+    diffs = _table2_differences(t2, methods, fractions, intervals.get(min(fractions)) if fractions else None)
     lines += ["", "Paired differences in d1 (same fine-tuning seed, labels and steps), mean and 95 % t interval "
               "over seeds:", "", "| comparison " + header, "|---|" + "---|" * len(fractions), *diffs["lines"], "",
               _scored_line(clip_min=s.clip_min), ""]
-    lines += [f"Verdict at the smallest budget: {diffs['verdict']}", "", diffs["claim"]["text"]]
-    eff = _table2_efficiency(t2, fractions) if diffs["grmc_better"] else (
-        "not given: grmc is not significantly better than random at the smallest budget")
-    lines += ["", f"Label efficiency (d1, mean over seeds): {eff}."]
+    lines += _calibration_lines(t2 + [r for r in rows if r["table"] == 2 and r["method"] == "prior"])
+    lines += [f"Verdict at the smallest budget: {diffs['verdict']}", "", diffs["claim"]["text"], ""]
+    lines += _efficiency_lines(intervals, len(fractions))
     if s.on_nyu:
         lines += ["The paper reports about x3 at 1 % and x2 at 5 % (random needs 3 % / 10 % of the labels "
-                  "to match grmc at 1 % / 5 %)."]
-    lines.append("")
+                  "to match grmc at 1 % / 5 %).", ""]
+    if frozen:
+        lines += _frozen_lines(frozen, [m for m in methods if m != "prior"], min(fractions), s.clip_min)
     return lines
 
 
-def _table2_differences(t2: Rows, methods: Sequence[str], fractions: Sequence[float]) -> dict[str, Any]:
+def _calibration_lines(rows: Rows) -> list[str]:
+    """Whether this run's instrument could see: random init and the prior only (:mod:`.calibration`)."""
+    from grmc_plugin.experiments.calibration import calibration_check
+
+    ok = [dict(method=r["method"], labels=r["num_labeled"], seed=r["seed"], d1=r["d1"]) for r in rows
+          if r["status"] == "ok" and r.get("d1") is not None]
+    try:
+        check = calibration_check(ok)
+    except ValueError:  # one budget, or no random init: nothing to calibrate on
+        return []
+    return ["Calibration of this run (random init and the prior only; the protocol itself was chosen on the "
+            "validation scenes, `benchmarks/calibrate.py`):", "", check.markdown(), "", check.summary(), ""]
+
+
+def _table2_intervals(t2: Rows, fractions: Sequence[float]) -> dict[float, EfficiencyInterval]:
+    """grmc's label-efficiency factor over random at every budget below the largest, with its bootstrap interval."""
+    def by_seed(method: str, f: float) -> dict[int, float]:
+        return {r["seed"]: r["d1"] for r in _group(t2, method=method, label_fraction=f)
+                if r["status"] == "ok" and r.get("d1") is not None}
+
+    curve = {f: by_seed("random", f) for f in fractions}
+    if len(fractions) < 2 or not all(curve.values()):
+        return {}
+    out = {}
+    for f in fractions[:-1]:
+        ours = by_seed("grmc", f)
+        if set(ours) & set.intersection(*(set(v) for v in curve.values())):
+            out[f] = efficiency_interval(curve, ours, f)
+    return out
+
+
+def _efficiency_lines(intervals: Mapping[float, EfficiencyInterval], budgets: int) -> list[str]:
+    if not intervals:
+        why = "it needs two or more budgets" if budgets < 2 else "it needs random and grmc at every budget"
+        return [f"Label efficiency: not computed ({why}).", ""]
+    return ["Label efficiency (the labels random init needs to match grmc's d1, interpolated on random's curve):",
+            "", *(f"- grmc at {_pct(f)}: {e.text()}" for f, e in intervals.items()), ""]
+
+
+def _frozen_lines(frozen: Rows, methods: Sequence[str], fraction: float, clip_min: float) -> list[str]:
+    """The frozen-encoder readout at the smallest budget: the head alone trains, so it reads the representation."""
+    n = next((r["num_labeled"] for r in frozen), None)
+    lines = [f"### Frozen encoder, {_pct(fraction)} ({n} labels): the head alone trains", "",
+             "| init | d1 | d2 | d3 | rel | rms |", "|---|---|---|---|---|---|"]
+    for method in methods:
+        group = _group(frozen, method=method)
+        if group:
+            lines.append(f"| {method} | " + " | ".join(_cell_text(group, m) for m in ("d1", "d2", "d3", "rel", "rms"))
+                         + " |")
+    lines += ["", "Paired differences in d1, frozen encoder (95 % t interval over seeds):", ""]
+    for method, baseline in [(m, "random") for m in methods if m != "random"] + [
+            ("grmc", m) for m in methods if m not in ("grmc", "random") and "grmc" in methods]:
+        ours = {r["seed"]: r["d1"] for r in _group(frozen, method=method) if r.get("d1") is not None}
+        base = {r["seed"]: r["d1"] for r in _group(frozen, method=baseline) if r.get("d1") is not None}
+        if len(set(ours) & set(base)) >= 2:
+            lines.append(f"- {paired_difference(ours, base, metric='d1').verdict(method, baseline)}")
+    return lines + ["", _scored_line(clip_min=clip_min), ""]
+
+
+def _table2_differences(t2: Rows, methods: Sequence[str], fractions: Sequence[float],
+                        efficiency: EfficiencyInterval | None = None) -> dict[str, Any]:
     """Rows of paired d1 differences (every method vs random, grmc vs every other) and the smallest-budget verdict."""
     pairs = [(m, "random") for m in methods if m not in ("random", "prior")]
     pairs += [("grmc", m) for m in methods if m not in ("grmc", "random", "prior") and "grmc" in methods]
@@ -214,7 +287,7 @@ def _table2_differences(t2: Rows, methods: Sequence[str], fractions: Sequence[fl
         lines.append(f"| {method} - {baseline} | " + " | ".join(cells) + " |")
     verdict = "; ".join(verdicts) if verdicts else "no paired results"
     claim = claim_check(smallest.get(("grmc", "random")), smallest.get(("grmc", "moco")),
-                        f"{_pct(min(fractions))} of the labels" if fractions else "the smallest budget")
+                        f"{_pct(min(fractions))} of the labels" if fractions else "the smallest budget", efficiency)
     return {"lines": lines, "verdict": verdict, "grmc_better": grmc_better, "claim": claim}
 
 
@@ -264,27 +337,6 @@ def _status_text(rows: Rows) -> str | None:
 
 def _size_text(size: Sequence[int] | None) -> str:
     return "480x640 (native)" if size is None else f"{size[0]}x{size[1]}"
-
-
-def _curve(rows: Rows, method: str, fractions: Sequence[float], metric: str = "d1") -> dict[float, float]:
-    out = {}
-    for f in fractions:
-        values = [r[metric] for r in _group(rows, method=method, label_fraction=f)
-                  if r["status"] == "ok" and r.get(metric) is not None]
-        if values:
-            out[f] = float(np.mean(values))
-    return out
-
-
-def _table2_efficiency(t2: Rows, fractions: Sequence[float]) -> str:
-    if not fractions:
-        return "no label fractions"
-    base, ours = _curve(t2, "random", fractions), _curve(t2, "grmc", fractions)
-    at = min(fractions)
-    if at not in base or at not in ours:
-        return "not computed (random and grmc both need a result at the smallest fraction)"
-    eff = label_efficiency(base, ours[at], at)
-    return f"{eff.text}: {eff.describe()}"
 
 
 # ======================================================================================
