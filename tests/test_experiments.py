@@ -237,6 +237,12 @@ def test_cpu_profile_plans_table2_with_five_seeds_on_two_pretraining_seeds():
         BenchmarkSettings(profile="cpu", fused_adam="yes").resolved()
     # explicit choices still win over the profile's
     assert BenchmarkSettings(profile="cpu", seeds=(3, 4)).resolved().seeds == (3, 4)
+    # also where the choice equals the common default: --seeds 0 ran 5 seeds, --tables 1 2 3 ran table 2
+    chosen = BenchmarkSettings(profile="cpu", seeds=(0,), tables=(1, 2, 3), finetune_lr=1e-4).resolved()
+    assert (chosen.seeds, chosen.tables, chosen.finetune_lr) == ((0,), (1, 2, 3), 1e-4)
+    assert BenchmarkSettings().resolved().seeds == (0,) and BenchmarkSettings().resolved().tables == (1, 2, 3)
+    with pytest.raises(ConfigError, match="--finetune-lr"):
+        BenchmarkSettings(profile="cpu", finetune_lr=-1.0).resolved()
     assert BenchmarkSettings(profile="cpu", fused_adam=False).resolved().fused_adam is False
     with pytest.raises(ConfigError, match="profile"):
         BenchmarkSettings(profile="cpu", quick=True).resolved()
@@ -399,11 +405,12 @@ def test_benchmark_markdown_shows_the_paper_only_on_nyu():
                  seed=seed, eval_set="test", status="ok", d1=0.8 + 0.01 * seed, d2=0.9, d3=0.99, rel=0.1, rms=0.5,
                  log10=0.05) for seed in (0, 1)]
     # laying out the table reads no file, so the NYU path need not exist
-    nyu = BenchmarkSettings(nyu="nyu_data.zip", methods=("grmc",), heads=("densedepth",), tables=(1,), seeds=(0, 1))
+    nyu = BenchmarkSettings(nyu="nyu_data.zip", methods=("grmc",), heads=("densedepth",), tables=(1,), seeds=(0, 1),
+                            finetune_lr=1e-4)  # unresolved (the file need not exist): the header reads the lr
     md = ex.benchmark_markdown(rows, nyu, {"test": "NYU test"}, "make3d")
     assert "| DenseDepth / densenet161 | grmc | 2 seeds | 0.805 ± 0.007 |" in md
     assert "| | | *paper* | *0.801* | *0.952* | *0.986* | *0.147* | *0.532* | *0.062* |" in md
-    synthetic = BenchmarkSettings(methods=("grmc",), heads=("densedepth",), tables=(1,), seeds=(0, 1))
+    synthetic = BenchmarkSettings(methods=("grmc",), heads=("densedepth",), tables=(1,), seeds=(0, 1)).resolved()
     assert "*paper*" not in ex.benchmark_markdown(rows, synthetic, {"test": "synthetic"}, "shift")
 
 

@@ -78,6 +78,11 @@ _PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+#: what a field left at None takes when its preset does not set it either
+_UNSET: dict[str, Any] = dict(tables=(1, 2, 3), methods=TABLE1_METHODS, seeds=(0,), label_fractions=LABEL_FRACTIONS,
+                              finetune_lr=1e-4)
+
+
 #: ``--protocol``: ours (the defaults), or the paper's and its authors' code where they differ: the RGB
 #: query in [0, 1], lr x0.1 every 30 epochs, DenseDepth's loss without its gradient term, clip at 0.1 m.
 _PROTOCOLS: dict[str, dict[str, Any]] = {
@@ -119,14 +124,14 @@ class BenchmarkSettings:
     imagenet_weights: Mapping[str, str] | str | None = None
     quick: bool = False
     profile: str | None = None
-    tables: Sequence[int] = (1, 2, 3)
-    methods: Sequence[str] = TABLE1_METHODS
+    tables: Sequence[int] | None = None  # None: the preset's, else 1 2 3 (see _UNSET)
+    methods: Sequence[str] | None = None
     heads: Sequence[str] = HEADS
     arch: str | None = None
-    seeds: Sequence[int] = (0,)
+    seeds: Sequence[int] | None = None
     pretrain_seeds: Sequence[int] | None = None
     table2_methods: Sequence[str] | None = None
-    label_fractions: Sequence[float] = LABEL_FRACTIONS
+    label_fractions: Sequence[float] | None = None
     # the inits Table 2 fine-tunes at its largest label fraction (None: every init of table2_methods)
     largest_budget_methods: Sequence[str] | None = None
     share_pretraining: bool | None = None
@@ -144,7 +149,7 @@ class BenchmarkSettings:
     finetune_batch_size: int | None = None
     finetune_steps: int | None = None
     finetune_epochs: int | None = None
-    finetune_lr: float = 1e-4
+    finetune_lr: float | None = None
     finetune_lr_schedule: str | None = None  # "constant" (None) or "cosine" decay over each cell's steps
     # with finetune_epochs: the fewest steps of any budget (a tiny budget's epochs are a few steps)
     finetune_min_steps: int | None = None
@@ -194,9 +199,12 @@ class BenchmarkSettings:
         values["imagenet_weights"] = self.imagenet_weights  # asdict would copy a Mapping into a dict anyway
         defaults = {f.name: f.default for f in dataclasses.fields(BenchmarkSettings)}
         given = {k for k, v in values.items() if v is not None and v != defaults[k]}
-        for key, value in _PRESETS[self.preset].items():
-            if values.get(key) is None or (self.profile and values[key] == defaults[key]):
-                values[key] = value
+        # only what the caller left unset (None) takes the preset's value, then the common default: an
+        # explicit value equal to the common default (--seeds 0) is the caller's choice, not the preset's
+        for source in (_PRESETS[self.preset], _UNSET):
+            for key, value in source.items():
+                if values.get(key) is None:
+                    values[key] = value
         # a length the caller gave in epochs (steps) replaces the preset's in steps (epochs)
         for stage in ("pretrain", "finetune"):
             for ours, theirs in (("epochs", "steps"), ("steps", "epochs")):
@@ -273,6 +281,9 @@ class BenchmarkSettings:
                 self.queue_size % self.pretrain_batch_size):
             raise ConfigError(f"--queue-size ({self.queue_size}) must be a multiple of the pretraining batch "
                               f"({self.pretrain_batch_size})")
+        if isinstance(self.finetune_lr, bool) or not isinstance(self.finetune_lr, (int, float)) or not (
+                0 < self.finetune_lr < float("inf")):
+            raise ConfigError(f"--finetune-lr must be a positive number, got {self.finetune_lr!r}")
         if self.finetune_lr_schedule not in (None, "constant", "cosine"):
             raise ConfigError(f"--finetune-lr-schedule must be 'constant' or 'cosine', got {self.finetune_lr_schedule!r}")
         if self.decoder_width is not None and (isinstance(self.decoder_width, bool) or not isinstance(

@@ -60,14 +60,16 @@ def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
                         "5 fine-tuning seeds on 2 pretraining seeds; frozen readout), resumable")
     p.add_argument("--protocol", choices=["ours", "paper"], default="ours", help="paper: the paper's and its "
                    "authors' choices where ours differ, for every method (README, The paper's protocol)")
-    p.add_argument("--tables", nargs="+", type=int, default=[1, 2, 3], choices=[1, 2, 3])
-    p.add_argument("--methods", nargs="+", default=list(TABLE1_METHODS))
+    p.add_argument("--tables", nargs="+", type=int, choices=[1, 2, 3], help="default: 1 2 3 (--profile cpu: 2)")
+    p.add_argument("--methods", nargs="+", help=f"default: {' '.join(TABLE1_METHODS)} (--profile cpu: random "
+                   "rotation moco grmc)")
     p.add_argument("--heads", nargs="+", default=list(HEADS))
     p.add_argument("--arch", help="one timm encoder for every head (default: densenet161 / resnet50)")
-    p.add_argument("--seeds", nargs="+", type=int, default=[0])
+    p.add_argument("--seeds", nargs="+", type=int, help="fine-tuning seeds (default: 0; --profile cpu: 0 1 2 3 4)")
     p.add_argument("--pretrain-seeds", nargs="+", type=int,
                    help="pretraining seeds; fine-tuning seed i starts from pretraining seed i mod their number")
-    p.add_argument("--label-fractions", nargs="+", type=float, default=list(LABEL_FRACTIONS))
+    p.add_argument("--label-fractions", nargs="+", type=float,
+                   help=f"Table 2's fractions (default: {' '.join(map(str, LABEL_FRACTIONS))}; --profile cpu: 0.01 0.1 1)")
     p.add_argument("--largest-budget-methods", nargs="+",
                    help="the inits Table 2 fine-tunes at its largest fraction (default: all; --profile cpu: random)")
     p.add_argument("--share-pretraining", action="store_true", default=None,
@@ -102,6 +104,10 @@ def _add_jobs_flags(p: argparse.ArgumentParser, jobs_default: str, threads_defau
                    "depend on the machine's core count)")
 
 
+def _tuple_or_none(values: Sequence[Any] | None) -> tuple | None:
+    return tuple(values) if values is not None else None
+
+
 def benchmark_settings_from_args(args: argparse.Namespace) -> BenchmarkSettings:
     if args.pretrain_steps and args.pretrain_epochs:
         raise ConfigError("give --pretrain-steps or --pretrain-epochs, not both")
@@ -110,9 +116,9 @@ def benchmark_settings_from_args(args: argparse.Namespace) -> BenchmarkSettings:
     return BenchmarkSettings(
         out=args.out, nyu=args.nyu, nyu_test=args.nyu_test, make3d=args.make3d,
         imagenet_weights=_imagenet_arg(args.imagenet_weights), quick=args.quick, profile=args.profile,
-        tables=tuple(args.tables), pretrain_seeds=tuple(args.pretrain_seeds) if args.pretrain_seeds else None,
-        methods=tuple(args.methods), heads=tuple(args.heads), arch=args.arch, seeds=tuple(args.seeds),
-        label_fractions=tuple(args.label_fractions),
+        tables=_tuple_or_none(args.tables), pretrain_seeds=tuple(args.pretrain_seeds) if args.pretrain_seeds else None,
+        methods=_tuple_or_none(args.methods), heads=tuple(args.heads), arch=args.arch, seeds=_tuple_or_none(args.seeds),
+        label_fractions=_tuple_or_none(args.label_fractions),
         largest_budget_methods=tuple(args.largest_budget_methods) if args.largest_budget_methods else None,
         share_pretraining=args.share_pretraining,
         input_size=tuple(args.input_size) if args.input_size else None,
@@ -121,7 +127,7 @@ def benchmark_settings_from_args(args: argparse.Namespace) -> BenchmarkSettings:
         finetune_batch_size=args.finetune_batch_size, finetune_steps=args.finetune_steps,
         finetune_epochs=args.finetune_epochs, finetune_min_steps=args.finetune_min_steps,
         finetune_lr_schedule=args.finetune_lr_schedule, decoder_width=args.decoder_width,
-        frozen_readout=args.frozen_readout, **({"finetune_lr": args.finetune_lr} if args.finetune_lr else {}),
+        frozen_readout=args.frozen_readout, finetune_lr=args.finetune_lr,
         device=args.device, num_workers=args.num_workers,
         progress=not args.no_progress, jobs=args.jobs, threads=args.threads, protocol=args.protocol,
     )
