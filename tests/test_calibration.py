@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import yaml
 
 from grmc_plugin.errors import ConfigError
 from grmc_plugin.experiments.calibration import calibration_check
@@ -159,3 +160,26 @@ def test_calibrate_script_runs_random_and_the_prior_and_writes_its_table(tmp_pat
     bad = subprocess.run(cmd[:2] + ["--out", str(out), "--labels", "20", "--train-images", "8", "--no-pool"],
                          capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert bad.returncode == 2 and "labels must be counts in [1, train_images=8]" in bad.stderr
+
+
+@pytest.mark.slow
+def test_ablation_script_reruns_the_studys_pretraining_cell_with_one_setting_changed(tmp_path):
+    from grmc_plugin.experiments.benchmark import BenchmarkSettings, run_benchmark
+
+    study = tmp_path / "study"
+    run_benchmark(BenchmarkSettings(quick=True, out=str(study), tables=(2,), methods=("random", "grmc"),
+                                    table2_methods=("random", "grmc"), label_fractions=(0.05,), probe_every=1,
+                                    progress=False))
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "ablate_pretraining.py"), "--study", str(study), "--out",
+           str(tmp_path / "abl"), "--seeds", "0", "--variants", "query01", "--jobs", "1"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr[-2000:]
+    cfg = json.loads((study / "pretrain" / "grmc-resnet18-seed0" / "cell.json").read_text())["config"]
+    variant = yaml.safe_load((tmp_path / "abl" / "grmc-query01-seed0" / "ablation.yaml").read_text())
+    assert variant["model"].pop("input_standardize") is False and cfg["model"].pop("input_standardize", True)
+    assert variant["model"] == cfg["model"] and variant["trainer"]["seed"] == cfg["trainer"]["seed"] == 0
+    assert (tmp_path / "abl" / "grmc-query01-seed0" / "encoder.json").is_file()
+    assert "| study (seed 0) |" in done.stdout and "| query01 (seed 0) |" in done.stdout
+    missing = subprocess.run(cmd[:2] + ["--study", str(tmp_path / "nothing")], capture_output=True, text=True,
+                             timeout=120, cwd=tmp_path)
+    assert missing.returncode != 0 and "is not a finished pretraining cell" in missing.stderr

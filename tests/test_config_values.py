@@ -371,8 +371,8 @@ def test_benchmark_calibrated_protocol_flags_reach_each_fine_tuning_cell(tmp_pat
 
     s = _benchmark_settings("--finetune-epochs", "2", "--finetune-min-steps", "7", "--finetune-lr", "3e-4",
                             "--finetune-lr-schedule", "cosine", "--decoder-width", "0.25", "--frozen-readout",
-                            "--largest-budget-methods", "random")
-    assert (s.finetune_lr, s.frozen_readout, s.largest_budget_methods) == (3e-4, True, ("random",))
+                            "--whole-pool-methods", "random")
+    assert (s.finetune_lr, s.frozen_readout, s.whole_pool_methods) == (3e-4, True, ("random",))
     cfg = _finetune_config(s, "random", "resnet18", "densedepth", 0, tmp_path / "f", 0.5, 100, frozen=True)
     assert cfg["trainer"]["max_steps"] == 2 * 25  # 2 epochs of 100 labels at batch 4, above the 7-step floor
     assert {k: cfg["model"][k] for k in ("lr", "lr_schedule", "decoder_width", "freeze_encoder")} == {
@@ -381,9 +381,14 @@ def test_benchmark_calibrated_protocol_flags_reach_each_fine_tuning_cell(tmp_pat
         "max_steps"] == 7  # 2 epochs of 2 labels would be 2 steps
     for flags, flag in ((["--decoder-width", "0"], "--decoder-width"), (["--finetune-min-steps", "0"],
                                                                          "--finetune-min-steps"),
-                        (["--largest-budget-methods", "nope"], "largest_budget_methods")):
+                        (["--whole-pool-methods", "nope"], "whole_pool_methods"),
+                        (["--finetune-min-steps", "5"], "give --finetune-epochs with it")):  # quick: 3 steps
         with pytest.raises(ConfigError, match=flag):
             _benchmark_settings(*flags)
+    from grmc_plugin.cli import benchmark_settings_from_args, build_parser
+
+    off = build_parser().parse_args(["benchmark", "--profile", "cpu", "--no-frozen-readout"])
+    assert benchmark_settings_from_args(off).resolved().frozen_readout is False
 
 
 def test_benchmark_negative_pretrain_batch_size_blames_that_flag(tmp_path, capsys, monkeypatch):

@@ -267,7 +267,7 @@ def test_table2_markdown_gives_paired_intervals_and_the_factor_only_for_a_signif
     assert "Label efficiency (the labels random init needs to match grmc's d1" in md
     assert "- grmc at 1 %: 10.3x [" in md and "- grmc at 10 %: " in md
     assert ("Fine-tuning: fused Adam lr 0.001 (cosine decay), batch 8, 20 epochs of each budget's labels (at least "
-            "150 steps); at the largest budget only random; the frozen readout trains the head alone") in md
+            "150 steps); on the whole pool only random; the frozen readout trains the head alone") in md
     assert "Calibration of this run" not in md  # it needs the prior's rows
     # with the image-blind prior's rows: a row of its own, and every init against it
     prior = [dict(r, method="prior", d1=0.44 + 0.01 * r["seed"]) for r in rows("random", 0.0)]
@@ -276,6 +276,7 @@ def test_table2_markdown_gives_paired_intervals_and_the_factor_only_for_a_signif
     assert "| prior - random |" not in md and "| grmc - random | +0.050 [95 % CI +0.050, +0.050] ✓" in md
     # random rises 0.425 -> 0.92 and starts near the prior's 0.46: the run's own calibration holds
     assert "Calibration of this run" in md and "| (a) |" in md and "the instrument can see" in md
+    assert "= +0.460 (1000 labels) | pass |" in md  # the 100 % budget is the whole pool: criterion (b)
     # the frozen readout's rows: a table and paired differences of their own
     frozen = [dict(r, protocol="frozen", d1=r["d1"] - 0.1) for r in clear if r["label_fraction"] == 0.01]
     md = benchmark_markdown(clear + prior + frozen, s, desc, "shift")
@@ -290,6 +291,10 @@ def test_table2_markdown_gives_paired_intervals_and_the_factor_only_for_a_signif
     assert "The paper's claim is not reproduced at 1 %" in benchmark_markdown(clear, s, desc, "shift")
     big = rows("random", 0.40) + rows("rotation", 0.39) + rows("moco", 0.41) + rows("grmc", 0.52)
     assert "The paper's claim is reproduced at 1 % of the labels" in benchmark_markdown(big, s, desc, "shift")
+    # a ladder whose random curve lacks a budget has no factor: the gap alone must not pass the claim
+    holed = [r for r in big if not (r["method"] == "random" and r["label_fraction"] == 1.0)]
+    md = benchmark_markdown(holed, s, desc, "shift")
+    assert "The paper's claim cannot be decided at 1 % of the labels" in md and "is reproduced" not in md
 
 
 def test_rerun_skips_finished_cells_and_redoes_only_unfinished_ones(quick_run, monkeypatch):
@@ -670,3 +675,21 @@ def test_every_pretraining_method_gets_the_same_step_budget(tmp_path):
                for m in ("grmc", "moco", "rotation", "exemplar")}
     assert {c["trainer"]["max_steps"] for c in configs.values()} == {200 * (50688 // 64)}
     assert configs["exemplar"]["model"]["num_exemplars"] == 8000
+
+
+def test_benchmark_draws_table2_and_the_pretraining_curves(tmp_path):
+    pytest.importorskip("matplotlib")
+    from grmc_plugin.experiments.benchmark import write_benchmark_figures
+
+    s = BenchmarkSettings(profile="cpu").resolved()
+    rows = [dict(table=2, method=m, protocol=p, label_fraction=f, seed=k, d1=0.4 + f / 4 + 0.01 * k)
+            for m in ("random", "grmc") for p in ("finetune", "frozen") for f in (0.01, 0.1, 1.0) for k in range(3)]
+    run = tmp_path / "pretrain" / "grmc-resnet18-seed0" / "logs" / "version_0"
+    run.mkdir(parents=True)
+    (run / "metrics.csv").write_text("step,train/loss,probe/d1\n" + "".join(
+        f"{i},{6 - i / 50},{0.42 + i / 1000 if i % 10 == 0 else ''}\n" for i in range(0, 60)))
+    paths = write_benchmark_figures(tmp_path, rows, s)
+    assert set(paths) == {"label_efficiency", "pretraining_curves"}
+    for path in paths.values():
+        assert Path(path).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert write_benchmark_figures(tmp_path / "empty", [], s) == {}  # nothing to draw: no file, no error

@@ -7,12 +7,14 @@ stand-in) and writes ``results.md`` (:func:`~grmc_plugin.experiments.tables.benc
 ``results.csv`` and ``results.json`` under ``out``. The settings come in three
 presets (``nyu``: the paper's; ``synthetic``: CPU-sized; ``quick``: every cell
 in minutes, a smoke run) and one profile (``cpu``: Table 2 on the embedded
-scenes, 5 seeds; 77 minutes on 2 cores, measured alone, see the README).
+scenes on the calibrated protocol, 5 seeds; the README gives its wall time).
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import importlib.util
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -63,7 +65,7 @@ _PRESETS: dict[str, dict[str, Any]] = {
                 label_fractions=(0.01, 0.1, 1.0), input_size=(48, 64), pretrain_batch_size=32, queue_size=512,
                 key_momentum=0.99, pretrain_lr_schedule="constant", bn_splits=4, proj_batch_norm=True,
                 probe_every=50, pretrain_steps=300, pretrain_epochs=None, finetune_batch_size=8,
-                largest_budget_methods=("random",), finetune_steps=None, finetune_epochs=20, finetune_min_steps=150,
+                whole_pool_methods=("random",), finetune_steps=None, finetune_epochs=20, finetune_min_steps=150,
                 finetune_lr=1e-3,
                 finetune_lr_schedule="cosine", frozen_readout=True, fused_adam=True, synthetic_unlabeled=2400,
                 synthetic_train=1000, synthetic_test=100, num_workers=0, checkpoint_every=500, jobs=0, threads=1),
@@ -105,7 +107,7 @@ class BenchmarkSettings:
     cell filled in minutes: a smoke run that decides nothing),
     ``"cpu"`` with ``profile="cpu"`` (the label-efficiency study on the
     embedded scenes; its preset also sets the tables, methods and seeds a
-    caller left at their defaults) and ``"synthetic"`` otherwise (CPU-sized).
+    caller left unset) and ``"synthetic"`` otherwise (CPU-sized).
     ``pretrain_seeds``: fine-tuning seed ``seeds[i]`` starts from the encoder
     of ``pretrain_seeds[i % n]`` (``None``: one pretraining per fine-tuning
     seed, or the first seed's with ``share_pretraining``).
@@ -132,8 +134,8 @@ class BenchmarkSettings:
     pretrain_seeds: Sequence[int] | None = None
     table2_methods: Sequence[str] | None = None
     label_fractions: Sequence[float] | None = None
-    # the inits Table 2 fine-tunes at its largest label fraction (None: every init of table2_methods)
-    largest_budget_methods: Sequence[str] | None = None
+    # the inits Table 2 fine-tunes on the whole labeled pool, fraction 1 (None: every init of table2_methods)
+    whole_pool_methods: Sequence[str] | None = None
     share_pretraining: bool | None = None
     keep_checkpoints: bool | None = None
     input_size: Sequence[int] | None = None
@@ -205,6 +207,9 @@ class BenchmarkSettings:
             for key, value in source.items():
                 if values.get(key) is None:
                     values[key] = value
+        if "finetune_min_steps" in given and "finetune_epochs" not in given and (
+                "finetune_steps" in given or (values["finetune_steps"] and not values["finetune_epochs"])):
+            raise ConfigError("--finetune-min-steps is the floor of a length in epochs: give --finetune-epochs with it")
         # a length the caller gave in epochs (steps) replaces the preset's in steps (epochs)
         for stage in ("pretrain", "finetune"):
             for ours, theirs in (("epochs", "steps"), ("steps", "epochs")):
@@ -212,7 +217,7 @@ class BenchmarkSettings:
                     values[f"{stage}_{theirs}"] = None
         if self.nyu and self.quick:
             raise ConfigError("--quick runs on synthetic data; it cannot be combined with --nyu")
-        for key in ("tables", "methods", "seeds", "pretrain_seeds", "table2_methods", "largest_budget_methods"):
+        for key in ("tables", "methods", "seeds", "pretrain_seeds", "table2_methods", "whole_pool_methods"):
             if values[key] is not None:
                 values[key] = tuple(values[key])
         values["share_pretraining"] = bool(values["share_pretraining"])
@@ -244,9 +249,9 @@ class BenchmarkSettings:
             if seeds is not None and (not seeds or len(set(seeds)) != len(seeds)
                                       or any(not 0 <= s <= 2**32 - 1 for s in seeds)):
                 raise ConfigError(f"{name} must be distinct integers in [0, {2**32 - 1}], got {list(seeds)}")
-        bad = [m for m in (*(self.table2_methods or ()), *(self.largest_budget_methods or ())) if m not in known]
+        bad = [m for m in (*(self.table2_methods or ()), *(self.whole_pool_methods or ())) if m not in known]
         if bad:
-            raise ConfigError(f"table2_methods / largest_budget_methods: unknown method(s) {bad}; "
+            raise ConfigError(f"table2_methods / whole_pool_methods: unknown method(s) {bad}; "
                               f"registered: {', '.join(known)}")
         bad = [f for f in self.label_fractions if not 0 < f <= 1]
         if bad:
@@ -353,6 +358,7 @@ def run_benchmark(settings: BenchmarkSettings) -> dict[str, Any]:
     environment = numerics_environment()
     markdown = benchmark_markdown(rows, s, evals.descriptions, evals.zero_shot, environment)
     paths = _write_benchmark_outputs(out, rows, markdown, s, environment)
+    paths.update(write_benchmark_figures(out, rows, s))
     cells = run.cells
     return {"rows": rows, "markdown": markdown, "paths": paths, "trained": cells.trained,
             "skipped": cells.skipped - ran_in_workers, "evaluated": cells.evaluated, "failed": run.failed,
@@ -375,3 +381,35 @@ def _write_benchmark_outputs(out: Path, rows: list[dict], markdown: str, s: Benc
     js = atomic_write_json(out / "results.json", {"settings": settings, "preset": s.preset, "rows": rows,
                                                 "environment": environment})
     return {"markdown": str(md), "csv": str(csv_path), "json": str(js)}
+
+
+def write_benchmark_figures(out: Path, rows: Sequence[Mapping[str, Any]], s: BenchmarkSettings) -> dict[str, str]:
+    """``OUT/label_efficiency_d1.png`` (Table 2 as a picture) and ``OUT/pretraining_curves.png``.
+
+    The first is d1 against the label fraction for every fine-tuned init and
+    the prior (mean, seed spread, each seed a dot); the second the loss and the
+    online probe's d1 of every pretraining run, to show whether they flattened.
+    Without matplotlib (the ``viz`` extra) nothing is drawn and ``{}`` returned.
+    """
+    if importlib.util.find_spec("matplotlib") is None:
+        return {}
+    from grmc_plugin.experiments.demo_report import latest_metrics_csv
+    from grmc_plugin.report import plot_label_efficiency, plot_training_curves
+
+    paths: dict[str, str] = {}
+    curves: dict[str, dict[float, list[float]]] = {}
+    for r in rows:
+        if r["table"] == 2 and r.get("protocol", "finetune") == "finetune" and r.get("d1") is not None:
+            curves.setdefault(r["method"], {}).setdefault(float(r["label_fraction"]), []).append(float(r["d1"]))
+    if curves:
+        with contextlib.suppress(ValueError):  # a non-finite d1 (a diverged cell): the table says so, no figure
+            paths["label_efficiency"] = str(plot_label_efficiency(curves, out / "label_efficiency_d1.png"))
+    logs = {}
+    for run_dir in sorted((out / "pretrain").glob("*-seed*")):
+        if (csv := latest_metrics_csv(run_dir)) is not None:
+            logs[run_dir.name.replace("-seed", " seed ")] = csv  # grmc-resnet18 seed 0
+    if logs:
+        with contextlib.suppress(ValueError):  # too few logged steps (smoke runs): no curve to draw
+            paths["pretraining_curves"] = str(plot_training_curves(logs, out / "pretraining_curves.png",
+                                                                   keys=("train/loss", "probe/d1")))
+    return paths

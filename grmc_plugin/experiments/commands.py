@@ -70,8 +70,9 @@ def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
                    help="pretraining seeds; fine-tuning seed i starts from pretraining seed i mod their number")
     p.add_argument("--label-fractions", nargs="+", type=float,
                    help=f"Table 2's fractions (default: {' '.join(map(str, LABEL_FRACTIONS))}; --profile cpu: 0.01 0.1 1)")
-    p.add_argument("--largest-budget-methods", nargs="+",
-                   help="the inits Table 2 fine-tunes at its largest fraction (default: all; --profile cpu: random)")
+    p.add_argument("--whole-pool-methods", nargs="+",
+                   help="the inits Table 2 fine-tunes on the whole pool, fraction 1 (default: all; --profile cpu: "
+                        "random)")
     p.add_argument("--share-pretraining", action="store_true", default=None,
                    help="pretrain once (first seed) and fine-tune every seed from it")
     p.add_argument("--input-size", nargs=2, type=int, metavar=("H", "W"))
@@ -90,7 +91,7 @@ def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
                    help="constant (default) or cosine decay over each cell's steps (--profile cpu: cosine)")
     p.add_argument("--decoder-width", type=float,
                    help="depth head channels / deepest encoder channels (default 0.5)")
-    p.add_argument("--frozen-readout", action="store_true", default=None,
+    p.add_argument("--frozen-readout", action=argparse.BooleanOptionalAction, default=None,
                    help="also train the head alone on every frozen encoder at the smallest budget (--profile cpu: on)")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
     p.add_argument("--num-workers", type=int)
@@ -119,7 +120,7 @@ def benchmark_settings_from_args(args: argparse.Namespace) -> BenchmarkSettings:
         tables=_tuple_or_none(args.tables), pretrain_seeds=tuple(args.pretrain_seeds) if args.pretrain_seeds else None,
         methods=_tuple_or_none(args.methods), heads=tuple(args.heads), arch=args.arch, seeds=_tuple_or_none(args.seeds),
         label_fractions=_tuple_or_none(args.label_fractions),
-        largest_budget_methods=tuple(args.largest_budget_methods) if args.largest_budget_methods else None,
+        whole_pool_methods=tuple(args.whole_pool_methods) if args.whole_pool_methods else None,
         share_pretraining=args.share_pretraining,
         input_size=tuple(args.input_size) if args.input_size else None,
         pretrain_batch_size=args.pretrain_batch_size, queue_size=args.queue_size,

@@ -25,7 +25,8 @@ def _write_demo_index(report: Path, markdown: str, figures: Mapping[str, Path], 
                               tables_markdown=markdown, figures=figures, notes=notes)
 
 
-def _latest_metrics(run_dir: Path) -> Path | None:
+def latest_metrics_csv(run_dir: Path) -> Path | None:
+    """The newest ``logs/version_N/metrics.csv`` of a run (a resumed run logs to a new version), or None."""
     versions = sorted((run_dir / "logs").glob("version_*/metrics.csv"), key=lambda p: int(p.parent.name[8:]))
     return versions[-1] if versions else None
 
@@ -83,7 +84,7 @@ def _demo_curves(s: DemoSettings, report: Path, pretrain_dirs: Mapping[tuple[str
         curves, report / "label_efficiency_d1.png", metric="d1")
 
     pseed0 = s.pretrain_seeds[0]
-    logs = {m: p for m in s.pretrain_methods if (p := _latest_metrics(pretrain_dirs[m, pseed0])) is not None}
+    logs = {m: p for m in s.pretrain_methods if (p := latest_metrics_csv(pretrain_dirs[m, pseed0])) is not None}
     title = (f"Pretraining (seed {pseed0}): contrastive loss, online depth probe d1 (frozen encoder, validation "
              "scenes) and positive / negative similarity")
     with contextlib.suppress(ValueError):  # too few logged steps (tiny runs): no curve to draw
@@ -94,7 +95,7 @@ def _demo_curves(s: DemoSettings, report: Path, pretrain_dirs: Mapping[tuple[str
         n = s.figure_budget if protocol == "finetune" else s.labels[0]  # the frozen readout runs the smallest only
         runs = {m: out / protocol / m / f"labels{n}" / f"seed{s.seeds[0]}"
                 for m in dict.fromkeys((*s.curve_methods, *s.smallest_only_methods))}
-        logs = {m: p for m, d in runs.items() if (p := _latest_metrics(d)) is not None}
+        logs = {m: p for m, d in runs.items() if (p := latest_metrics_csv(d)) is not None}
         with contextlib.suppress(ValueError):
             if logs:
                 figures[f"Fine-tuning ({protocol}, {n} labels, seed {s.seeds[0]}): validation d1 and "

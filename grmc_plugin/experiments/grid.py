@@ -169,8 +169,7 @@ def _plan(s: BenchmarkSettings) -> _Plan:
                 for seed in s.seeds:
                     if fraction >= 1.0 and 1 in s.tables:
                         continue  # the 100 % point is Table 1's cell
-                    if fraction == max(s.label_fractions) and len(s.label_fractions) > 1 and (
-                            s.largest_budget_methods is not None and method not in s.largest_budget_methods):
+                    if fraction >= 1.0 and s.whole_pool_methods is not None and method not in s.whole_pool_methods:
                         continue
                     ft_cells.append(dict(head="densedepth", method=method, fraction=fraction, seed=seed, tables=[2]))
                     if s.frozen_readout and fraction == min(s.label_fractions):

@@ -61,7 +61,8 @@ def benchmark_markdown(rows: Rows, s: BenchmarkSettings, eval_desc: Mapping[str,
         lines += _table3_lines(rows, s, eval_desc, zero_shot)
     if any(r["status"].startswith("failed") for r in rows):
         lines += ["## Failed cells", ""]
-        lines += [f"- {r['head']} / {r['method']} / {_fraction_key(r['label_fraction'])} / seed {r['seed']}: "
+        lines += [f"- {r['head']} / {r['method']} / {r.get('protocol') or 'finetune'} / "
+                  f"{_fraction_key(r['label_fraction'])} / seed {r['seed']}: "
                   f"{r['status']}" for r in rows if r["status"].startswith("failed")]
         lines.append("")
     return "\n".join(lines).rstrip() + "\n"
@@ -98,7 +99,8 @@ def _header_lines(s: BenchmarkSettings, eval_desc: Mapping[str, str]) -> list[st
         + (f" ({s.finetune_lr_schedule} decay)" if s.finetune_lr_schedule not in (None, "constant") else "")
         + f", batch {s.finetune_batch_size}, " + _finetune_length(s)
         + (f", decoder width {s.decoder_width:g}" if s.decoder_width is not None else "")
-        + (f"; at the largest budget only {', '.join(s.largest_budget_methods)}" if s.largest_budget_methods else "")
+        + (f"; on the whole pool only {', '.join(s.whole_pool_methods)}" if s.whole_pool_methods and 1.0 in
+           table2_fractions(s) else "")
         + ("; the frozen readout trains the head alone, at the smallest budget" if s.frozen_readout else "") + ".",
         "Protocol: " + ("the paper's (RGB query in [0, 1], lr x0.1 every 30 epochs, DenseDepth loss without its "
                         "gradient term, predictions clipped at 0.1 m), for every method alike."
@@ -191,7 +193,7 @@ def _table2_lines(rows: Rows, s: BenchmarkSettings) -> list[str]:
     lines += ["", "Paired differences in d1 (same fine-tuning seed, labels and steps), mean and 95 % t interval "
               "over seeds:", "", "| comparison " + header, "|---|" + "---|" * len(fractions), *diffs["lines"], "",
               _scored_line(clip_min=s.clip_min), ""]
-    lines += _calibration_lines(t2 + [r for r in rows if r["table"] == 2 and r["method"] == "prior"])
+    lines += _calibration_lines(t2)  # the prior's rows (no protocol) are in t2
     lines += [f"Verdict at the smallest budget: {diffs['verdict']}", "", diffs["claim"]["text"], ""]
     lines += _efficiency_lines(intervals, len(fractions))
     if s.on_nyu:
@@ -206,10 +208,11 @@ def _calibration_lines(rows: Rows) -> list[str]:
     """Whether this run's instrument could see: random init and the prior only (:mod:`.calibration`)."""
     from grmc_plugin.experiments.calibration import calibration_check
 
-    ok = [dict(method=r["method"], labels=r["num_labeled"], seed=r["seed"], d1=r["d1"]) for r in rows
-          if r["status"] == "ok" and r.get("d1") is not None]
+    good = [r for r in rows if r["status"] == "ok" and r.get("d1") is not None]
+    ok = [dict(method=r["method"], labels=r["num_labeled"], seed=r["seed"], d1=r["d1"]) for r in good]
+    pool = [o for o, r in zip(ok, good) if r["label_fraction"] == 1.0]  # the whole pool: its own criterion (b)
     try:
-        check = calibration_check(ok)
+        check = calibration_check(ok, pool)
     except ValueError:  # one budget, or no random init: nothing to calibrate on
         return []
     return ["Calibration of this run (random init and the prior only; the protocol itself was chosen on the "
@@ -286,8 +289,12 @@ def _table2_differences(t2: Rows, methods: Sequence[str], fractions: Sequence[fl
                 grmc_better |= (method, baseline) == ("grmc", "random") and d.favours_method
         lines.append(f"| {method} - {baseline} | " + " | ".join(cells) + " |")
     verdict = "; ".join(verdicts) if verdicts else "no paired results"
-    claim = claim_check(smallest.get(("grmc", "random")), smallest.get(("grmc", "moco")),
-                        f"{_pct(min(fractions))} of the labels" if fractions else "the smallest budget", efficiency)
+    budget = f"{_pct(min(fractions))} of the labels" if fractions else "the smallest budget"
+    claim = claim_check(smallest.get(("grmc", "random")), smallest.get(("grmc", "moco")), budget, efficiency)
+    if len(fractions) > 1 and efficiency is None and claim["reproduced"] is not None:
+        # a ladder without a factor (random or grmc missing at a budget) must not pass on the gap alone
+        claim = {"reproduced": None, "text": f"The paper's claim cannot be decided at {budget}: the label-efficiency "
+                 "factor needs random init at every budget and grmc at the smallest, on shared seeds."}
     return {"lines": lines, "verdict": verdict, "grmc_better": grmc_better, "claim": claim}
 
 
