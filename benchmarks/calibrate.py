@@ -48,6 +48,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--input-size", nargs=2, type=int, default=list(d.input_size), metavar=("H", "W"))
     p.add_argument("--train-images", type=int, default=d.train_images, help="the pool of labeled training scenes")
     p.add_argument("--val-scenes", type=int, default=d.test_images, help="validation scenes scored")
+    p.add_argument("--precision", choices=["32-true", "bf16-mixed", "16-mixed"], default=d.precision,
+                   help="Lightning precision of every run")
     p.add_argument("--no-pool", action="store_true", help="skip the whole-pool run (criterion b)")
     p.add_argument("--jobs", type=int, default=None, help="worker processes (default: one per core)")
     p.add_argument("--no-progress", action="store_true")
@@ -58,10 +60,11 @@ def _settings(args: argparse.Namespace, out: Path, labels: Sequence[int], seeds:
               threads: int | None = None) -> DemoSettings:
     jobs = 1 if threads else args.jobs
     return DemoSettings(out=str(out), curve_methods=("random",), smallest_only_methods=(), pretrain_methods=(),
+                        whole_pool_methods=None, whole_pool_seeds=None,
                         labels=tuple(labels), seeds=tuple(seeds), pretrain_seeds=(0,), eval_split="validation",
                         finetune_epochs=args.epochs, finetune_steps=args.min_steps, finetune_lr=args.lr,
                         finetune_lr_schedule=args.lr_schedule, decoder_width=args.decoder_width,
-                        input_size=tuple(args.input_size),
+                        input_size=tuple(args.input_size), precision=args.precision,
                         train_images=args.train_images, test_images=args.val_scenes, jobs=jobs,
                         threads=threads, progress=not args.no_progress)
 

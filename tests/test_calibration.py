@@ -122,8 +122,8 @@ def test_finetune_epochs_sets_each_budgets_steps_and_never_fewer_than_finetune_s
     fixed = DemoSettings(finetune_epochs=None).resolved()
     assert fixed.finetune_steps_for(300) == fixed.finetune_steps == 150
     assert _finetune_config(fixed, "finetune", "random", 300, 0, Path("r"))["trainer"]["val_every_n_steps"] == 25
-    # the demo's defaults: 20 epochs, so its 10 % budget trains longer than its 1 %
-    assert [DemoSettings().resolved().finetune_steps_for(n) for n in DemoSettings().labels] == [150, 260]
+    # the demo's defaults: 20 epochs, so its whole-pool budget trains longer than its 1 %
+    assert [DemoSettings().resolved().finetune_steps_for(n) for n in DemoSettings().labels] == [150, 2500]
     with pytest.raises(ConfigError, match="finetune_epochs"):
         DemoSettings(finetune_epochs=0).resolved()
 

@@ -626,6 +626,45 @@ def test_demo_settings_are_validated():
         DemoSettings(eval_split="train").resolved()
     with pytest.raises(ConfigError, match="finetune_lr_schedule"):
         DemoSettings(finetune_lr_schedule="step").resolved()
+    with pytest.raises(ConfigError, match="precision must be one of"):
+        DemoSettings(precision="bf16-true").resolved()  # would train bfloat16 weights
+
+
+def test_demo_precision_reaches_every_run_config_only_when_set():
+    from grmc_plugin.cli import build_parser, demo_settings_from_args
+    from grmc_plugin.experiments.demo import _finetune_config, _pretrain_config
+
+    args = build_parser().parse_args(["demo", "--precision", "32-true"])
+    fp32 = demo_settings_from_args(args).resolved()  # cells of float32 runs keep their recorded configs
+    assert "precision" not in _finetune_config(fp32, "finetune", "random", 10, 0, Path("r"))["trainer"]
+    assert "precision" not in _pretrain_config(fp32, "grmc", 0, Path("r"), Path("f"))["trainer"]
+    bf16 = DemoSettings().resolved()  # the default
+    for protocol in ("finetune", "frozen"):
+        assert _finetune_config(bf16, protocol, "random", 10, 0, Path("r"))["trainer"]["precision"] == "bf16-mixed"
+    assert _pretrain_config(bf16, "grmc", 0, Path("r"), Path("f"))["trainer"]["precision"] == "bf16-mixed"
+
+
+def test_demo_runs_only_the_whole_pool_inits_and_seeds_at_a_whole_pool_budget():
+    from grmc_plugin.cli import build_parser, demo_settings_from_args
+    from grmc_plugin.experiments.demo import _demo_runs
+
+    s = DemoSettings(frozen_readout=True).resolved()  # labels 10 and 1000 of a 1000-scene pool
+    runs = _demo_runs(s)
+    assert [r for r in runs if r[2] == 1000] == [("finetune", "random", 1000, 0), ("finetune", "random", 1000, 1)]
+    for protocol in ("finetune", "frozen"):
+        assert {(m, seed) for p, m, n, seed in runs if p == protocol and n == 10} == {
+            (m, seed) for m in ("random", "grmc", "moco") for seed in (0, 1, 2)}
+    assert (s.largest_budget_of("random"), s.largest_budget_of("grmc")) == (1000, 10)
+    # a pool larger than the largest budget: every init and seed runs everywhere
+    assert len(_demo_runs(DemoSettings(train_images=2000).resolved())) == 18
+    args = build_parser().parse_args(["demo", "--whole-pool-methods", "all", "--whole-pool-seeds", "3"])
+    assert len(_demo_runs(demo_settings_from_args(args).resolved())) == 18
+    args = build_parser().parse_args(["demo", "--whole-pool-methods", "grmc", "random"])
+    assert {m for _, m, n, _ in _demo_runs(demo_settings_from_args(args).resolved()) if n == 1000} == {"random", "grmc"}
+    with pytest.raises(ConfigError, match="whole_pool_methods"):
+        DemoSettings(whole_pool_methods=("nope",)).resolved()
+    with pytest.raises(ConfigError, match="whole_pool_seeds"):
+        DemoSettings(whole_pool_seeds=0).resolved()
 
 
 def test_demo_fine_tuning_lr_schedule_reaches_the_cell_config_only_when_set():

@@ -175,6 +175,14 @@ def _demo_arguments(p: argparse.ArgumentParser) -> None:
                    help="train each budget this many epochs of its labels, at least --finetune-steps steps "
                         "(default: --finetune-steps for every budget)")
     p.add_argument("--labels", nargs="+", type=int, default=list(d.labels), help="label budgets (counts)")
+    p.add_argument("--precision", choices=["32-true", "bf16-mixed", "16-mixed"], default=d.precision,
+                   help="Lightning precision of every pretraining and fine-tuning run (scoring stays float32; "
+                        "32-true is faster on a CPU without bfloat16 instructions)")
+    p.add_argument("--whole-pool-methods", nargs="+", default=None, metavar="METHOD",
+                   help="at a budget of the whole pool (--labels N with N = --train-images) fine-tune only these "
+                        f"inits (default: {' '.join(d.whole_pool_methods or ())}; 'all': every one)")
+    p.add_argument("--whole-pool-seeds", type=int, default=d.whole_pool_seeds,
+                   help="at that budget fine-tune only the first N --seeds")
     p.add_argument("--train-images", type=int, default=d.train_images,
                    help="the pool of labeled training scenes the budgets are drawn from")
     p.add_argument("--methods", nargs="+", default=None, metavar="METHOD",
@@ -202,13 +210,15 @@ def demo_settings_from_args(args: argparse.Namespace) -> DemoSettings:
         known = [m for m in chosen if m in list_methods()]
         methods = dict(curve_methods=chosen, smallest_only_methods=(),
                        pretrain_methods=tuple(m for m in known if get_method(m).requires_training))
-    return DemoSettings(**methods, finetune_epochs=args.finetune_epochs, train_images=args.train_images,
+    if args.whole_pool_methods:
+        methods["whole_pool_methods"] = None if args.whole_pool_methods == ["all"] else tuple(args.whole_pool_methods)
+    return DemoSettings(**methods, whole_pool_seeds=args.whole_pool_seeds, finetune_epochs=args.finetune_epochs, train_images=args.train_images,
                         out=args.out, seeds=tuple(args.seeds), pretrain_seeds=tuple(args.pretrain_seeds),
                         frozen_readout=args.frozen_readout, arch=args.arch, input_size=tuple(args.input_size),
                         pretrain_steps=args.pretrain_steps, pretrain_lr=args.pretrain_lr,
                         finetune_steps=args.finetune_steps, finetune_lr=args.finetune_lr,
                         finetune_lr_schedule=args.finetune_lr_schedule, encoder_lr_scale=args.encoder_lr_scale,
-                        labels=tuple(args.labels), eval_split="validation" if args.validation else "test",
+                        labels=tuple(args.labels), precision=args.precision, eval_split="validation" if args.validation else "test",
                         num_workers=args.num_workers, device=args.device, tiny=args.tiny, jobs=args.jobs,
                         threads=args.threads, progress=not args.no_progress)
 

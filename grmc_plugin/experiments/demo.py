@@ -58,13 +58,9 @@ def _demo_runs(s: DemoSettings) -> list[tuple[str, str, int, int]]:
     """``(protocol, method, labels, seed)`` of every fine-tuning run of the demo."""
     runs = []
     for protocol in s.protocols:
-        for labels in s.labels:
-            for method in dict.fromkeys((*s.curve_methods, *s.smallest_only_methods)):
-                if method not in s.curve_methods and labels != s.labels[0]:
-                    continue
-                if protocol == "frozen" and labels != s.labels[0]:
-                    continue
-                runs.extend((protocol, method, labels, seed) for seed in s.seeds)
+        for labels in s.labels if protocol == "finetune" else s.labels[:1]:  # the frozen readout: the smallest
+            methods, seeds = s.runs_at(labels)
+            runs.extend((protocol, method, labels, seed) for method in methods for seed in seeds)
     return runs
 
 
@@ -166,10 +162,15 @@ def _pretrain_config(s: DemoSettings, method: str, seed: int, run_dir: Path, fol
         "data": {"path": str(folder), "num_workers": s.num_workers},
         "trainer": {"run_dir": str(run_dir), "max_steps": steps, "max_epochs": 10**6, "seed": seed,
                     "device": s.device, "progress_bar": False, "checkpoint_every_n_steps": every,
-                    "log_every_n_steps": max(1, min(5, steps // 10))},
+                    "log_every_n_steps": max(1, min(5, steps // 10)), **_precision(s)},
         "probe": {"data": "synthetic", "every_n_steps": s.probe_every,
                   **({"num_train": 4, "num_val": 2} if s.tiny else {})},
     }
+
+
+def _precision(s: DemoSettings) -> dict[str, str]:
+    """The trainer's precision, only when not the default: the cells of earlier runs keep their configs."""
+    return {"precision": s.precision} if s.precision != "32-true" else {}
 
 
 def _pretrain_dir(s: DemoSettings, method: str, seed: int) -> Path:
@@ -214,7 +215,7 @@ def _finetune_config(s: DemoSettings, protocol: str, encoder: str, labels: int, 
                  "val_data": "synthetic", "val_images": s.val_images},
         "trainer": {"run_dir": str(run_dir), "max_steps": steps, "max_epochs": 10**6, "seed": seed,
                     "device": s.device, "progress_bar": False, "checkpoint_every_n_steps": every,
-                    "log_every_n_steps": log_every, "val_every_n_steps": val_every},
+                    "log_every_n_steps": log_every, "val_every_n_steps": val_every, **_precision(s)},
     }
 
 
@@ -233,7 +234,8 @@ def _finetune_run(s: DemoSettings, cells: _Cells, run: tuple[str, str, int, int]
     encoder = get_method(method).depth_encoder() if key is None else encoders[key]
     cfg = _finetune_config(s, protocol, encoder, labels, seed, run_dir)
     # the report's figures use the first seed at the figure budget
-    keep = s.keep_checkpoints == "all" or (seed == s.seeds[0] and labels == s.figure_budget)
+    keep = s.keep_checkpoints == "all" or (seed == s.seeds[0] and protocol == "finetune"
+                                          and labels == s.largest_budget_of(method))
     state = _finetune_cell(cells, run_dir, cfg, {"eval": evaluate_fn}, keep_checkpoint=keep, train_sets=train_sets)
     metrics = state["evals"]["eval"]
     return dict(protocol=protocol, method=method, labels=labels, fraction=labels / s.train_images, seed=seed,
@@ -400,7 +402,7 @@ def demo_verdict(results: Sequence[Mapping[str, Any]], s: DemoSettings) -> dict[
     else:
         text = (f"Paired over {len(s.seeds)} fine-tuning seeds (pretraining seeds {', '.join(map(str, s.pretrain_seeds))})"
                 f", d1 at the smallest budget, mean difference with its 95 % t interval:\n\n" + "\n".join(lines))
-        calibration = _demo_calibration(results)
+        calibration = _demo_calibration(results, s)
         if calibration is not None:
             text += f"\n\n{calibration['text']}"
         intervals = _demo_efficiency(results, s)
@@ -423,10 +425,14 @@ def _labels_unit(n: float) -> str:
     return f"{n:.0f} labels"
 
 
-def _demo_calibration(results: Sequence[Mapping[str, Any]]) -> dict[str, Any] | None:
-    """Whether the run's instrument could see (random and the prior only), where it has two or more budgets."""
+def _demo_calibration(results: Sequence[Mapping[str, Any]], s: DemoSettings) -> dict[str, Any] | None:
+    """Whether the run's instrument could see (random and the prior only), where it has two or more budgets.
+
+    A largest budget of the whole pool is also criterion (b)'s run.
+    """
+    pool = [r for r in results if r["labels"] == s.train_images]
     try:
-        return calibration_check(results).to_dict()
+        return calibration_check(results, pool).to_dict()
     except ValueError:  # one budget, or no random init: nothing to calibrate on
         return None
 

@@ -45,25 +45,28 @@ def _demo_figures(s: DemoSettings, report: Path, encoders: Mapping[tuple[str, in
     figures["Fig. 3: image, Sobel magnitude, Canny mask and gradient field (the GRMC key)"] = plot_gradient_field(
         scene, report / "fig3_gradient_field.png")
 
-    seed0, budget, pseed0 = s.seeds[0], s.figure_budget, s.pretrain_seed_for(s.seeds[0])
-    ckpts = {m: out / "finetune" / m / f"labels{budget}" / f"seed{seed0}" / "checkpoints" / "last.ckpt"
-             for m in s.methods}
+    # each init at the largest budget it was fine-tuned at, where it learned most from the labels
+    seed0, pseed0 = s.seeds[0], s.pretrain_seed_for(s.seeds[0])
+    budgets = {m: s.largest_budget_of(m) for m in s.methods}
+    ckpts = {m: out / "finetune" / m / f"labels{n}" / f"seed{seed0}" / "checkpoints" / "last.ckpt"
+             for m, n in budgets.items()}
     models = {m: load_depth_model(p) for m, p in ckpts.items() if p.is_file()}
 
     kernels: dict[str, Any] = {}
     for method in s.pretrain_methods:
         kernels[f"{method}: after pretraining"] = create_encoder(encoders[method, pseed0])
         if method in models:
-            kernels[f"{method}: after fine-tuning ({budget} labels)"] = models[method].net
+            kernels[f"{method}: after fine-tuning ({budgets[method]} labels)"] = models[method].net
     if "random" in models:
-        kernels[f"random: after fine-tuning ({budget} labels)"] = models["random"].net
+        kernels[f"random: after fine-tuning ({budgets['random']} labels)"] = models["random"].net
     figures["Fig. 5: first-layer kernels after pretraining and after fine-tuning"] = plot_first_layer_kernels(
         kernels, report / "fig5_kernels.png")
 
     picks = list(range(min(4, len(eval_set))))
     samples = [eval_set[i] for i in picks]
-    preds = {m: [predict_depth(model, smp["rgb"]) for smp in samples] for m, model in models.items()}
-    figures[f"Fig. 4: RGB, ground truth and predictions ({budget} labels, seed {seed0})"] = plot_predictions(
+    preds = {f"{m} ({budgets[m]} labels)": [predict_depth(model, smp["rgb"]) for smp in samples]
+             for m, model in models.items()}
+    figures[f"Fig. 4: RGB, ground truth and predictions (each init at its largest budget, seed {seed0})"] = plot_predictions(
         [smp["rgb"] for smp in samples], [np.where(smp["mask"], smp["depth"], 0.0) for smp in samples], preds,
         report / "fig4_predictions.png", names=[smp["name"].rsplit("/", 1)[-1] for smp in samples])
     figures.update(_demo_curves(s, report, pretrain_dirs, results, out))

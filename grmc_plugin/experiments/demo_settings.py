@@ -29,6 +29,8 @@ _POSITIVE_INTS = ("unlabeled_images", "pretrain_steps", "pretrain_batch_size", "
                   "probe_every", "train_images", "finetune_steps", "finetune_batch_size", "val_every", "val_images",
                   "test_images")
 _MAX_SEED = 2**32 - 1
+#: what every run may train in (the half-precision ones keep float32 weights; "-true" ones would not)
+_PRECISIONS = ("32-true", "bf16-mixed", "16-mixed")
 
 
 def _same(value: Any, default: Any) -> bool:
@@ -59,6 +61,10 @@ def _check_methods(s: "DemoSettings") -> None:
     bad = [m for m in (*s.methods, *s.pretrain_methods) if m not in known]
     if bad or not s.methods:
         raise ConfigError(f"methods must be registered methods, got {bad or []}; registered: {', '.join(known)}")
+    if isinstance(s.whole_pool_methods, (str, bytes)) or (s.whole_pool_methods is not None and any(
+            m not in known for m in s.whole_pool_methods)):
+        raise ConfigError(f"whole_pool_methods must be a list of registered methods or null, got "
+                          f"{s.whole_pool_methods!r}; registered: {', '.join(known)}")
     # the demo pretrains with one set of MoCo settings (queue, key momentum, shuffle-BN groups)
     bad = [m for m in s.pretrain_methods if not get_method(m).uses_queue]
     if bad:
@@ -126,11 +132,18 @@ class DemoSettings:
     pretrain_methods: Sequence[str] = ("grmc", "moco")
     probe_every: int = 50
     train_images: int = 1000
-    # 1 % of the training scenes (the paper's smallest budget; random init sits at the prior there)
-    # and 10 %, where random init beats the prior on the validation scenes (benchmarks/calibrate.py)
-    labels: Sequence[int] = (10, 100)
+    # The calibrated ladder's two ends (benchmarks/calibrate.py): 1 % of the pool, the paper's smallest
+    # budget, where random init sits at the prior, and the whole pool, where it climbs well above it.
+    # 10 % is not enough: random init beats the prior by only ~0.03 there on the test scenes.
+    labels: Sequence[int] = (10, 1000)
     curve_methods: Sequence[str] = ("random", "grmc", "moco")  # fine-tuned at every budget
     smallest_only_methods: Sequence[str] = ()  # fine-tuned at the smallest budget only
+    # At a budget of the whole pool (labels == train_images) only these inits (None: every one) and the
+    # first ``whole_pool_seeds`` seeds (None: all) are fine-tuned. That budget is the top of random's
+    # curve, which the calibration and the label-efficiency factor read; each of its cells trains 20
+    # epochs of 1000 labels (2500 steps), so more of them would not fit the demo's 15 minutes.
+    whole_pool_methods: Sequence[str] | None = ("random",)
+    whole_pool_seeds: int | None = 2
     # chosen on the validation scenes: at Adam 1e-3 (constant) the mean validation d1
     # of every init with 10 labels levels off by steps 100-125 and only wobbles
     # after (two 200-step runs: random 0.432 / 0.447 / 0.440 at steps 124 / 149 /
@@ -155,6 +168,11 @@ class DemoSettings:
     # one kernel per Adam step instead of torch's per-tensor loop on the CPU: the
     # same update, ~20 % of a one-thread fine-tuning step saved (DepthModel.fused_adam)
     fused_adam: bool = True
+    # Lightning's precision of every pretraining and fine-tuning run; scoring always runs in float32.
+    # bfloat16 convolutions with float32 weights: ~1.5x faster per step on a CPU with AVX512-BF16 or
+    # AMX and on GPUs since Ampere, and random init learned alike on the whole pool (validation scenes,
+    # seed 0: d1 0.635 against 0.639 in float32). On an older CPU, 32-true is the faster choice.
+    precision: str = "bf16-mixed"
     frozen_readout: bool = False
     seeds: Sequence[int] = (0, 1, 2)  # three keep every init at both budgets near the 15-minute target
     test_images: int = 100
@@ -184,6 +202,8 @@ class DemoSettings:
             values.update({k: v for k, v in _TINY.items() if _same(values[k], getattr(defaults, k))})
         for key in ("input_size", "labels", "seeds", "pretrain_seeds"):
             values[key] = _int_tuple(key, values[key])
+        if values["whole_pool_methods"] is not None:
+            values["whole_pool_methods"] = tuple(values["whole_pool_methods"])
         values["labels"] = tuple(sorted(values["labels"]))
         out = DemoSettings(**values)
         out.validate()
@@ -215,6 +235,8 @@ class DemoSettings:
         _check_methods(self)
         if self.finetune_epochs is not None:
             _check_int("finetune_epochs", self.finetune_epochs, 1)
+        if self.whole_pool_seeds is not None:
+            _check_int("whole_pool_seeds", self.whole_pool_seeds, 1)
         for name in ("jobs", "threads"):
             value = getattr(self, name)
             if value is not None:
@@ -223,6 +245,8 @@ class DemoSettings:
             raise ConfigError(f"fused_adam must be true or false, got {self.fused_adam!r}")
         if self.finetune_lr_schedule not in ("constant", "cosine"):
             raise ConfigError(f"finetune_lr_schedule must be 'constant' or 'cosine', got {self.finetune_lr_schedule!r}")
+        if self.precision not in _PRECISIONS:
+            raise ConfigError(f"precision must be one of {', '.join(_PRECISIONS)}, got {self.precision!r}")
         if self.keep_checkpoints not in ("all", "figures"):
             raise ConfigError(f"keep_checkpoints must be 'all' or 'figures', got {self.keep_checkpoints!r}")
         if self.queue_size % self.pretrain_batch_size:
@@ -247,9 +271,22 @@ class DemoSettings:
 
     @property
     def figure_budget(self) -> int:
-        """The budget whose first-seed networks Figs. 4-5 and the fine-tuning curves show: the largest,
-        where the networks have learned most from the labels."""
+        """The budget whose first-seed fine-tuning curves the report shows: the largest, where the networks
+        have learned most from the labels."""
         return self.labels[-1]
+
+    def runs_at(self, labels: int) -> tuple[tuple[str, ...], tuple[int, ...]]:
+        """The inits and the fine-tuning seeds fine-tuned with ``labels`` labels (see ``whole_pool_methods``)."""
+        methods, seeds = (self.methods if labels == self.labels[0] else tuple(self.curve_methods)), tuple(self.seeds)
+        if labels == self.train_images:
+            if self.whole_pool_methods is not None:
+                methods = tuple(m for m in methods if m in self.whole_pool_methods)
+            seeds = seeds[:self.whole_pool_seeds]  # None: every seed
+        return methods, seeds
+
+    def largest_budget_of(self, method: str) -> int:
+        """The largest budget ``method`` is fine-tuned at: Figs. 4-5 show its first seed's network there."""
+        return max(n for n in self.labels if method in self.runs_at(n)[0])
 
     def finetune_steps_for(self, labels: int) -> int:
         """Optimizer steps of a fine-tuning run with ``labels`` labeled scenes (see ``finetune_epochs``)."""
