@@ -120,6 +120,10 @@ class GradientFieldPairTransform:
         key_field: ``"loader"`` computes the key here with OpenCV; ``"none"``
             returns the uint8 crop as key so the model can build the field on
             its own device (``GradMoCo(key_field="device")``).
+        key_channels: 3 repeats the one-channel field for an RGB encoder; 1
+            ships it as it is, a third of the bytes through the loader's
+            shared memory and the host-to-device copy (GradMoCo's loader does,
+            and repeats it on the device in ``prepare_key``).
     """
 
     def __init__(
@@ -134,6 +138,7 @@ class GradientFieldPairTransform:
         key_standardize: bool = False,
         color_jitter: Sequence[float] | None = None,
         key_field: str = "loader",
+        key_channels: int = 3,
     ) -> None:
         self.input_size = _size2(input_size)
         lo, hi = float(scale[0]), float(scale[1])
@@ -143,6 +148,9 @@ class GradientFieldPairTransform:
             raise ValueError(f"hflip_prob must be in [0, 1], got {hflip_prob}")
         if key_field not in ("loader", "none"):
             raise ValueError(f"key_field must be 'loader' or 'none', got {key_field!r}")
+        if key_channels not in (1, 3) or isinstance(key_channels, bool):
+            raise ValueError(f"key_channels must be 1 or 3, got {key_channels!r}")
+        self.key_channels = int(key_channels)
         self.scale = (lo, hi)
         self.hflip_prob = float(hflip_prob)
         self.low, self.high = low, high
@@ -175,7 +183,8 @@ class GradientFieldPairTransform:
         field = torch.from_numpy(gradient_field(crop, self.low, self.high))
         if self.key_standardize:
             field = (field - KEY_MEAN) / KEY_STD
-        return field.unsqueeze(0).expand(3, -1, -1).contiguous()
+        field = field.unsqueeze(0)
+        return field if self.key_channels == 1 else field.expand(3, -1, -1).contiguous()
 
     def __call__(self, image: Any) -> tuple[torch.Tensor, torch.Tensor]:
         crop = self.crop(image)

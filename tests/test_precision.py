@@ -86,6 +86,8 @@ def test_device_key_field_equals_the_loader_field_of_the_same_crop(photos, key_s
     crop_chw = torch.from_numpy(crop).permute(2, 0, 1).unsqueeze(0)
     on_device = device_model.prepare_key(crop_chw)
     from_loader = loader_model.pair_transform.key_from_crop(crop).unsqueeze(0)
+    assert from_loader.shape == (1, 1, 32, 32)  # the loader ships one channel ...
+    from_loader = loader_model.prepare_key(from_loader)  # ... and the step repeats it for the encoder
     assert on_device.shape == from_loader.shape == (1, 3, 32, 32) and on_device.dtype == torch.float32
     assert torch.equal(on_device, from_loader)  # bit for bit
     assert float(from_loader.abs().sum()) > 0  # a photograph crop has edges
@@ -99,7 +101,8 @@ def test_device_key_field_equals_the_loader_field_of_the_same_crop(photos, key_s
     q_device, k_device = device_model.collate_fn()(images[:4])
     assert k_device.dtype == torch.uint8 and k_device.shape == (4, 3, 32, 32)
     assert torch.equal(q_device, q_loader)
-    assert torch.equal(device_model.prepare_key(k_device), k_loader)
+    assert k_loader.shape == (4, 1, 32, 32)
+    assert torch.equal(device_model.prepare_key(k_device), loader_model.prepare_key(k_loader))
 
 
 def test_device_key_field_one_step_feeds_the_field_to_the_key_encoder(photos):
@@ -120,7 +123,7 @@ def test_device_key_field_one_step_feeds_the_field_to_the_key_encoder(photos):
     crops = batches[0][1]
     assert crops.dtype == torch.uint8
     reference = tiny_model().pair_transform
-    expected = torch.stack([reference.key_from_crop(c.permute(1, 2, 0).numpy()) for c in crops])
+    expected = torch.stack([reference.key_from_crop(c.permute(1, 2, 0).numpy()) for c in crops]).expand(-1, 3, -1, -1)
     assert torch.equal(recorder.inputs[0], expected)
 
 

@@ -42,6 +42,31 @@ def test_flip_probability_one_mirrors_the_crop():
     assert query[:, :, :10].mean() < query[:, :, 30:].mean()
 
 
+def test_one_channel_key_is_the_three_channel_key_without_the_copies(photos):
+    torch.manual_seed(0)
+    q3, k3 = GradientFieldPairTransform(input_size=(32, 48))(photos[0])
+    torch.manual_seed(0)
+    q1, k1 = GradientFieldPairTransform(input_size=(32, 48), key_channels=1)(photos[0])
+    assert torch.equal(q1, q3) and k1.shape == (1, 32, 48) and torch.equal(k1.expand(3, -1, -1), k3)
+    assert k1.untyped_storage().nbytes() * 3 == k3.untyped_storage().nbytes()
+    with pytest.raises(ValueError, match="key_channels"):
+        GradientFieldPairTransform(key_channels=2)
+
+
+def test_grmc_loader_ships_one_channel_and_the_step_feeds_the_encoder_three(photos):
+    from grmc_plugin import GradMoCo
+
+    model = GradMoCo(arch="resnet18", input_size=(32, 32), batch_size=4, queue_size=8)
+    query, key = model.collate_fn()([photos[i] for i in range(4)])
+    assert query.shape == (4, 3, 32, 32) and key.shape == (4, 1, 32, 32)
+    seen = []
+    model.backbone_momentum.register_forward_pre_hook(lambda m, args: seen.append(args[0].shape))
+    assert torch.isfinite(model.training_step((query, key), 0))
+    assert seen and all(shape[1] == 3 for shape in seen)
+    three = key.expand(-1, 3, -1, -1).contiguous()  # a 3-channel batch built elsewhere is used as it is
+    assert torch.equal(model.prepare_key(three), three) and torch.equal(model.prepare_key(key), three)
+
+
 def test_key_standardize_and_device_mode(photos):
     torch.manual_seed(0)
     q1, k1 = GradientFieldPairTransform(input_size=(32, 32))(photos[0])

@@ -75,6 +75,7 @@ class GradMoCo(MoCoBase):
             key_standardize=key_standardize,
             color_jitter=color_jitter,
             key_field="none" if key_field == "device" else "loader",
+            key_channels=1,  # repeated to the encoder's 3 channels on the device (prepare_key)
             mean=self.input_mean,
             std=self.input_std,
         )
@@ -84,7 +85,8 @@ class GradMoCo(MoCoBase):
 
     def prepare_key(self, key: torch.Tensor) -> torch.Tensor:
         if self.hparams.key_field != "device":
-            return key
+            # the loader ships the one-channel field; a 3-channel key (a batch built elsewhere) is used as is
+            return key.expand(-1, 3, -1, -1) if key.ndim == 4 and key.shape[1] == 1 else key
         from grmc_plugin.gradient_field import gradient_field_torch
 
         field = gradient_field_torch(key, self.hparams.low, self.hparams.high)
