@@ -56,7 +56,7 @@ def test_each_criterion_fails_on_its_own(curve, spread, pool_gain, fails):
     pool = _rows("random", {1000: 0.47 + pool_gain}, seeds=1) + _rows("prior", {1000: 0.47}, 0.0, 1, "prior")
     check = calibration_check(rows, pool)
     assert [k for k, c in check.criteria.items() if c.passed is False] == [fails]
-    assert not check.calibrated and f"criteria {fails} fail" in check.summary()
+    assert not check.calibrated and f"criterion {fails} fails" in check.summary()
 
 
 def test_calibration_reads_random_and_the_prior_only():
@@ -122,8 +122,8 @@ def test_finetune_epochs_sets_each_budgets_steps_and_never_fewer_than_finetune_s
     fixed = DemoSettings(finetune_epochs=None).resolved()
     assert fixed.finetune_steps_for(300) == fixed.finetune_steps == 150
     assert _finetune_config(fixed, "finetune", "random", 300, 0, Path("r"))["trainer"]["val_every_n_steps"] == 25
-    # the demo's defaults: 20 epochs, so its whole-pool budget trains longer than its 1 %
-    assert [DemoSettings().resolved().finetune_steps_for(n) for n in DemoSettings().labels] == [150, 2500]
+    # the demo's defaults: 16 epochs, so its whole-pool budget trains longer than its 1 %
+    assert [DemoSettings().resolved().finetune_steps_for(n) for n in DemoSettings().labels] == [150, 2000]
     with pytest.raises(ConfigError, match="finetune_epochs"):
         DemoSettings(finetune_epochs=0).resolved()
 

@@ -83,7 +83,8 @@ class Calibration:
         lo, hi = self.budgets[0], self.budgets[-1]
         failed = [k for k, c in self.criteria.items() if c.passed is False]
         verdict = ("the instrument can see (criteria a-d hold where measured)" if not failed
-                   else f"the instrument is not calibrated (criteria {', '.join(failed)} fail)")
+                   else f"the instrument is not calibrated (criteri{'on' if len(failed) == 1 else 'a'} "
+                        f"{', '.join(failed)} fail{'s' if len(failed) == 1 else ''})")
         return (f"Instrument: random init's d1 goes {self.random[lo][0]:.3f} -> {self.random[hi][0]:.3f} from {lo} "
                 f"to {hi} labels ({self.rise:+.3f}); random - prior at {hi} labels {self.gain_at_largest:+.3f}: "
                 f"{verdict}.")

@@ -128,7 +128,10 @@ class DemoSettings:
     # grmc's loss falls after the queue fills. Its probe moves within the demo's
     # 125 steps only by about its noise, and clearly with 900 (benchmarks/README.md).
     proj_batch_norm: bool = True
-    pretrain_seeds: Sequence[int] = (0, 1)
+    # One pretraining run per method: every fine-tuning seed starts from it, so the seeds' spread is the
+    # fine-tuning's alone (``--pretrain-seeds 0 1`` adds the pretraining's, about two minutes more on
+    # 2 cores; grmc benchmark --profile cpu has two). A second seed did not fit beside the whole pool.
+    pretrain_seeds: Sequence[int] = (0,)
     pretrain_methods: Sequence[str] = ("grmc", "moco")
     probe_every: int = 50
     train_images: int = 1000
@@ -140,8 +143,8 @@ class DemoSettings:
     smallest_only_methods: Sequence[str] = ()  # fine-tuned at the smallest budget only
     # At a budget of the whole pool (labels == train_images) only these inits (None: every one) and the
     # first ``whole_pool_seeds`` seeds (None: all) are fine-tuned. That budget is the top of random's
-    # curve, which the calibration and the label-efficiency factor read; each of its cells trains 20
-    # epochs of 1000 labels (2500 steps), so more of them would not fit the demo's 15 minutes.
+    # curve, which the calibration and the label-efficiency factor read; each of its cells trains 16
+    # epochs of 1000 labels (2000 steps), so more of them would not fit the demo's 15 minutes.
     whole_pool_methods: Sequence[str] | None = ("random",)
     whole_pool_seeds: int | None = 2
     # chosen on the validation scenes: at Adam 1e-3 (constant) the mean validation d1
@@ -153,7 +156,11 @@ class DemoSettings:
     # None: every budget trains ``finetune_steps``. An integer: each budget trains that many epochs of
     # its labeled set, as the paper does (20 for DenseDepth), and never fewer than ``finetune_steps``
     # steps, so a larger budget is not scored after fewer updates per label than a smaller one.
-    finetune_epochs: int | None = 20
+    # 16 rather than the paper's and --profile cpu's 20: the whole pool then trains 2000 steps instead of
+    # 2500, which is what fits the demo's 15 minutes; on the validation scenes random init reached
+    # 0.607 / 0.643 there (seeds 0 / 1), against 0.639 / 0.642 after 20 epochs and a prior of 0.431.
+    # The 1 % budget trains its 150 steps either way.
+    finetune_epochs: int | None = 16
     finetune_batch_size: int = 8
     finetune_lr: float = 1e-3
     # decayed to ~0 at the last step, so a run is scored where it settled, not wherever its last

@@ -117,6 +117,7 @@ class EfficiencyInterval:
     high: float
     level: float
     resamples: int
+    seeds: tuple[int, ...] = ()  # the seeds resampled: those the method shares with every baseline budget
 
     @property
     def measurable(self) -> bool:
@@ -139,7 +140,8 @@ class EfficiencyInterval:
         def bound(v: float) -> str:
             return f"> {e.max_factor:g}x" if math.isinf(v) else f"{v:.1f}x"
 
-        return f"{e.text} [{bound(self.low)}, {bound(self.high)}] ({100 * self.level:g} % bootstrap over seeds)"
+        over = f"seeds {', '.join(map(str, self.seeds))}" if self.seeds else "seeds"
+        return f"{e.text} [{bound(self.low)}, {bound(self.high)}] ({100 * self.level:g} % bootstrap over {over})"
 
 
 def efficiency_interval(baseline: Mapping[float, Mapping[int, float]], method: Mapping[int, float], at: float, *,
@@ -173,7 +175,7 @@ def efficiency_interval(baseline: Mapping[float, Mapping[int, float]], method: M
         draws.append(math.inf if e.factor is None else max(1.0, e.factor))
     tail = 100 * (1 - level) / 2
     low, high = (float(np.percentile(draws, q, method="lower" if q < 50 else "higher")) for q in (tail, 100 - tail))
-    return EfficiencyInterval(estimate, low, high, float(level), int(resamples))
+    return EfficiencyInterval(estimate, low, high, float(level), int(resamples), tuple(seeds))
 
 
 def _pct(fraction: float | None) -> str:
