@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import math
 import os
 import time
 import warnings
@@ -61,6 +62,17 @@ def _steps_multiple(steps: int, every: int) -> tuple[int, int]:
     """
     steps = max(1, int(steps))
     return steps, max(1, min(int(every), steps))
+
+
+def epoch_steps(epochs: int, num_labeled: int, batch_size: int, min_steps: int = 1) -> int:
+    """Optimizer steps of ``epochs`` epochs of ``num_labeled`` labels at ``batch_size``, and never fewer than
+    ``min_steps`` (a larger budget is not scored after fewer updates per label than a smaller one).
+
+        >>> epoch_steps(20, 100, 8, min_steps=150), epoch_steps(20, 10, 8, min_steps=150)
+        (260, 150)
+    """
+    per_epoch = math.ceil(int(num_labeled) / min(int(batch_size), int(num_labeled)))
+    return max(int(min_steps), int(epochs) * per_epoch)
 
 
 def paired_pretrain_seed(seeds: Sequence[int], pretrain_seeds: Sequence[int], seed: int) -> int:

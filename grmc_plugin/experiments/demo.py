@@ -40,7 +40,7 @@ from grmc_plugin.experiments.claim import claim_check
 from grmc_plugin.experiments.demo_report import _demo_figures, _write_demo_index
 from grmc_plugin.experiments.demo_settings import DemoSettings
 from grmc_plugin.experiments.calibration import calibration_check
-from grmc_plugin.experiments.efficiency import EfficiencyInterval, efficiency_interval
+from grmc_plugin.experiments.efficiency import EfficiencyInterval, efficiency_per_budget
 from grmc_plugin.experiments.parallel import job_count, run_in_workers, torch_threads, worker_state
 from grmc_plugin.experiments.stats import PairedDifference, paired_difference
 from grmc_plugin.experiments.paper import VALIDATION_SPLIT
@@ -101,7 +101,7 @@ def run_demo(settings: DemoSettings | None = None) -> dict[str, Any]:
         cells.progress = progress
         cells.note("figures")
         with torch.no_grad(), _quiet_lightning():
-            figures = _demo_figures(s, report, encoders, pretrain_dirs, results, eval_set, out)
+            figures = _demo_figures(s, report, encoders, pretrain_dirs, [*results, *priors], eval_set, out)
         _advance(progress)
     finally:
         if progress is not None:
@@ -443,12 +443,4 @@ def _demo_efficiency(results: Sequence[Mapping[str, Any]], s: DemoSettings) -> d
         return {r["seed"]: r["d1"] for r in results if r["method"] == method and r["labels"] == labels
                 and r.get("protocol", "finetune") == "finetune" and r["d1"] is not None}
 
-    curve = {n: by_seed("random", n) for n in s.labels}
-    if len(s.labels) < 2 or not all(curve.values()):
-        return {}
-    out = {}
-    for n in s.labels[:-1]:
-        ours = by_seed("grmc", n)
-        if ours:
-            out[n] = efficiency_interval(curve, ours, n)
-    return out
+    return efficiency_per_budget(by_seed, s.labels)

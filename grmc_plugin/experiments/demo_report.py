@@ -80,8 +80,8 @@ def _demo_curves(s: DemoSettings, report: Path, pretrain_dirs: Mapping[tuple[str
 
     figures: dict[str, Path] = {}
     curves: dict[str, dict[float, list[float]]] = {}
-    for r in results:
-        if r.get("protocol", "finetune") == "finetune":
+    for r in results:  # and the image-blind prior, the floor every init must leave to use the image
+        if r.get("protocol", "finetune") in ("finetune", "prior"):
             curves.setdefault(r["method"], {}).setdefault(r["fraction"], []).append(r["d1"])
     figures["Label efficiency: d1 against the fraction of labelled training scenes"] = plot_label_efficiency(
         curves, report / "label_efficiency_d1.png", metric="d1")

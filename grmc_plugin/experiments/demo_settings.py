@@ -14,7 +14,7 @@ import numpy as np
 
 from grmc_plugin.checks import check_positive
 from grmc_plugin.errors import ConfigError
-from grmc_plugin.experiments.cells import paired_pretrain_seed
+from grmc_plugin.experiments.cells import epoch_steps, paired_pretrain_seed
 
 __all__ = ["DemoSettings"]
 
@@ -299,8 +299,7 @@ class DemoSettings:
         """Optimizer steps of a fine-tuning run with ``labels`` labeled scenes (see ``finetune_epochs``)."""
         if self.finetune_epochs is None:
             return self.finetune_steps
-        per_epoch = -(-labels // min(self.finetune_batch_size, labels))
-        return max(self.finetune_steps, self.finetune_epochs * per_epoch)
+        return epoch_steps(self.finetune_epochs, labels, self.finetune_batch_size, self.finetune_steps)
 
     def val_every_for(self, labels: int) -> int:
         """Validation interval of a run with ``labels`` labels: ``val_every``, or a sixth of a longer run."""

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -176,6 +176,32 @@ def efficiency_interval(baseline: Mapping[float, Mapping[int, float]], method: M
     tail = 100 * (1 - level) / 2
     low, high = (float(np.percentile(draws, q, method="lower" if q < 50 else "higher")) for q in (tail, 100 - tail))
     return EfficiencyInterval(estimate, low, high, float(level), int(resamples), tuple(seeds))
+
+
+def efficiency_per_budget(d1: Callable[[str, Any], Mapping[int, float]], budgets: Sequence[Any], *,
+                          method: str = "grmc", baseline: str = "random") -> dict[Any, EfficiencyInterval]:
+    """:func:`efficiency_interval` of ``method`` over ``baseline``'s curve at every budget below the largest.
+
+    ``d1(init, budget)`` returns ``{seed: d1}`` of that init's rows at that
+    budget (label counts or fractions). Empty when the curve has fewer than two
+    budgets or a budget without rows; a budget where ``method`` shares no seed
+    with every budget of the curve is left out.
+
+        >>> rows = {("random", 10): {0: 0.40, 1: 0.42}, ("random", 30): {0: 0.50, 1: 0.52},
+        ...         ("grmc", 10): {0: 0.45, 1: 0.47}}
+        >>> efficiency_per_budget(lambda m, n: rows.get((m, n), {}), [10, 30])[10].estimate.text
+        '1.7x'
+    """
+    curve = {b: dict(d1(baseline, b)) for b in budgets}
+    if len(budgets) < 2 or not all(curve.values()):
+        return {}
+    common = set.intersection(*(set(v) for v in curve.values()))
+    out = {}
+    for b in list(budgets)[:-1]:
+        ours = dict(d1(method, b))
+        if set(ours) & common:
+            out[b] = efficiency_interval(curve, ours, b)
+    return out
 
 
 def _pct(fraction: float | None) -> str:

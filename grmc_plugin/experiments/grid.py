@@ -10,13 +10,13 @@ run cells through these.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Mapping, NamedTuple
 
 from grmc_plugin.errors import GrmcError
 from grmc_plugin.experiments.cells import (
+    epoch_steps,
     CellSettingsError,
     _advance,
     _all_metrics,
@@ -108,8 +108,7 @@ def _finetune_config(s: BenchmarkSettings, encoder: str, arch: str, head: str, s
     if s.finetune_steps:
         total = s.finetune_steps
     else:  # epochs -> steps, so that the last step lands on a checkpoint (see _steps_multiple)
-        total = int(s.finetune_epochs) * math.ceil(num_labeled / min(int(s.finetune_batch_size), num_labeled))
-        total = max(total, int(s.finetune_min_steps or 1))
+        total = epoch_steps(s.finetune_epochs, num_labeled, s.finetune_batch_size, s.finetune_min_steps or 1)
     steps, every = _steps_multiple(total, s.checkpoint_every)
     trainer.update(max_steps=steps, max_epochs=10**6, checkpoint_every_n_steps=every,
                    log_every_n_steps=max(1, min(10, steps // 5)))

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 from grmc_plugin.experiments.cells import scoring_text
 from grmc_plugin.experiments.claim import claim_check
-from grmc_plugin.experiments.efficiency import EfficiencyInterval, _fmt, _fraction_key, _pct, efficiency_interval
+from grmc_plugin.experiments.efficiency import EfficiencyInterval, _fmt, _fraction_key, _pct, efficiency_per_budget
 from grmc_plugin.experiments.stats import PairedDifference, paired_difference
 from grmc_plugin.experiments.paper import (
     _HEAD_TITLES,
@@ -225,15 +225,7 @@ def _table2_intervals(t2: Rows, fractions: Sequence[float]) -> dict[float, Effic
         return {r["seed"]: r["d1"] for r in _group(t2, method=method, label_fraction=f)
                 if r["status"] == "ok" and r.get("d1") is not None}
 
-    curve = {f: by_seed("random", f) for f in fractions}
-    if len(fractions) < 2 or not all(curve.values()):
-        return {}
-    out = {}
-    for f in fractions[:-1]:
-        ours = by_seed("grmc", f)
-        if set(ours) & set.intersection(*(set(v) for v in curve.values())):
-            out[f] = efficiency_interval(curve, ours, f)
-    return out
+    return efficiency_per_budget(by_seed, fractions)
 
 
 def _efficiency_lines(intervals: Mapping[float, EfficiencyInterval], budgets: int) -> list[str]:
