@@ -124,11 +124,22 @@ def test_loading_a_checkpoint_with_another_queue_size_is_clear(photos, tmp_path)
         other.on_load_checkpoint(ckpt)
 
 
-def test_cosine_momentum_schedule_goes_to_one(photos):
-    model = tiny_model(momentum_schedule="cosine")
-    trainer = cpu_trainer(max_steps=2)
-    trainer.fit(model, loader_for(model, small_images(photos)))
-    assert model.current_key_momentum() == pytest.approx(1.0)
+def test_cosine_momentum_schedule_rises_from_key_momentum_to_one_over_the_run(photos):
+    # the momentum each step *used* (training_step logs the m it passes to update_momentum), not the
+    # schedule's value after the run, which is 1 whatever the steps did
+    used = []
+
+    class Used(pl.Callback):
+        def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+            used.append(float(trainer.callback_metrics["train/momentum"]))
+
+    model = tiny_model(momentum_schedule="cosine", key_momentum=0.9)
+    cpu_trainer(max_steps=4, callbacks=[Used()]).fit(model, loader_for(model, small_images(photos, n=16)))
+    # lightly's cosine_schedule over the 4 steps: 0.9 at the first, 1 at the last
+    assert used == pytest.approx([0.9, 0.925, 0.975, 1.0])
+    model = tiny_model(key_momentum=0.9)
+    cpu_trainer(max_steps=2, callbacks=[Used()]).fit(model, loader_for(model, small_images(photos, n=16)))
+    assert used[4:] == pytest.approx([0.9, 0.9])  # the constant schedule keeps it
 
 
 @pytest.mark.parametrize(
@@ -195,7 +206,15 @@ def test_projection_head_batch_norm_centres_the_batch_of_query_embeddings(photos
 
     # pooled ReLU features of a random network are alike: without BN the queries nearly coincide
     assert batch_sim(plain) > 0.25 > 0.2 > abs(batch_sim(with_bn))
-    cpu_trainer(max_steps=2).fit(with_bn, loader_for(with_bn, small_images(photos, n=16)))
+    # and training uses the head's BatchNorm: its statistics follow the two training batches
+    norms = [m for m in with_bn.projection_head.modules() if isinstance(m, torch.nn.BatchNorm1d)]
+    before = [(int(bn.num_batches_tracked), bn.running_mean.clone()) for bn in norms]
+    trainer = cpu_trainer(max_steps=2)
+    trainer.fit(with_bn, loader_for(with_bn, small_images(photos, n=16)))
+    assert torch.isfinite(trainer.callback_metrics["train/loss"])
+    for bn, (tracked, mean) in zip(norms, before):
+        assert int(bn.num_batches_tracked) == tracked + 2 * 2  # 2 steps x 2 bn_splits groups
+        assert not torch.equal(bn.running_mean, mean)
     with pytest.raises(ConfigError, match="proj_batch_norm"):
         tiny_model(proj_batch_norm="yes")
 
