@@ -492,3 +492,23 @@ def test_demo_encoder_lr_scale_reaches_every_fine_tuned_init_and_not_the_frozen_
     notes = _demo_notes(s, timing, {"text": "v"}, "synthetic test split")
     assert "Adam lr 0.001 (cosine), the encoder at 0.3 x that lr; seeds" in notes
     assert "the encoder at" not in _demo_notes(_demo_settings().resolved(), timing, {"text": "v"}, "test")
+
+
+def test_print_config_shows_the_resolved_benchmark_and_demo_settings_without_running(capsys, tmp_path):
+    import yaml
+
+    from grmc_plugin.cli import main
+
+    def printed(*argv):
+        assert main([*argv, "--out", str(tmp_path / "run"), "--print-config"]) == 0
+        return yaml.safe_load(capsys.readouterr().out)
+
+    # an explicit value equal to the common default survives the preset (one seed, three tables)
+    cpu = printed("benchmark", "--profile", "cpu", "--seeds", "0", "--tables", "1", "2", "3")
+    assert cpu["seeds"] == [0] and cpu["tables"] == [1, 2, 3] and cpu["finetune_epochs"] == 20
+    assert printed("benchmark", "--profile", "cpu")["seeds"] == [0, 1, 2, 3, 4]
+    demo = printed("demo", "--seeds", "4", "--precision", "32-true")
+    assert demo["seeds"] == [4] and demo["precision"] == "32-true" and demo["labels"] == [10, 1000]
+    assert not (tmp_path / "run").exists()  # nothing ran
+    assert main(["demo", "--labels", "0", "--print-config"]) == 2  # validated first: one line, exit 2
+    assert "labels must be counts" in capsys.readouterr().err

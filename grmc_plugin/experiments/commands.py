@@ -17,6 +17,8 @@ Example::
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import sys
 from pathlib import Path
 from typing import Any, Sequence
@@ -96,6 +98,7 @@ def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
     p.add_argument("--num-workers", type=int)
     _add_jobs_flags(p, "--profile cpu: 0", "--profile cpu: 1")
+    _add_print_config(p)
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -103,6 +106,19 @@ def _add_jobs_flags(p: argparse.ArgumentParser, jobs_default: str, threads_defau
     p.add_argument("--jobs", type=int, help=f"cells run in N processes at once (0: one per core; {jobs_default})")
     p.add_argument("--threads", type=int, help=f"torch threads per cell ({threads_default}, so the numbers do not "
                    "depend on the machine's core count)")
+
+
+def _add_print_config(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--print-config", action="store_true",
+                   help="print the resolved settings (preset and defaults filled in) as YAML and exit")
+
+
+def _print_settings(settings: BenchmarkSettings | DemoSettings) -> None:
+    """The settings a run would use, as ``--print-config`` shows them: resolved and validated first."""
+    import yaml
+
+    plain = json.loads(json.dumps(dataclasses.asdict(settings.resolved()), default=str))  # tuples -> lists
+    print(yaml.safe_dump(plain, sort_keys=False), end="")
 
 
 def _tuple_or_none(values: Sequence[Any] | None) -> tuple | None:
@@ -135,6 +151,9 @@ def benchmark_settings_from_args(args: argparse.Namespace) -> BenchmarkSettings:
 
 
 def cmd_benchmark(args: argparse.Namespace) -> int:
+    if args.print_config:
+        _print_settings(benchmark_settings_from_args(args))
+        return 0
     result = run_benchmark(benchmark_settings_from_args(args))
     print(result["markdown"])
     print(f"wrote {result['paths']['markdown']} and {result['paths']['csv']} "
@@ -196,6 +215,7 @@ def _demo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default=d.device)
     p.add_argument("--tiny", action="store_true", help="seconds-long smoke run (tests); the numbers mean nothing")
     _add_jobs_flags(p, "default 0 on the CPU, 1 on a GPU", "default 1 on the CPU")
+    _add_print_config(p)
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -224,6 +244,9 @@ def demo_settings_from_args(args: argparse.Namespace) -> DemoSettings:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    if args.print_config:
+        _print_settings(demo_settings_from_args(args))
+        return 0
     result = run_demo(demo_settings_from_args(args))
     print(result["markdown"])  # the table with its scoring line (crop and clip) under it
     print()
