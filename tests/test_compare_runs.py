@@ -21,7 +21,8 @@ def _run(root: Path, name: str, d1: dict[tuple[str, str], list[float]], **settin
 
     from grmc_plugin.experiments.demo import DemoSettings
 
-    s = {**json.loads(json.dumps(asdict(DemoSettings(labels=(100,)).resolved()))), **settings}
+    # two pretraining seeds unless told otherwise, so that a run with one is another set-up
+    s = {**json.loads(json.dumps(asdict(DemoSettings(labels=(100,), pretrain_seeds=(0, 1)).resolved()))), **settings}
     rows = [dict(method=m, protocol=p, labels=100, seed=k, d1=v, rel=0.4 - v / 10, pretrain_seed=None)
             for (m, p), values in d1.items() for k, v in enumerate(values)]
     out = root / name / "report"

@@ -212,12 +212,6 @@ def test_cpu_profile_plans_table2_with_five_seeds_on_two_pretraining_seeds():
     cfg = _pretrain_config(s, "grmc", "resnet18", 0, Path("r"), "data", 2400)
     assert cfg["model"]["bn_splits"] == 4 and cfg["model"]["lr_schedule"] == "constant"
     assert cfg["model"]["proj_batch_norm"] is True
-    # the paper's protocol keeps MoCo v2's head unless told otherwise; rotation takes no such argument
-    paper = ex.BenchmarkSettings(quick=True, protocol="paper").resolved()
-    assert _pretrain_config(paper, "grmc", "resnet18", 0, Path("r"), "data", 64)["model"]["proj_batch_norm"] is False
-    assert "proj_batch_norm" not in _pretrain_config(paper, "rotation", "resnet18", 0, Path("r"), "data", 64)["model"]
-    ours = ex.BenchmarkSettings(quick=True).resolved()
-    assert _pretrain_config(ours, "grmc", "resnet18", 0, Path("r"), "data", 64)["model"]["proj_batch_norm"] is True
     assert cfg["probe"]["data"] == "synthetic"
     # on NYU the probe reads the training file's train split, never the test file the tables score
     nyu = dataclasses.replace(s, nyu="nyu_data.zip", nyu_test="nyu_test.zip")

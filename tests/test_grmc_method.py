@@ -180,9 +180,8 @@ def test_bn_splits_give_each_group_its_own_batch_statistics():
     torch.manual_seed(1)
     k = model.encode_key(x)
     shuffled = x[perm]
-    # each group through the key encoder *and* its projection head (whose BatchNorm is per group too)
-    expected = torch.cat([model.projection_head_momentum(model.backbone_momentum(half))
-                          for half in (shuffled[:4], shuffled[4:])])
+    expected = model.projection_head_momentum(torch.cat([model.backbone_momentum(shuffled[:4]),
+                                                          model.backbone_momentum(shuffled[4:])]))
     torch.testing.assert_close(k, expected[torch.argsort(perm)])
 
 
@@ -195,7 +194,7 @@ def test_bn_splits_must_divide_the_batch():
 
 def test_projection_head_batch_norm_centres_the_batch_of_query_embeddings(photos):
     pl.seed_everything(0)
-    plain, with_bn = tiny_model(batch_size=8, proj_batch_norm=False), tiny_model(batch_size=8, bn_splits=2)
+    plain, with_bn = tiny_model(batch_size=8), tiny_model(batch_size=8, proj_batch_norm=True, bn_splits=2)
     assert not any(isinstance(m, torch.nn.BatchNorm1d) for m in plain.projection_head.modules())
     assert sum(isinstance(m, torch.nn.BatchNorm1d) for m in with_bn.projection_head.modules()) == 2
     x = torch.randn(8, 3, 32, 32)

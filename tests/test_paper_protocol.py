@@ -179,10 +179,8 @@ def test_benchmark_protocol_paper_switches_every_method_and_the_scoring(tmp_path
         base = _pretrain_config(ours, method, "resnet18", 0, Path("r"), "data", 16)
         cfg = _pretrain_config(paper, method, "resnet18", 0, Path("r"), "data", 16)
         changed = {k: v for k, v in cfg["model"].items() if base["model"].get(k) != v}
-        # and the MoCo-family ones (which have a projection head with a queue) MoCo v2's head
-        head = {"proj_batch_norm": False} if method in ("grmc", "moco") else {}
         assert changed == {"input_standardize": False, "lr_schedule": "step", "lr_step_epochs": 30,
-                           "lr_step_gamma": 0.1, **head}, method
+                           "lr_step_gamma": 0.1}, method
         PretrainConfig.from_dict(cfg)  # every method takes them (checked, not built)
     # Exemplar's epochs are over its 8000 seed images: 30 epochs of NYU's 50,688 images are 190 of them
     exemplar = _pretrain_config(paper, "exemplar", "resnet18", 0, Path("r"), "data", 50688)["model"]

@@ -21,7 +21,6 @@ model:
   high: 200
   crop_scale: [0.5, 1.0]
   hflip_prob: 0.5
-  proj_batch_norm: true  # BatchNorm in the projection head (the default)
   shuffle_bn: true
   bn_splits: 8            # one device: 8 groups of 8 with their own BatchNorm (ignored under DDP)
 data:

@@ -225,8 +225,6 @@ class BenchmarkSettings:
         values["keep_checkpoints"] = True if values["keep_checkpoints"] is None else bool(values["keep_checkpoints"])
         values["input_size"] = tuple(values["input_size"]) if values["input_size"] is not None else None
         values["jobs"] = 1 if values["jobs"] is None else values["jobs"]
-        if values["proj_batch_norm"] is None:  # the paper's MoCo v2 head under its protocol, ours otherwise
-            values["proj_batch_norm"] = self.protocol != "paper"
         out = BenchmarkSettings(**values)
         out.validate()
         return out

@@ -80,11 +80,6 @@ class MoCoBase(PretrainMethod):
             ``MoCoProjectionHead(batch_norm=True)``). It removes the component
             all embeddings of a batch share, which at a random initialization
             dominates them (pooled ReLU features of any two images are alike).
-            On by default: without it the online depth probe of grmc ended
-            lower on both seeds of the CPU study's ablation and the loss rose
-            instead of falling. ``False`` is MoCo v2's head, which the paper's
-            authors' code uses (``grmc_resnet50_nyu_paper.yaml``, ``--protocol
-            paper``).
         shuffle_bn: shuffle the key batch through BatchNorm (distributed under DDP).
         bn_splits: on one device, emulate shuffle-BN as MoCo's single-GPU code
             does: the query batch (in order) and the shuffled key batch are cut
@@ -109,7 +104,7 @@ class MoCoBase(PretrainMethod):
         momentum_schedule: str = "constant",
         proj_hidden_dim: int = 2048,
         proj_out_dim: int = 128,
-        proj_batch_norm: bool = True,
+        proj_batch_norm: bool = False,
         shuffle_bn: bool = True,
         bn_splits: int = 1,
         **base: Any,
