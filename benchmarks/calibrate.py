@@ -28,7 +28,7 @@ from typing import Sequence
 from grmc_plugin.errors import GrmcError
 from grmc_plugin.experiments.calibration import calibration_check
 from grmc_plugin.experiments.demo import run_demo
-from grmc_plugin.experiments.demo_settings import DemoSettings
+from grmc_plugin.experiments.demo_settings import PRECISIONS, DemoSettings
 from grmc_plugin.io import atomic_write, atomic_write_json
 
 
@@ -48,7 +48,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--input-size", nargs=2, type=int, default=list(d.input_size), metavar=("H", "W"))
     p.add_argument("--train-images", type=int, default=d.train_images, help="the pool of labeled training scenes")
     p.add_argument("--val-scenes", type=int, default=d.test_images, help="validation scenes scored")
-    p.add_argument("--precision", choices=["32-true", "bf16-mixed", "16-mixed"], default=d.precision,
+    p.add_argument("--precision", choices=PRECISIONS, default=d.precision,
                    help="Lightning precision of every run")
     p.add_argument("--no-pool", action="store_true", help="skip the whole-pool run (criterion b)")
     p.add_argument("--jobs", type=int, default=None, help="worker processes (default: one per core)")

@@ -26,7 +26,7 @@ from typing import Any, Sequence
 from grmc_plugin.errors import ConfigError
 from grmc_plugin.experiments.benchmark import BenchmarkSettings, run_benchmark
 from grmc_plugin.experiments.demo import run_demo
-from grmc_plugin.experiments.demo_settings import DemoSettings
+from grmc_plugin.experiments.demo_settings import PRECISIONS, DemoSettings
 from grmc_plugin.experiments.paper import HEADS, LABEL_FRACTIONS, TABLE1_METHODS
 
 __all__ = ["add_benchmark_parser", "add_demo_parser", "benchmark_settings_from_args", "demo_settings_from_args"]
@@ -194,7 +194,7 @@ def _demo_arguments(p: argparse.ArgumentParser) -> None:
                    help="train each budget this many epochs of its labels, at least --finetune-steps steps "
                         "(default: --finetune-steps for every budget)")
     p.add_argument("--labels", nargs="+", type=int, default=list(d.labels), help="label budgets (counts)")
-    p.add_argument("--precision", choices=["32-true", "bf16-mixed", "16-mixed"], default=d.precision,
+    p.add_argument("--precision", choices=PRECISIONS, default=d.precision,
                    help="Lightning precision of every pretraining and fine-tuning run (scoring stays float32; "
                         "32-true is faster on a CPU without bfloat16 instructions)")
     p.add_argument("--whole-pool-methods", nargs="+", default=None, metavar="METHOD",
@@ -232,13 +232,14 @@ def demo_settings_from_args(args: argparse.Namespace) -> DemoSettings:
                        pretrain_methods=tuple(m for m in known if get_method(m).requires_training))
     if args.whole_pool_methods:
         methods["whole_pool_methods"] = None if args.whole_pool_methods == ["all"] else tuple(args.whole_pool_methods)
-    return DemoSettings(**methods, whole_pool_seeds=args.whole_pool_seeds, finetune_epochs=args.finetune_epochs, train_images=args.train_images,
-                        out=args.out, seeds=tuple(args.seeds), pretrain_seeds=tuple(args.pretrain_seeds),
+    return DemoSettings(**methods, whole_pool_seeds=args.whole_pool_seeds, finetune_epochs=args.finetune_epochs,
+                        train_images=args.train_images, out=args.out, seeds=tuple(args.seeds), pretrain_seeds=tuple(args.pretrain_seeds),
                         frozen_readout=args.frozen_readout, arch=args.arch, input_size=tuple(args.input_size),
                         pretrain_steps=args.pretrain_steps, pretrain_lr=args.pretrain_lr,
                         finetune_steps=args.finetune_steps, finetune_lr=args.finetune_lr,
                         finetune_lr_schedule=args.finetune_lr_schedule, encoder_lr_scale=args.encoder_lr_scale,
-                        labels=tuple(args.labels), precision=args.precision, eval_split="validation" if args.validation else "test",
+                        labels=tuple(args.labels), precision=args.precision,
+                        eval_split="validation" if args.validation else "test",
                         num_workers=args.num_workers, device=args.device, tiny=args.tiny, jobs=args.jobs,
                         threads=args.threads, progress=not args.no_progress)
 

@@ -16,7 +16,7 @@ from grmc_plugin.checks import check_positive
 from grmc_plugin.errors import ConfigError
 from grmc_plugin.experiments.cells import epoch_steps, paired_pretrain_seed
 
-__all__ = ["DemoSettings"]
+__all__ = ["PRECISIONS", "DemoSettings"]
 
 
 #: ``--tiny``: a seconds-long smoke run (its numbers mean nothing); explicit values win (``resolved``)
@@ -30,7 +30,7 @@ _POSITIVE_INTS = ("unlabeled_images", "pretrain_steps", "pretrain_batch_size", "
                   "test_images")
 _MAX_SEED = 2**32 - 1
 #: what every run may train in (the half-precision ones keep float32 weights; "-true" ones would not)
-_PRECISIONS = ("32-true", "bf16-mixed", "16-mixed")
+PRECISIONS = ("32-true", "bf16-mixed", "16-mixed")
 
 
 def _same(value: Any, default: Any) -> bool:
@@ -252,8 +252,8 @@ class DemoSettings:
             raise ConfigError(f"fused_adam must be true or false, got {self.fused_adam!r}")
         if self.finetune_lr_schedule not in ("constant", "cosine"):
             raise ConfigError(f"finetune_lr_schedule must be 'constant' or 'cosine', got {self.finetune_lr_schedule!r}")
-        if self.precision not in _PRECISIONS:
-            raise ConfigError(f"precision must be one of {', '.join(_PRECISIONS)}, got {self.precision!r}")
+        if self.precision not in PRECISIONS:
+            raise ConfigError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
         if self.keep_checkpoints not in ("all", "figures"):
             raise ConfigError(f"keep_checkpoints must be 'all' or 'figures', got {self.keep_checkpoints!r}")
         if self.queue_size % self.pretrain_batch_size:
