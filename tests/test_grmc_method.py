@@ -176,13 +176,17 @@ def test_bn_splits_give_each_group_its_own_batch_statistics():
     assert not torch.allclose(grouped, model.backbone(x), atol=1e-4)  # whole-batch statistics differ
     # keys: shuffled before the split and unshuffled after, so row i is still image i's key
     torch.manual_seed(1)
-    perm = torch.randperm(8)
-    torch.manual_seed(1)
+    perm = model._key_permutation(8, x.device)
+    assert not torch.equal(perm, torch.arange(8))
     k = model.encode_key(x)
     shuffled = x[perm]
-    expected = model.projection_head_momentum(torch.cat([model.backbone_momentum(shuffled[:4]),
-                                                          model.backbone_momentum(shuffled[4:])]))
+    key_encoder = model.projection_head_momentum, model.backbone_momentum
+    expected = torch.cat([key_encoder[0](key_encoder[1](half)) for half in (shuffled[:4], shuffled[4:])])
     torch.testing.assert_close(k, expected[torch.argsort(perm)])
+    # the permutation has its own generator, seeded by the run's seed and the step: draws from the
+    # global one (which depend on whether the augmentations ran in DataLoader workers) change nothing
+    torch.rand(5)
+    torch.testing.assert_close(model.encode_key(x), k, rtol=0, atol=0)
 
 
 def test_bn_splits_must_divide_the_batch():
@@ -194,7 +198,7 @@ def test_bn_splits_must_divide_the_batch():
 
 def test_projection_head_batch_norm_centres_the_batch_of_query_embeddings(photos):
     pl.seed_everything(0)
-    plain, with_bn = tiny_model(batch_size=8), tiny_model(batch_size=8, proj_batch_norm=True, bn_splits=2)
+    plain, with_bn = tiny_model(batch_size=8, proj_batch_norm=False), tiny_model(batch_size=8, bn_splits=2)
     assert not any(isinstance(m, torch.nn.BatchNorm1d) for m in plain.projection_head.modules())
     assert sum(isinstance(m, torch.nn.BatchNorm1d) for m in with_bn.projection_head.modules()) == 2
     x = torch.randn(8, 3, 32, 32)
@@ -216,6 +220,9 @@ def test_projection_head_batch_norm_centres_the_batch_of_query_embeddings(photos
         assert not torch.equal(bn.running_mean, mean)
     with pytest.raises(ConfigError, match="proj_batch_norm"):
         tiny_model(proj_batch_norm="yes")
+    with pytest.raises(ConfigError, match="at least 2 images per BatchNorm group, got batch_size 4 in 4"):
+        tiny_model(batch_size=4, bn_splits=4)
+    tiny_model(batch_size=4, bn_splits=4, proj_batch_norm=False)  # without BN in the head a group of 1 is fine
 
 
 def test_forward_is_the_query_embedding():

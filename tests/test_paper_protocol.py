@@ -47,8 +47,10 @@ def test_query_in_0_1_from_pretraining_to_fine_tuning(tmp_path):
 def test_paper_protocol_configs_resolve(capsys):
     assert main(["pretrain", "--config", "grmc_resnet50_nyu_paper", "--print-config"]) == 0
     model = yaml.safe_load(capsys.readouterr().out)["model"]
-    assert (model["input_standardize"], model["lr_schedule"], model["lr_step_epochs"], model["lr_step_gamma"]) == (
-        False, "step", 30, 0.1)
+    assert (model["input_standardize"], model["lr_schedule"], model["lr_step_epochs"], model["lr_step_gamma"],
+            model["proj_batch_norm"]) == (False, "step", 30, 0.1, False)
+    assert main(["pretrain", "--config", "grmc_resnet50_nyu", "--print-config"]) == 0
+    assert yaml.safe_load(capsys.readouterr().out)["model"]["proj_batch_norm"] is True  # ours
     assert main(["finetune", "--config", "densedepth_nyu_paper", "--encoder", "random", "--print-config"]) == 0
     cfg = yaml.safe_load(capsys.readouterr().out)
     assert (cfg["model"]["loss"], cfg["model"]["lr"], cfg["data"]["batch_size"], cfg["trainer"]["max_epochs"]) == (
@@ -179,8 +181,9 @@ def test_benchmark_protocol_paper_switches_every_method_and_the_scoring(tmp_path
         base = _pretrain_config(ours, method, "resnet18", 0, Path("r"), "data", 16)
         cfg = _pretrain_config(paper, method, "resnet18", 0, Path("r"), "data", 16)
         changed = {k: v for k, v in cfg["model"].items() if base["model"].get(k) != v}
+        head = {"proj_batch_norm": False} if method in ("grmc", "moco") else {}  # the paper's head: no BN
         assert changed == {"input_standardize": False, "lr_schedule": "step", "lr_step_epochs": 30,
-                           "lr_step_gamma": 0.1}, method
+                           "lr_step_gamma": 0.1, **head}, method
         PretrainConfig.from_dict(cfg)  # every method takes them (checked, not built)
     # Exemplar's epochs are over its 8000 seed images: 30 epochs of NYU's 50,688 images are 190 of them
     exemplar = _pretrain_config(paper, "exemplar", "resnet18", 0, Path("r"), "data", 50688)["model"]
@@ -208,7 +211,8 @@ def test_benchmark_protocol_paper_switches_every_method_and_the_scoring(tmp_path
     assert not _same_scoring(None, test) and _same_scoring({"d1": 0.5}, test)  # stored before clips were
     md = benchmark_markdown([], paper, evals.descriptions, evals.zero_shot)
     assert md.count("predictions clipped to [0.1, 10] m") == 3 and "[0.001" not in md
-    assert "Protocol: the paper's" in md
+    assert "Protocol: the paper's" in md and ", no BatchNorm in the projection head" in md
+    assert ", BatchNorm in the projection head" in benchmark_markdown([], ours, evals.descriptions, "shift")
     assert "predictions clipped to [0.001, 10] m" in benchmark_markdown([], ours, evals.descriptions, "shift")
     with pytest.raises(ConfigError, match="--protocol paper pretrains with the step schedule"):
         BenchmarkSettings(profile="cpu", protocol="paper").resolved()

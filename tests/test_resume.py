@@ -36,12 +36,14 @@ def _assert_identical(a, b):
 
 
 def test_same_seed_gives_bit_identical_weights_with_any_worker_count(image_folder, tmp_path):
-    pretrain(_cfg(image_folder, tmp_path / "a", steps=6))
-    pretrain(_cfg(image_folder, tmp_path / "b", steps=6))
-    pretrain(_cfg(image_folder, tmp_path / "c", steps=6, workers=2))
+    # bn_splits 2 and the head's BatchNorm: the key shuffle decides which images share BatchNorm
+    # statistics, so it must not depend on the global generator that the augmentations advance
+    pretrain(_cfg(image_folder, tmp_path / "a", steps=6, bn_splits=2))
+    pretrain(_cfg(image_folder, tmp_path / "b", steps=6, bn_splits=2))
+    pretrain(_cfg(image_folder, tmp_path / "c", steps=6, workers=2, bn_splits=2))
     _assert_identical(_weights(tmp_path / "a"), _weights(tmp_path / "b"))
     _assert_identical(_weights(tmp_path / "a"), _weights(tmp_path / "c"))
-    other = _cfg(image_folder, tmp_path / "d", steps=6)
+    other = _cfg(image_folder, tmp_path / "d", steps=6, bn_splits=2)
     other.trainer.seed = 8
     pretrain(other)
     assert not torch.equal(_weights(tmp_path / "a")["conv1.weight"], _weights(tmp_path / "d")["conv1.weight"])
@@ -50,9 +52,9 @@ def test_same_seed_gives_bit_identical_weights_with_any_worker_count(image_folde
 def test_resume_mid_epoch_matches_uninterrupted_run(image_folder, tmp_path):
     # 16 images / batch 4 = 4 steps per epoch: stopping at step 6 is mid-epoch. A constant
     # schedule, because a cosine schedule over 6 steps is not the first 6 steps of one over 10.
-    pretrain(_cfg(image_folder, tmp_path / "full", steps=10, lr_schedule="constant"))
-    pretrain(_cfg(image_folder, tmp_path / "split", steps=6, lr_schedule="constant"))
-    pretrain(_cfg(image_folder, tmp_path / "split", steps=10, lr_schedule="constant"), resume="auto")
+    pretrain(_cfg(image_folder, tmp_path / "full", steps=10, lr_schedule="constant", bn_splits=2))
+    pretrain(_cfg(image_folder, tmp_path / "split", steps=6, lr_schedule="constant", bn_splits=2))
+    pretrain(_cfg(image_folder, tmp_path / "split", steps=10, lr_schedule="constant", bn_splits=2), resume="auto")
     _assert_identical(_weights(tmp_path / "full"), _weights(tmp_path / "split"))
     q_full = torch.load(tmp_path / "full" / "checkpoints" / "last.ckpt", weights_only=True)["grmc_queue"]["bank"]
     q_split = torch.load(tmp_path / "split" / "checkpoints" / "last.ckpt", weights_only=True)["grmc_queue"]["bank"]

@@ -13,6 +13,7 @@ model:
   key_momentum: 0.999
   proj_hidden_dim: 2048
   proj_out_dim: 128
+  proj_batch_norm: true   # BatchNorm after each projection-head layer
   lr: 0.015
   momentum: 0.9
   weight_decay: 0.0001

@@ -1,7 +1,7 @@
 # GRMC pretraining with the paper's protocol where it differs from our defaults (README,
 # "The paper's protocol"): the RGB query in [0, 1] without standardization (the paper
-# normalizes query and key to [0, 1]) and the lr x0.1 every 30 epochs of the authors' code
-# instead of cosine. Otherwise as grmc_resnet50_nyu: resnet50, NYU Depth v2 training images,
+# normalizes query and key to [0, 1]), the lr x0.1 every 30 epochs of the authors' code
+# instead of cosine, and the paper's projection head without BatchNorm. Otherwise as grmc_resnet50_nyu: resnet50, NYU Depth v2 training images,
 # 480x640 crops, batch 64, queue K = 16384, tau = 0.07, SGD lr 0.015 / momentum 0.9 / wd 1e-4.
 # Keys map one-to-one onto GradMoCo(...) (model), DataConfig (data) and
 # TrainerConfig (trainer). Run:  grmc pretrain --config grmc_resnet50_nyu_paper --data /path/to/nyu_data.zip
@@ -15,6 +15,7 @@ model:
   key_momentum: 0.999
   proj_hidden_dim: 2048
   proj_out_dim: 128
+  proj_batch_norm: false   # the paper's head: 2 FC layers + ReLU, no BatchNorm
   lr: 0.015
   momentum: 0.9
   weight_decay: 0.0001

@@ -86,7 +86,8 @@ _UNSET: dict[str, Any] = dict(tables=(1, 2, 3), methods=TABLE1_METHODS, seeds=(0
 
 
 #: ``--protocol``: ours (the defaults), or the paper's and its authors' code where they differ: the RGB
-#: query in [0, 1], lr x0.1 every 30 epochs, DenseDepth's loss without its gradient term, clip at 0.1 m.
+#: query in [0, 1], lr x0.1 every 30 epochs, no BatchNorm in the MoCo projection head (set in
+#: ``resolved``, as only queue methods take it), DenseDepth's loss without its gradient term, clip at 0.1 m.
 _PROTOCOLS: dict[str, dict[str, Any]] = {
     "ours": {"pretrain": {}, "finetune": {}, "clip_min": 1e-3},
     "paper": {"pretrain": {"input_standardize": False, "lr_schedule": "step", "lr_step_epochs": 30,
@@ -225,6 +226,8 @@ class BenchmarkSettings:
         values["keep_checkpoints"] = True if values["keep_checkpoints"] is None else bool(values["keep_checkpoints"])
         values["input_size"] = tuple(values["input_size"]) if values["input_size"] is not None else None
         values["jobs"] = 1 if values["jobs"] is None else values["jobs"]
+        if self.protocol == "paper" and "proj_batch_norm" not in given:
+            values["proj_batch_norm"] = False  # the paper's head: two FC layers with ReLU, no BatchNorm
         out = BenchmarkSettings(**values)
         out.validate()
         return out

@@ -93,7 +93,8 @@ def _header_lines(s: BenchmarkSettings, eval_desc: Mapping[str, str]) -> list[st
                                           f"{s.pretrain_epochs} epochs")
         + (f", lr schedule {s.pretrain_lr_schedule}" if s.pretrain_lr_schedule else "")
         + (f", shuffle-BN as {s.bn_splits} groups" if s.bn_splits else "")
-        + (", BatchNorm in the projection head" if s.proj_batch_norm else "")
+        + (", no BatchNorm in the projection head" if s.proj_batch_norm is False else
+           ", BatchNorm in the projection head")  # None: the methods' default, which has it
         + (f", online depth probe every {s.probe_every} steps" if s.probe_every else "") + ".",
         f"Fine-tuning: {'fused ' if s.fused_adam else ''}Adam lr {s.finetune_lr:g}"
         + (f" ({s.finetune_lr_schedule} decay)" if s.finetune_lr_schedule not in (None, "constant") else "")

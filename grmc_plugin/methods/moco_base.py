@@ -61,6 +61,10 @@ def split_pair_batch(batch: Sequence[Any]) -> tuple[torch.Tensor, torch.Tensor]:
     return first, batch[1]
 
 
+#: Odd stride between the seeds of consecutive steps' key permutations.
+_PERMUTATION_STRIDE = 7919
+
+
 class MoCoBase(PretrainMethod):
     """Shared MoCo machinery: key encoder by momentum, projection heads, queue, InfoNCE.
 
@@ -76,10 +80,13 @@ class MoCoBase(PretrainMethod):
         proj_hidden_dim, proj_out_dim: MoCo v2 projection head (2048 -> 128;
             the authors' code used 256 outputs).
         proj_batch_norm: BatchNorm after each layer of the projection head
-            (as in SimCLR, whose head the paper adopts, and MoCo v3; lightly's
+            (on by default, as in SimCLR's code and MoCo v3; lightly's
             ``MoCoProjectionHead(batch_norm=True)``). It removes the component
             all embeddings of a batch share, which at a random initialization
-            dominates them (pooled ReLU features of any two images are alike).
+            dominates them (pooled ReLU features of any two images are alike),
+            so short runs from a random init do not nearly collapse. The paper
+            describes its head as two fully-connected layers with ReLU and no
+            BatchNorm: ``proj_batch_norm=False`` (``--protocol paper``).
         shuffle_bn: shuffle the key batch through BatchNorm (distributed under DDP).
         bn_splits: on one device, emulate shuffle-BN as MoCo's single-GPU code
             does: the query batch (in order) and the shuffled key batch are cut
@@ -104,7 +111,7 @@ class MoCoBase(PretrainMethod):
         momentum_schedule: str = "constant",
         proj_hidden_dim: int = 2048,
         proj_out_dim: int = 128,
-        proj_batch_norm: bool = False,
+        proj_batch_norm: bool = True,
         shuffle_bn: bool = True,
         bn_splits: int = 1,
         **base: Any,
@@ -133,6 +140,10 @@ class MoCoBase(PretrainMethod):
                 raise ConfigError(f"{name} must be a positive integer, got {dim!r}")
         if not isinstance(proj_batch_norm, bool):
             raise ConfigError(f"proj_batch_norm must be true or false, got {proj_batch_norm!r}")
+        if proj_batch_norm and self.batch_size // bn_splits < 2:
+            raise ConfigError(f"proj_batch_norm needs at least 2 images per BatchNorm group, got batch_size "
+                              f"{self.batch_size} in {bn_splits} group(s): raise batch_size, lower bn_splits "
+                              "or set proj_batch_norm false")
         self.projection_head = MoCoProjectionHead(self.feature_dim, proj_hidden_dim, proj_out_dim,
                                                   batch_norm=proj_batch_norm)
         self.backbone_momentum = copy.deepcopy(self.backbone)
@@ -183,11 +194,27 @@ class MoCoBase(PretrainMethod):
     def encode_query(self, query: torch.Tensor) -> torch.Tensor:
         return self._grouped(lambda x: self.projection_head(self.backbone(x)), query)
 
+    def _key_permutation(self, n: int, device: torch.device) -> torch.Tensor:
+        """The single-device key shuffle, drawn from its own generator.
+
+        The global torch generator's state depends on whether augmentations ran
+        in the main process (``num_workers=0``) or in workers, and BatchNorm
+        sums the batch in its order, so drawing from it would make the weights
+        depend on the worker count. A generator seeded by the run's seed and the
+        step gives the same permutation for any worker count and after a resume.
+        """
+        seed = (torch.initial_seed() + _PERMUTATION_STRIDE * int(self.global_step)) % 2**63
+        generator = torch.Generator().manual_seed(seed)
+        return torch.randperm(n, generator=generator).to(device)
+
     @torch.no_grad()
     def encode_key(self, key: torch.Tensor) -> torch.Tensor:
         distributed = self._distributed()
-        if self.hparams.shuffle_bn:
-            key, shuffle = batch_shuffle(key, distributed=distributed)
+        if self.hparams.shuffle_bn and distributed:
+            key, shuffle = batch_shuffle(key, distributed=True)
+        elif self.hparams.shuffle_bn:
+            shuffle = self._key_permutation(key.shape[0], key.device)
+            key = key[shuffle]
         out = self._grouped(lambda x: self.projection_head_momentum(self.backbone_momentum(x)), key)
         if self.hparams.shuffle_bn:
             out = batch_unshuffle(out, shuffle, distributed=distributed)
