@@ -101,7 +101,8 @@ def measure_one(path: Path, workers: int, batches: int, size: tuple[int, int], b
     import torch
 
     from grmc_plugin.methods.grmc import GradMoCo
-    from grmc_plugin.training import open_unlabeled, resumable_loader
+    from grmc_plugin.trainer import resumable_loader
+    from grmc_plugin.training import open_unlabeled
 
     torch.set_num_threads(1)
     before = memory_mb()

@@ -11,14 +11,13 @@ module.
 from grmc_plugin._version import __version__
 
 from grmc_plugin.registry import get_method, list_methods, register_method
-from grmc_plugin.methods import ExemplarCNN, GradMoCo, GradientFieldMoCo, ImageNetInit, MoCoV2, PretrainMethod, RandomInit, RotNet
+from grmc_plugin.methods import ExemplarCNN, GradMoCo, ImageNetInit, MoCoV2, PretrainMethod, RandomInit, RotNet
 from grmc_plugin.transforms import GradientFieldCollate, GradientFieldPairTransform
 from grmc_plugin.export import create_encoder, export_encoder, load_encoder_into, register_grmc_models, timm_overlay
 
 __all__ = [
     "__version__",
     "GradMoCo",
-    "GradientFieldMoCo",
     "PretrainMethod",
     "MoCoV2",
     "RotNet",

@@ -142,7 +142,8 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from grmc_plugin.training import load_checkpoint, method_from_checkpoint
+    from grmc_plugin.checkpoints import load_checkpoint
+    from grmc_plugin.training import method_from_checkpoint
 
     model = method_from_checkpoint(args.checkpoint)
     ckpt = load_checkpoint(args.checkpoint)
@@ -313,7 +314,8 @@ def _add_predict(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_predict(args: argparse.Namespace) -> int:
-    from grmc_plugin.finetuning import check_flag_paths, predict_images
+    from grmc_plugin.finetuning import check_flag_paths
+    from grmc_plugin.inference import predict_images
 
     check_flag_paths(args.model, args.out)
     for row in predict_images(args.model, args.images, args.out, flip_tta=not args.no_flip, device=args.device,

@@ -1,4 +1,4 @@
-"""Fine-tuning, evaluation and prediction runs (``grmc finetune / evaluate / predict``).
+"""Fine-tuning and evaluation runs (``grmc finetune / evaluate``); prediction is in :mod:`grmc_plugin.inference`.
 
 A fine-tuning run directory holds::
 
@@ -14,13 +14,12 @@ import os
 from pathlib import Path
 from typing import Any, Sequence
 
-import numpy as np
 import pytorch_lightning as pl
 from torch.utils.data import DataLoader, Dataset
 
 from grmc_plugin.config import FinetuneConfig
-from grmc_plugin.errors import CheckpointError, ConfigError, DataFormatError
-from grmc_plugin.io import atomic_write_bytes, atomic_write_json, write_csv
+from grmc_plugin.errors import CheckpointError, ConfigError
+from grmc_plugin.io import atomic_write_json, write_csv
 from grmc_plugin.runtime import resolve_device
 
 __all__ = [
@@ -29,7 +28,6 @@ __all__ = [
     "finetune",
     "load_depth_model",
     "evaluate_checkpoint",
-    "predict_images",
     "write_metrics",
 ]
 
@@ -85,17 +83,15 @@ def finetune(cfg: FinetuneConfig, resume: str | None = None, *, dataset: Any = N
     from grmc_plugin.data.labels import labeled_subset, read_subset_file, subset_from_names
     from grmc_plugin.data.transforms_depth import DepthTrainTransform
     from grmc_plugin.depth import DepthModel
-    from grmc_plugin.training import (
+    from grmc_plugin.checkpoints import (
         RunStateCallback,
-        build_checked,
-        build_trainer,
-        check_launcher,
         check_resume_world,
         fit_resuming,
         resolve_resume,
-        resumable_loader,
         write_run_record,
     )
+    from grmc_plugin.trainer import build_trainer, check_launcher, resumable_loader
+    from grmc_plugin.training import build_checked
 
     d = cfg.data
     run_dir = Path(cfg.trainer.run_dir)
@@ -153,7 +149,7 @@ def _check_resume_optimizer(ckpt_path: str | None, model: dict[str, Any]) -> Non
     """Refuse, before the run record is rewritten, a resume whose optimizer would not be the checkpoint's."""
     from grmc_plugin.depth.model import optimizer_settings_changed
     from grmc_plugin.errors import CheckpointError
-    from grmc_plugin.training import load_checkpoint
+    from grmc_plugin.checkpoints import load_checkpoint
 
     if ckpt_path:
         problem = optimizer_settings_changed(load_checkpoint(ckpt_path, mmap=True).get("hyper_parameters") or {}, model)
@@ -203,7 +199,7 @@ def _trained_indices(d: Any, labeled: Any) -> list[int]:
 def load_depth_model(path: str | os.PathLike, map_location: str = "cpu"):
     """A fine-tuned ``DepthModel`` from its checkpoint (``weights_only=True``: nothing is unpickled)."""
     from grmc_plugin.depth import DepthModel
-    from grmc_plugin.training import load_checkpoint
+    from grmc_plugin.checkpoints import load_checkpoint
 
     ckpt = load_checkpoint(path, map_location=map_location)  # safe read + clear error for foreign files
     hp = ckpt.get("hyper_parameters")
@@ -303,68 +299,3 @@ def write_metrics(result: dict[str, Any], out_dir: str | os.PathLike) -> dict[st
     per_image = result.get("per_image") or []
     paths["per_image"] = write_csv(out / "per_image.csv", per_image, ["name", "num_pixels", *METRIC_NAMES])
     return paths
-
-
-def colorize_depth(depth: np.ndarray, vmin: float | None = None, vmax: float | None = None) -> np.ndarray:
-    """A depth map as an RGB uint8 image (near = bright), using OpenCV's magma colormap."""
-    import cv2
-
-    finite = np.isfinite(depth) & (depth > 0)
-    lo = float(np.percentile(depth[finite], 1)) if vmin is None and finite.any() else (vmin or 0.0)
-    hi = float(np.percentile(depth[finite], 99)) if vmax is None and finite.any() else (vmax or 1.0)
-    scaled = np.clip((hi - depth) / max(hi - lo, 1e-6), 0, 1)
-    color = cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_MAGMA)
-    color[~finite] = 0
-    return cv2.cvtColor(color, cv2.COLOR_BGR2RGB)
-
-
-def predict_images(model_path: str | os.PathLike, images: Sequence[str], out_dir: str | os.PathLike, *,
-                   flip_tta: bool = True, device: str = "auto", depth_scale: float = 1000.0) -> list[dict[str, str]]:
-    """Write ``<stem>_depth.png`` (16-bit, metres x ``depth_scale``) and ``<stem>_depth_color.png`` per image.
-
-    ``depth_scale`` 1000 (default) writes millimetres; use your data's scale
-    (e.g. 256 KITTI, 5000 TUM) so the PNG reads back through the ``rgb/`` +
-    ``depth/`` folder reader with the same ``depth_scale``.
-
-    Depth is clipped to the model's ``[min_depth, max_depth]``, the range it
-    was trained and is evaluated in (an unclipped DenseDepth output reaches
-    100 m on images unlike its training data); each row says which fraction
-    of the pixels was clipped.
-    """
-    import cv2
-
-    from grmc_plugin.data.folder import load_rgb
-    from grmc_plugin.data.rgbd_folder import write_depth_png
-    from grmc_plugin.depth import predict_depth
-
-    if isinstance(depth_scale, bool) or not isinstance(depth_scale, (int, float)) or not depth_scale > 0:
-        raise ConfigError(f"depth_scale must be > 0 (stored value / scale = metres; 1000 for mm), got {depth_scale!r}")
-    model = load_depth_model(model_path).to(resolve_device(device))
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    written = []
-    for image in images:
-        path = Path(image)
-        if not path.is_file():
-            raise DataFormatError(f"{path}: no such image file")
-        rgb = np.asarray(load_rgb(path))
-        raw = predict_depth(model, rgb, flip_tta=flip_tta)
-        lo, hi = float(model.hparams.min_depth), float(model.hparams.max_depth)
-        depth = np.clip(raw, lo, hi)
-        clipped = float(np.mean((raw < lo) | (raw > hi)))
-        raw_path, color_path = out / f"{path.stem}_depth.png", out / f"{path.stem}_depth_color.png"
-        write_depth_png(raw_path, depth, depth_scale)
-        _write_png(color_path, cv2.cvtColor(colorize_depth(depth), cv2.COLOR_RGB2BGR))
-        written.append({"image": str(path), "depth_png_mm": str(raw_path), "color_png": str(color_path),
-                        "min_m": float(depth.min()), "max_m": float(depth.max()), "clipped_fraction": clipped,
-                        "range_m": (lo, hi), "depth_scale": float(depth_scale)})
-    return written
-
-
-def _write_png(path: Path, array: np.ndarray) -> None:
-    import cv2
-
-    ok, buf = cv2.imencode(".png", array)
-    if not ok:  # pragma: no cover - OpenCV encodes uint8/uint16 PNGs
-        raise RuntimeError(f"could not encode {path}")
-    atomic_write_bytes(path, buf.tobytes())

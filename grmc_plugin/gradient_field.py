@@ -66,7 +66,7 @@ def _describe(x: Any) -> str:
     return f"object of type {type(x).__name__}"
 
 
-def _to_uint8(image: np.ndarray) -> np.ndarray:
+def to_uint8(image: np.ndarray) -> np.ndarray:
     """Bring an accepted array to uint8, keeping its channel layout."""
     if image.dtype == np.uint8:
         return image
@@ -117,7 +117,7 @@ def to_luminance(image: Any) -> np.ndarray:
         )
     if image.shape[0] < 1 or image.shape[1] < 1:
         raise ValueError(f"gradient_field: empty image, got {_describe(image)}")
-    img8 = _to_uint8(image)
+    img8 = to_uint8(image)
     if kind == "gray":
         return np.ascontiguousarray(img8)
     return cv2.cvtColor(np.ascontiguousarray(img8[:, :, :3]), cv2.COLOR_RGB2GRAY)
@@ -224,7 +224,7 @@ def _check_batch(images: Any) -> torch.Tensor:
 
 
 def _batch_to_uint8(images: torch.Tensor, check_values: bool) -> torch.Tensor:
-    """uint8 copy of an accepted batch, keeping its channels (mirrors ``_to_uint8``)."""
+    """uint8 copy of an accepted batch, keeping its channels (mirrors ``to_uint8``)."""
     dtype = images.dtype
     if dtype == torch.uint8:
         return images

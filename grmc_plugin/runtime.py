@@ -19,7 +19,8 @@ import torch
 
 from grmc_plugin.errors import ConfigError
 
-__all__ = ["resolve_device", "accelerator_for", "progress_bar", "cpu_model", "cpu_record", "numerics_environment", "environment_text"]
+__all__ = ["resolve_device", "accelerator_for", "progress_bar", "cpu_model", "cpu_record", "numerics_environment", "run_environment",
+           "environment_text"]
 
 
 def resolve_device(name: str) -> str:
@@ -96,6 +97,15 @@ def numerics_environment() -> dict[str, Any]:
     return {"python": platform.python_version(), "platform": f"{platform.system()} {platform.machine()}",
             **cpu_record(), "cuda_device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
             "packages": versions}
+
+
+def run_environment(seed: int) -> dict[str, Any]:
+    """A run directory's ``environment.json``: :func:`numerics_environment` plus the version, seed and command line."""
+    import sys
+
+    from grmc_plugin._version import __version__
+
+    return {"grmc_plugin": __version__, **numerics_environment(), "seed": seed, "argv": list(sys.argv)}
 
 
 def environment_text(env: dict[str, Any]) -> str:

@@ -50,12 +50,12 @@ KEY_MEAN = 0.03
 KEY_STD = 0.10
 
 
-def _size2(size: int | Sequence[int]) -> tuple[int, int]:
+def size2(size: int | Sequence[int]) -> tuple[int, int]:
     return check_size(size, "input_size", allow_int=True)
 
 
 # Helpers the baselines' augmentations share (moco, rotation, exemplar, random/imagenet).
-def _target_ratio(size: tuple[int, int]) -> tuple[float, float]:
+def target_ratio(size: tuple[int, int]) -> tuple[float, float]:
     # Same convention as GradientFieldPairTransform: the crop's aspect range is
     # centred on the output's, so resizing does not systematically squash it.
     r = size[1] / size[0]
@@ -79,7 +79,7 @@ def backbone_normalization(model: Any) -> tuple[tuple[float, ...], tuple[float, 
     return tuple(float(m) for m in mean), tuple(float(s) for s in std)
 
 
-def _to_normalized_tensor(pil: Image.Image, mean: Sequence[float], std: Sequence[float]) -> torch.Tensor:
+def to_normalized_tensor(pil: Image.Image, mean: Sequence[float], std: Sequence[float]) -> torch.Tensor:
     rgb = TF.pil_to_tensor(pil).float().div_(255.0)
     return TF.normalize(rgb, list(mean), list(std))
 
@@ -93,12 +93,12 @@ def to_pil_rgb(image: Any) -> Image.Image:
         if image.ndim == 3 and image.shape[0] in (1, 3, 4) and image.shape[-1] not in (1, 3, 4):
             image = np.transpose(image, (1, 2, 0))
     if isinstance(image, np.ndarray):
-        from grmc_plugin.gradient_field import _to_uint8
+        from grmc_plugin.gradient_field import to_uint8
 
         arr = image[:, :, 0] if image.ndim == 3 and image.shape[2] == 1 else image
         if arr.ndim not in (2, 3) or (arr.ndim == 3 and arr.shape[2] not in (3, 4)):
             raise ValueError(f"expected an H x W, H x W x 3 or H x W x 4 image, got shape {image.shape}")
-        arr = _to_uint8(arr)
+        arr = to_uint8(arr)
         if arr.ndim == 2:
             arr = np.stack([arr] * 3, axis=-1)
         return Image.fromarray(np.ascontiguousarray(arr[:, :, :3]), mode="RGB")
@@ -140,7 +140,7 @@ class GradientFieldPairTransform:
         key_field: str = "loader",
         key_channels: int = 3,
     ) -> None:
-        self.input_size = _size2(input_size)
+        self.input_size = size2(input_size)
         lo, hi = float(scale[0]), float(scale[1])
         if not 0 < lo <= hi <= 1:
             raise ValueError(f"scale must satisfy 0 < min <= max <= 1, got {tuple(scale)}")
@@ -200,7 +200,7 @@ class GradientFieldPairTransform:
         )
 
 
-def _first(item: Any) -> Any:
+def first_image(item: Any) -> Any:
     # lightly's LightlyDataset and torchvision folders yield (image, label, filename)
     # or (image, label); datasets of this package yield dicts with "rgb".
     if isinstance(item, dict):
@@ -230,7 +230,7 @@ class GradientFieldCollate:
         for item in batch:
             if item is None:
                 continue
-            image = _first(item)
+            image = first_image(item)
             if isinstance(image, (tuple, list)) and len(image) == 2 and all(isinstance(t, torch.Tensor) for t in image):
                 q, k = image
             else:

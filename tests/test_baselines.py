@@ -10,7 +10,7 @@ import torch
 from safetensors.torch import save_file
 from torch.utils.data import DataLoader
 
-from grmc_plugin import GradMoCo, get_method, list_methods
+from grmc_plugin import get_method, GradMoCo, list_methods
 from grmc_plugin.config import PretrainConfig
 from grmc_plugin.depth import build_encoder
 from grmc_plugin.errors import CheckpointError, ConfigError, EncoderLoadError
@@ -63,24 +63,6 @@ def test_every_baseline_is_registered_and_listed():
     for name, cls in CLASSES.items():
         assert name in names and get_method(name) is cls and cls.method_name == name
     assert {n for n, c in CLASSES.items() if c.requires_training} == {"moco", "rotation", "exemplar"}
-
-
-def test_the_old_baselines_module_still_exports_every_name():
-    import importlib
-    import sys
-
-    sys.modules.pop("grmc_plugin.methods.baselines", None)
-    with pytest.warns(DeprecationWarning, match="baselines is deprecated"):
-        old = importlib.import_module("grmc_plugin.methods.baselines")
-    from grmc_plugin.methods import exemplar, initializers, moco, rotation
-
-    for name in old.__all__:
-        new_home = next(m for m in (moco, rotation, exemplar, initializers) if hasattr(m, name))
-        assert getattr(old, name) is getattr(new_home, name), name
-    assert old.MoCoBase is MoCoBase and old._sha256 is initializers._sha256
-    from grmc_plugin.methods.grmc import MoCoBase as from_grmc
-
-    assert from_grmc is MoCoBase
 
 
 def test_what_callers_need_to_know_is_on_the_method_classes(imagenet_file):

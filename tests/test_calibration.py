@@ -13,7 +13,7 @@ import yaml
 from grmc_plugin.errors import ConfigError
 from grmc_plugin.experiments.calibration import calibration_check
 from grmc_plugin.experiments.claim import claim_check
-from grmc_plugin.experiments.demo import _finetune_config, demo_verdict
+from grmc_plugin.experiments.demo import demo_finetune_config, demo_verdict
 from grmc_plugin.experiments.demo_settings import DemoSettings
 from grmc_plugin.experiments.efficiency import efficiency_interval
 from grmc_plugin.experiments.stats import paired_difference
@@ -117,11 +117,11 @@ def test_demo_verdict_prints_the_calibration_and_a_factor_per_budget():
 def test_finetune_epochs_sets_each_budgets_steps_and_never_fewer_than_finetune_steps():
     s = DemoSettings(finetune_epochs=20, finetune_steps=150, finetune_batch_size=8, labels=(10, 100, 300)).resolved()
     assert [s.finetune_steps_for(n) for n in (10, 100, 300, 305)] == [150, 260, 760, 780]
-    cfg = _finetune_config(s, "finetune", "random", 300, 0, Path("r"))
+    cfg = demo_finetune_config(s, "finetune", "random", 300, 0, Path("r"))
     assert cfg["trainer"]["max_steps"] == 760 and cfg["trainer"]["val_every_n_steps"] == 126
     fixed = DemoSettings(finetune_epochs=None).resolved()
     assert fixed.finetune_steps_for(300) == fixed.finetune_steps == 150
-    assert _finetune_config(fixed, "finetune", "random", 300, 0, Path("r"))["trainer"]["val_every_n_steps"] == 25
+    assert demo_finetune_config(fixed, "finetune", "random", 300, 0, Path("r"))["trainer"]["val_every_n_steps"] == 25
     # the demo's defaults: 16 epochs, so its whole-pool budget trains longer than its 1 %
     assert [DemoSettings().resolved().finetune_steps_for(n) for n in DemoSettings().labels] == [150, 2000]
     with pytest.raises(ConfigError, match="finetune_epochs"):

@@ -1,4 +1,5 @@
 import json
+from importlib import metadata
 import shutil
 import subprocess
 import warnings
@@ -34,7 +35,11 @@ def test_pretrain_on_a_folder_writes_checkpoint_and_timm_loadable_encoder(image_
     resolved = yaml.safe_load((run / "config.yaml").read_text())
     assert resolved["model"]["arch"] == "resnet18" and resolved["trainer"]["max_steps"] == 2
     env = json.loads((run / "environment.json").read_text())
-    assert env["torch"] == torch.__version__ and env["seed"] == 0
+    # the one environment record: the results files' numerics_environment, plus version, seed and argv
+    from grmc_plugin.runtime import numerics_environment
+
+    assert {k: v for k, v in env.items() if k not in ("grmc_plugin", "seed", "argv")} == numerics_environment()
+    assert env["packages"]["torch"] == metadata.version("torch") and env["seed"] == 0 and env["grmc_plugin"]
     assert env["cpu_kernels"] == torch.backends.cpu.get_cpu_capability() and env["cpu"]
     out = capsys.readouterr().out
     assert "exported encoder" in out

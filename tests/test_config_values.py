@@ -16,12 +16,12 @@ import pytest
 from grmc_plugin.cli import main
 from grmc_plugin.errors import ConfigError
 from grmc_plugin.config import (
-    FINETUNE_TRAINER_DEFAULTS,
+    argument_types,
     DataConfig,
+    FINETUNE_TRAINER_DEFAULTS,
     FinetuneDataConfig,
     ProbeConfig,
     TrainerConfig,
-    argument_types,
 )
 from grmc_plugin.methods.base import method_arguments
 from grmc_plugin.registry import get_method, list_methods
@@ -328,7 +328,7 @@ def test_bad_flag_is_one_line_naming_it(argv, names, cli_files, tmp_path, capsys
     import grmc_plugin.experiments.demo as demo
 
     # the first heavy step of each grid: a flag that gets past validation fails here, before any work
-    monkeypatch.setattr(benchmark, "_plan", _started)
+    monkeypatch.setattr(benchmark, "plan_cells", _started)
     monkeypatch.setattr(demo, "materialize_unlabeled", _started)
     values = {**cli_files, "tmp": str(tmp_path)}
     argv, names = [a.format(**values) for a in argv], names.format(**values)
@@ -351,33 +351,33 @@ def _benchmark_settings(*flags):
 
 @pytest.mark.parametrize("flag", ["--pretrain-batch-size", "--batch-size"])
 def test_benchmark_pretrain_batch_size_sets_the_pretraining_batch_only(flag, tmp_path):
-    from grmc_plugin.experiments.benchmark import _finetune_config, _pretrain_config
+    from grmc_plugin.experiments.grid import benchmark_finetune_config, benchmark_pretrain_config
 
     default, s = _benchmark_settings(), _benchmark_settings(flag, "16")
     assert s.pretrain_batch_size == 16 != default.pretrain_batch_size
     assert s.finetune_batch_size == default.finetune_batch_size != 16
     for method in ("grmc", "moco", "rotation", "exemplar"):  # with and without a queue
-        ours, theirs = (_pretrain_config(x, method, "resnet18", 0, tmp_path / "p", "data", 64) for x in (s, default))
+        ours, theirs = (benchmark_pretrain_config(x, method, "resnet18", 0, tmp_path / "p", "data", 64) for x in (s, default))
         assert ours["model"]["batch_size"] == 16
         theirs["model"]["batch_size"] = 16
         assert ours == theirs  # nothing else of pretraining changes
-    ours, theirs = (_finetune_config(x, "random", "resnet18", "densedepth", 0, tmp_path / "f", 0.5, 100)
+    ours, theirs = (benchmark_finetune_config(x, "random", "resnet18", "densedepth", 0, tmp_path / "f", 0.5, 100)
                     for x in (s, default))
     assert ours == theirs and ours["data"]["batch_size"] == default.finetune_batch_size  # fine-tuning is untouched
 
 
 def test_benchmark_calibrated_protocol_flags_reach_each_fine_tuning_cell(tmp_path):
-    from grmc_plugin.experiments.grid import _finetune_config
+    from grmc_plugin.experiments.grid import benchmark_finetune_config
 
     s = _benchmark_settings("--finetune-epochs", "2", "--finetune-min-steps", "7", "--finetune-lr", "3e-4",
                             "--finetune-lr-schedule", "cosine", "--decoder-width", "0.25", "--frozen-readout",
                             "--whole-pool-methods", "random")
     assert (s.finetune_lr, s.frozen_readout, s.whole_pool_methods) == (3e-4, True, ("random",))
-    cfg = _finetune_config(s, "random", "resnet18", "densedepth", 0, tmp_path / "f", 0.5, 100, frozen=True)
+    cfg = benchmark_finetune_config(s, "random", "resnet18", "densedepth", 0, tmp_path / "f", 0.5, 100, frozen=True)
     assert cfg["trainer"]["max_steps"] == 2 * 25  # 2 epochs of 100 labels at batch 4, above the 7-step floor
     assert {k: cfg["model"][k] for k in ("lr", "lr_schedule", "decoder_width", "freeze_encoder")} == {
         "lr": 3e-4, "lr_schedule": "cosine", "decoder_width": 0.25, "freeze_encoder": True}
-    assert _finetune_config(s, "random", "resnet18", "densedepth", 0, tmp_path / "f", 0.01, 2)["trainer"][
+    assert benchmark_finetune_config(s, "random", "resnet18", "densedepth", 0, tmp_path / "f", 0.01, 2)["trainer"][
         "max_steps"] == 7  # 2 epochs of 2 labels would be 2 steps
     for flags, flag in ((["--decoder-width", "0"], "--decoder-width"), (["--finetune-min-steps", "0"],
                                                                          "--finetune-min-steps"),
@@ -395,7 +395,7 @@ def test_benchmark_negative_pretrain_batch_size_blames_that_flag(tmp_path, capsy
     # The queue check used to blame --queue-size ("must be a multiple of the pretraining batch (-3)").
     import grmc_plugin.experiments.benchmark as benchmark
 
-    monkeypatch.setattr(benchmark, "_plan", _started)
+    monkeypatch.setattr(benchmark, "plan_cells", _started)
     assert main(["benchmark", "--quick", "--pretrain-batch-size", "-3", "--no-progress", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "--pretrain-batch-size" in err and "--queue-size" not in err, err
@@ -458,40 +458,40 @@ def test_demo_settings_refuse_bad_values_in_one_line(field, value):
 
 def test_demo_lr_flags_reach_every_method_and_init(tmp_path):
     from grmc_plugin.config import FinetuneConfig, PretrainConfig
-    from grmc_plugin.experiments.demo import _finetune_config, _pretrain_config
+    from grmc_plugin.experiments.demo import demo_finetune_config, demo_pretrain_config
 
     s = _demo_settings("--pretrain-lr", "0.06", "--finetune-lr", "3e-4").resolved()
     for method in s.pretrain_methods:
-        cfg = _pretrain_config(s, method, 0, tmp_path / method, tmp_path / "data")
+        cfg = demo_pretrain_config(s, method, 0, tmp_path / method, tmp_path / "data")
         assert cfg["model"]["lr"] == 0.06
         assert PretrainConfig.from_dict(cfg).model["lr"] == 0.06  # a config the trainer accepts, lr intact
     for protocol in ("finetune", "frozen"):
-        cfg = _finetune_config(s, protocol, "random", 10, 0, tmp_path / protocol)
+        cfg = demo_finetune_config(s, protocol, "random", 10, 0, tmp_path / protocol)
         assert FinetuneConfig.from_dict(cfg).model["lr"] == 3e-4
 
 
 def test_demo_encoder_lr_scale_reaches_every_fine_tuned_init_and_not_the_frozen_readout(tmp_path):
     from grmc_plugin.config import FinetuneConfig
     from grmc_plugin.depth import DepthModel
-    from grmc_plugin.experiments.demo import _finetune_config
+    from grmc_plugin.experiments.demo import demo_finetune_config
 
     s = _demo_settings("--encoder-lr-scale", "0.3").resolved()
     for encoder in ("random", str(tmp_path / "grmc.safetensors")):
-        model = FinetuneConfig.from_dict(_finetune_config(s, "finetune", encoder, 10, 0, tmp_path / "f")).model
+        model = FinetuneConfig.from_dict(demo_finetune_config(s, "finetune", encoder, 10, 0, tmp_path / "f")).model
         assert model["encoder_lr_scale"] == 0.3
-    frozen = _finetune_config(s, "frozen", "random", 10, 0, tmp_path / "z")["model"]
+    frozen = demo_finetune_config(s, "frozen", "random", 10, 0, tmp_path / "z")["model"]
     assert "encoder_lr_scale" not in frozen and frozen["freeze_encoder"] is True
     DepthModel(**{**frozen, "arch": "resnet18"})  # the frozen readout's model is one DepthModel accepts
     # the default records nothing, so the cells of earlier runs keep their settings and are skipped
-    assert "encoder_lr_scale" not in _finetune_config(_demo_settings().resolved(), "finetune", "random", 10, 0,
+    assert "encoder_lr_scale" not in demo_finetune_config(_demo_settings().resolved(), "finetune", "random", 10, 0,
                                                       tmp_path / "d")["model"]
     # and the report's settings say which ran
-    from grmc_plugin.experiments.tables import _demo_notes
+    from grmc_plugin.experiments.tables import demo_notes
 
     timing = dict(wall_s=1.0, cpu_count=2, torch_threads=1, skipped_runs=0, compute_s_of_all_runs=0.0)
-    notes = _demo_notes(s, timing, {"text": "v"}, "synthetic test split")
+    notes = demo_notes(s, timing, {"text": "v"}, "synthetic test split")
     assert "Adam lr 0.001 (cosine), the encoder at 0.3 x that lr; seeds" in notes
-    assert "the encoder at" not in _demo_notes(_demo_settings().resolved(), timing, {"text": "v"}, "test")
+    assert "the encoder at" not in demo_notes(_demo_settings().resolved(), timing, {"text": "v"}, "test")
 
 
 def test_print_config_shows_the_resolved_benchmark_and_demo_settings_without_running(capsys, tmp_path):

@@ -201,7 +201,7 @@ def test_data_zip_corrupt_member_crc(data_zip, tmp_path):
     with zipfile.ZipFile(stored) as zf:
         info = zf.getinfo(member)
     data = bytearray(stored.read_bytes())
-    start = nyu_mod._local_data_offset(stored, info)
+    start = nyu_mod.local_data_offset(stored, info)
     data[start + 40 : start + 60] = b"\x00" * 20  # bit rot inside the member
     stored.write_bytes(bytes(data))
     ds = NYUDataZip(stored, split="test")

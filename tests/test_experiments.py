@@ -74,13 +74,13 @@ def test_label_efficiency_lower_is_better_and_errors():
 
 def test_steps_multiple_keeps_the_run_length_and_caps_the_interval():
     # The run is never lengthened to a multiple of the interval: fit_resuming saves the final step.
-    assert cells._steps_multiple(750, 500) == (750, 500)
-    assert cells._steps_multiple(3, 500) == (3, 3)
-    assert cells._steps_multiple(1000, 500) == (1000, 500)
+    assert cells.steps_multiple(750, 500) == (750, 500)
+    assert cells.steps_multiple(3, 500) == (3, 3)
+    assert cells.steps_multiple(1000, 500) == (1000, 500)
 
 
 def test_cached_synthetic_lists_the_names_its_items_carry():
-    ds = cells._synthetic(4, (32, 32), split="train")
+    ds = cells.cached_synthetic(4, (32, 32), split="train")
     assert ds.names == [ds[i]["name"] for i in range(4)]
 
 
@@ -145,9 +145,9 @@ def test_quick_benchmark_fills_every_cell_of_all_three_tables(quick_run):
         assert row["run_dir"] == "" and row["num_labeled"] == random[f]["num_labeled"]
         assert row["num_images"] == 4 and row["eval_data"] == random[f]["eval_data"]
     from grmc_plugin.data.labels import read_subset_file, select_labeled_subset
-    from grmc_plugin.experiments.cells import _synthetic
+    from grmc_plugin.experiments.cells import cached_synthetic
 
-    names = _synthetic(200, (32, 32), split="train").names
+    names = cached_synthetic(200, (32, 32), split="train").names
     used = read_subset_file(Path(random[0.05]["run_dir"]) / "labeled_subset.txt")
     assert sorted(used) == sorted(names[i] for i in select_labeled_subset(names, num_labels=10, seed=0))
     assert {r["num_labeled"] for r in t2} == {2, 6, 10, 20}  # 1/3/5/10 % of the 200 quick training scenes
@@ -194,11 +194,11 @@ def test_quick_benchmark_writes_results_md_and_csv(quick_run):
 
 
 def test_cpu_profile_plans_table2_with_five_seeds_on_two_pretraining_seeds():
-    from grmc_plugin.experiments.benchmark import _plan, _pretrain_seed_for
+    from grmc_plugin.experiments.grid import plan_cells, pretrain_seed_for
 
     s = BenchmarkSettings(profile="cpu").resolved()
     assert s.preset == "cpu" and not s.smoke and s.tables == (2,) and s.finetune_lr == 1e-3
-    plan = _plan(s)
+    plan = plan_cells(s)
     # random/rotation/moco/grmc x 1/10 % x 5 seeds, the frozen readout at 1 %, and random alone at 100 %
     assert len(plan.finetunes) == 4 * 2 * 5 + 4 * 5 + 5
     assert {c["method"] for c in plan.finetunes} == {"random", "rotation", "moco", "grmc"}
@@ -206,31 +206,31 @@ def test_cpu_profile_plans_table2_with_five_seeds_on_two_pretraining_seeds():
     frozen = [c for c in plan.finetunes if c.get("protocol") == "frozen"]
     assert len(frozen) == 20 and {c["fraction"] for c in frozen} == {0.01}
     assert plan.pre_methods == ["grmc", "moco", "rotation"] and plan.pre_seeds == [0, 1]
-    assert [_pretrain_seed_for(s, plan, k) for k in s.seeds] == [0, 1, 0, 1, 0]
-    from grmc_plugin.experiments.benchmark import _pretrain_config
+    assert [pretrain_seed_for(s, plan, k) for k in s.seeds] == [0, 1, 0, 1, 0]
+    from grmc_plugin.experiments.grid import benchmark_pretrain_config
 
-    cfg = _pretrain_config(s, "grmc", "resnet18", 0, Path("r"), "data", 2400)
+    cfg = benchmark_pretrain_config(s, "grmc", "resnet18", 0, Path("r"), "data", 2400)
     assert cfg["model"]["bn_splits"] == 4 and cfg["model"]["lr_schedule"] == "constant"
     assert cfg["model"]["proj_batch_norm"] is True
     assert cfg["probe"]["data"] == "synthetic"
     # on NYU the probe reads the training file's train split, never the test file the tables score
     nyu = dataclasses.replace(s, nyu="nyu_data.zip", nyu_test="nyu_test.zip")
-    assert _pretrain_config(nyu, "grmc", "resnet18", 0, Path("r"), "data", 2400)["probe"] == {
+    assert benchmark_pretrain_config(nyu, "grmc", "resnet18", 0, Path("r"), "data", 2400)["probe"] == {
         "data": "nyu_data.zip", "split": "train", "every_n_steps": s.probe_every}
-    from grmc_plugin.experiments.grid import _finetune_config
+    from grmc_plugin.experiments.grid import benchmark_finetune_config
 
     # the profile fine-tunes with fused Adam; the other presets' cells keep their recorded settings
-    ft = _finetune_config(s, "random", "resnet18", "densedepth", 0, Path("r"), 0.01, 10)
+    ft = benchmark_finetune_config(s, "random", "resnet18", "densedepth", 0, Path("r"), 0.01, 10)
     assert ft["model"]["fused_adam"] is True and ft["model"]["lr_schedule"] == "cosine"
     # 20 epochs of each budget's labels at batch 8, never fewer than 150 steps
     assert ft["trainer"]["max_steps"] == 150 and "freeze_encoder" not in ft["model"]
-    assert _finetune_config(s, "random", "resnet18", "densedepth", 0, Path("r"), 0.1, 100)["trainer"][
+    assert benchmark_finetune_config(s, "random", "resnet18", "densedepth", 0, Path("r"), 0.1, 100)["trainer"][
         "max_steps"] == 20 * 13
-    assert _finetune_config(s, "random", "resnet18", "densedepth", 0, Path("r"), 1.0, 1000)["trainer"][
+    assert benchmark_finetune_config(s, "random", "resnet18", "densedepth", 0, Path("r"), 1.0, 1000)["trainer"][
         "max_steps"] == 20 * 125
-    assert _finetune_config(s, "grmc", "resnet18", "densedepth", 0, Path("r"), 0.01, 10, frozen=True)["model"][
+    assert benchmark_finetune_config(s, "grmc", "resnet18", "densedepth", 0, Path("r"), 0.01, 10, frozen=True)["model"][
         "freeze_encoder"] is True
-    other = _finetune_config(BenchmarkSettings(quick=True).resolved(), "random", "resnet18", "densedepth", 0,
+    other = benchmark_finetune_config(BenchmarkSettings(quick=True).resolved(), "random", "resnet18", "densedepth", 0,
                              Path("r"), 0.01, 2)
     assert "fused_adam" not in other["model"]
     with pytest.raises(ConfigError, match="fused_adam"):
@@ -448,9 +448,9 @@ def test_demo_runs_end_to_end_and_writes_every_figure(tmp_path, monkeypatch):
     assert len(result["results"]) == 11 * 2  # x 2 seeds
     # the image-blind prior of a seed sees exactly the labels that seed's fine-tuning runs trained on
     from grmc_plugin.data.labels import read_subset_file, select_labeled_subset
-    from grmc_plugin.experiments.cells import _synthetic
+    from grmc_plugin.experiments.cells import cached_synthetic
 
-    train = _synthetic(20, (32, 32), split="train")
+    train = cached_synthetic(20, (32, 32), split="train")
     for seed in (0, 1):
         used = read_subset_file(tmp_path / "demo" / "finetune" / "random" / "labels4" / f"seed{seed}" /
                                 "labeled_subset.txt")
@@ -528,10 +528,10 @@ def test_numerics_environment_reports_this_interpreter_torch_and_its_cpu_kernels
 def test_demo_keeps_a_full_run_timing_written_before_a_setting_existed(tmp_path):
     import dataclasses
 
-    from grmc_plugin.experiments.demo import _jsonable, _previous_full_run
+    from grmc_plugin.experiments.demo import _previous_full_run, jsonable
 
     s = DemoSettings().resolved()
-    settings = _jsonable(dataclasses.asdict(s))
+    settings = jsonable(dataclasses.asdict(s))
     full = {"wall_s": 873.1}
     old = {k: v for k, v in settings.items() if k != "encoder_lr_scale"}  # a results.json from before the key
     (tmp_path / "results.json").write_text(json.dumps({"settings": old, "timing": {"full_run": full}}))
@@ -632,16 +632,16 @@ def test_demo_settings_are_validated():
 
 def test_demo_precision_reaches_every_run_config_only_when_set():
     from grmc_plugin.cli import build_parser, demo_settings_from_args
-    from grmc_plugin.experiments.demo import _finetune_config, _pretrain_config
+    from grmc_plugin.experiments.demo import demo_finetune_config, demo_pretrain_config
 
     args = build_parser().parse_args(["demo", "--precision", "32-true"])
     fp32 = demo_settings_from_args(args).resolved()  # cells of float32 runs keep their recorded configs
-    assert "precision" not in _finetune_config(fp32, "finetune", "random", 10, 0, Path("r"))["trainer"]
-    assert "precision" not in _pretrain_config(fp32, "grmc", 0, Path("r"), Path("f"))["trainer"]
+    assert "precision" not in demo_finetune_config(fp32, "finetune", "random", 10, 0, Path("r"))["trainer"]
+    assert "precision" not in demo_pretrain_config(fp32, "grmc", 0, Path("r"), Path("f"))["trainer"]
     bf16 = DemoSettings().resolved()  # the default
     for protocol in ("finetune", "frozen"):
-        assert _finetune_config(bf16, protocol, "random", 10, 0, Path("r"))["trainer"]["precision"] == "bf16-mixed"
-    assert _pretrain_config(bf16, "grmc", 0, Path("r"), Path("f"))["trainer"]["precision"] == "bf16-mixed"
+        assert demo_finetune_config(bf16, protocol, "random", 10, 0, Path("r"))["trainer"]["precision"] == "bf16-mixed"
+    assert demo_pretrain_config(bf16, "grmc", 0, Path("r"), Path("f"))["trainer"]["precision"] == "bf16-mixed"
 
 
 def test_demo_runs_only_the_whole_pool_inits_and_seeds_at_a_whole_pool_budget():
@@ -670,13 +670,13 @@ def test_demo_runs_only_the_whole_pool_inits_and_seeds_at_a_whole_pool_budget():
 def test_demo_fine_tuning_lr_schedule_reaches_the_cell_config_only_when_set():
     # cells of runs without the key keep their recorded settings (a rerun skips them)
     from grmc_plugin.cli import build_parser, demo_settings_from_args
-    from grmc_plugin.experiments.demo import _finetune_config
+    from grmc_plugin.experiments.demo import demo_finetune_config
 
     args = build_parser().parse_args(["demo", "--finetune-lr-schedule", "constant"])
-    constant = _finetune_config(demo_settings_from_args(args).resolved(), "finetune", "random", 10, 0, Path("r"))
+    constant = demo_finetune_config(demo_settings_from_args(args).resolved(), "finetune", "random", 10, 0, Path("r"))
     assert "lr_schedule" not in constant["model"]
     cosine = DemoSettings().resolved()  # the default
-    assert _finetune_config(cosine, "finetune", "random", 10, 0, Path("r"))["model"]["lr_schedule"] == "cosine"
+    assert demo_finetune_config(cosine, "finetune", "random", 10, 0, Path("r"))["model"]["lr_schedule"] == "cosine"
 
 
 def test_every_nyu_table2_cell_trains_exactly_the_epochs_it_reports(tmp_path):
@@ -686,7 +686,7 @@ def test_every_nyu_table2_cell_trains_exactly_the_epochs_it_reports(tmp_path):
     import math
 
     from grmc_plugin.data.labels import num_labeled
-    from grmc_plugin.experiments.benchmark import _finetune_config
+    from grmc_plugin.experiments.grid import benchmark_finetune_config
 
     nyu = tmp_path / "nyu_data.zip"
     nyu.write_bytes(b"")  # only its existence is checked while resolving the settings
@@ -695,7 +695,7 @@ def test_every_nyu_table2_cell_trains_exactly_the_epochs_it_reports(tmp_path):
     steps = {}
     for fraction in s.label_fractions:
         n = num_labeled(50688, fraction=fraction)
-        cfg = _finetune_config(s, "random", "densenet161", "densedepth", 0, tmp_path / "run", fraction, n)
+        cfg = benchmark_finetune_config(s, "random", "densenet161", "densedepth", 0, tmp_path / "run", fraction, n)
         steps[fraction] = cfg["trainer"]["max_steps"]
         assert steps[fraction] == 20 * math.ceil(n / 4)
         assert cfg["trainer"]["checkpoint_every_n_steps"] <= steps[fraction]
@@ -705,12 +705,12 @@ def test_every_nyu_table2_cell_trains_exactly_the_epochs_it_reports(tmp_path):
 def test_every_pretraining_method_gets_the_same_step_budget(tmp_path):
     # NYU preset: 200 epochs of the 50,688-image pool are 158,400 steps at batch 64, for Exemplar
     # (which trains on 8,000 seed images) as for grmc; before, Exemplar ran ~6x fewer steps.
-    from grmc_plugin.experiments.benchmark import _pretrain_config
+    from grmc_plugin.experiments.grid import benchmark_pretrain_config
 
     nyu = tmp_path / "nyu_data.zip"
     nyu.write_bytes(b"")
     s = ex.BenchmarkSettings(nyu=str(nyu)).resolved()
-    configs = {m: _pretrain_config(s, m, "resnet50", 0, tmp_path / m, str(nyu), 50688)
+    configs = {m: benchmark_pretrain_config(s, m, "resnet50", 0, tmp_path / m, str(nyu), 50688)
                for m in ("grmc", "moco", "rotation", "exemplar")}
     assert {c["trainer"]["max_steps"] for c in configs.values()} == {200 * (50688 // 64)}
     assert configs["exemplar"]["model"]["num_exemplars"] == 8000

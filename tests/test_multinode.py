@@ -238,7 +238,7 @@ def test_launcher_and_flags_that_disagree_are_one_line(tmp_path, monkeypatch, ca
 
 def test_agreeing_launchers_pass(monkeypatch):
     from grmc_plugin.config import TrainerConfig
-    from grmc_plugin.training import check_launcher
+    from grmc_plugin.trainer import check_launcher
 
     for name in LAUNCHER_VARS:
         monkeypatch.delenv(name, raising=False)
@@ -268,7 +268,7 @@ def test_fsdp_is_lightnings_fsdp_and_needs_a_gpu(tmp_path):
 
     from grmc_plugin.config import TrainerConfig
     from grmc_plugin.errors import ConfigError
-    from grmc_plugin.training import build_strategy, build_trainer
+    from grmc_plugin.trainer import build_strategy, build_trainer
 
     assert isinstance(build_strategy(TrainerConfig(strategy="fsdp")), FSDPStrategy)
     assert isinstance(build_strategy(TrainerConfig(num_nodes=2)), DDPStrategy)

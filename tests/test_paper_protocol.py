@@ -148,8 +148,8 @@ def test_every_benchmark_table_is_followed_by_its_scoring_line(quick, zero_shot)
 
 def test_the_demo_report_prints_the_scoring_line_under_its_table(tmp_path):
     from grmc_plugin.experiments.cells import scoring_text
-    from grmc_plugin.experiments.demo import DemoSettings, _demo_runs, _write_demo_index, demo_verdict
-    from grmc_plugin.experiments.tables import _demo_notes, demo_markdown
+    from grmc_plugin.experiments.demo import _demo_runs, demo_verdict, DemoSettings, write_demo_index
+    from grmc_plugin.experiments.tables import demo_markdown, demo_notes
 
     s = DemoSettings(tiny=True, frozen_readout=True).resolved()
     results = [dict(protocol=p, method=m, labels=n, fraction=n / s.train_images, seed=k, d1=0.5 + 0.01 * k, d2=0.8,
@@ -157,8 +157,8 @@ def test_the_demo_report_prints_the_scoring_line_under_its_table(tmp_path):
     markdown = demo_markdown(results, s)
     timing = dict(wall_s=1.0, load_avg_start=None, load_avg_end=None, cpu_count=2, torch_threads=1, trained_runs=0,
                   skipped_runs=0, compute_s_of_all_runs=0.0)
-    notes = _demo_notes(s, timing, demo_verdict(results, s), "synthetic test split")
-    index = _write_demo_index(tmp_path, markdown, {}, notes).read_text()
+    notes = demo_notes(s, timing, demo_verdict(results, s), "synthetic test split")
+    index = write_demo_index(tmp_path, markdown, {}, notes).read_text()
     for md in (markdown, index):
         after = _lines_after_tables(md)
         assert after == [f"Scored: {scoring_text()}."]  # the demo has one table
@@ -172,37 +172,37 @@ def test_benchmark_protocol_paper_switches_every_method_and_the_scoring(tmp_path
     from grmc_plugin.config import FinetuneConfig, PretrainConfig
     from grmc_plugin.errors import ConfigError
     from grmc_plugin.experiments import BenchmarkSettings
-    from grmc_plugin.experiments.grid import _evaluation_sets, _finetune_config, _pretrain_config
+    from grmc_plugin.experiments.grid import benchmark_finetune_config, benchmark_pretrain_config, evaluation_sets
     from grmc_plugin.experiments.tables import benchmark_markdown
 
     ours = BenchmarkSettings(quick=True, out=str(tmp_path)).resolved()
     paper = BenchmarkSettings(quick=True, out=str(tmp_path), protocol="paper").resolved()
     for method in ("grmc", "moco", "rotation", "exemplar"):
-        base = _pretrain_config(ours, method, "resnet18", 0, Path("r"), "data", 16)
-        cfg = _pretrain_config(paper, method, "resnet18", 0, Path("r"), "data", 16)
+        base = benchmark_pretrain_config(ours, method, "resnet18", 0, Path("r"), "data", 16)
+        cfg = benchmark_pretrain_config(paper, method, "resnet18", 0, Path("r"), "data", 16)
         changed = {k: v for k, v in cfg["model"].items() if base["model"].get(k) != v}
         head = {"proj_batch_norm": False} if method in ("grmc", "moco") else {}  # the paper's head: no BN
         assert changed == {"input_standardize": False, "lr_schedule": "step", "lr_step_epochs": 30,
                            "lr_step_gamma": 0.1, **head}, method
         PretrainConfig.from_dict(cfg)  # every method takes them (checked, not built)
     # Exemplar's epochs are over its 8000 seed images: 30 epochs of NYU's 50,688 images are 190 of them
-    exemplar = _pretrain_config(paper, "exemplar", "resnet18", 0, Path("r"), "data", 50688)["model"]
+    exemplar = benchmark_pretrain_config(paper, "exemplar", "resnet18", 0, Path("r"), "data", 50688)["model"]
     assert exemplar["num_exemplars"] == 8000 and exemplar["lr_step_epochs"] == 190
-    assert _pretrain_config(paper, "grmc", "resnet18", 0, Path("r"), "data", 50688)["model"]["lr_step_epochs"] == 30
-    dd = _finetune_config(paper, "random", "resnet18", "densedepth", 0, Path("f"), 0.1, 20)
-    fcrn = _finetune_config(paper, "random", "resnet18", "fcrn", 0, Path("f"), 0.1, 20)
+    assert benchmark_pretrain_config(paper, "grmc", "resnet18", 0, Path("r"), "data", 50688)["model"]["lr_step_epochs"] == 30
+    dd = benchmark_finetune_config(paper, "random", "resnet18", "densedepth", 0, Path("f"), 0.1, 20)
+    fcrn = benchmark_finetune_config(paper, "random", "resnet18", "fcrn", 0, Path("f"), 0.1, 20)
     assert dd["model"]["loss"] == "densedepth_no_grad" and "loss" not in fcrn["model"]
     FinetuneConfig.from_dict(dd)
-    assert "loss" not in _finetune_config(ours, "random", "resnet18", "densedepth", 0, Path("f"), 0.1, 20)["model"]
+    assert "loss" not in benchmark_finetune_config(ours, "random", "resnet18", "densedepth", 0, Path("f"), 0.1, 20)["model"]
     # the evaluators clip at 0.1 m (the Make3D one too), and every table says so
-    evals = _evaluation_sets(paper)
+    evals = evaluation_sets(paper)
     assert [fn.clip_min for fn in evals.evaluators.values()] == [0.1, 0.1]
     make3d = tmp_path / "make3d"
     (make3d / "Test134").mkdir(parents=True)
     (make3d / "Gridlaserdata").mkdir()
     from dataclasses import replace
 
-    assert _evaluation_sets(replace(paper, make3d=str(make3d))).evaluators["make3d"].clip_min == 0.1
+    assert evaluation_sets(replace(paper, make3d=str(make3d))).evaluators["make3d"].clip_min == 0.1
     # a stored evaluation scored at another clip is scored again, not reused under the new label
     from grmc_plugin.experiments.cells import _same_scoring
 

@@ -1,7 +1,7 @@
 import pytest
 import torch
 
-from grmc_plugin import GradMoCo, GradientFieldMoCo, get_method, list_methods, register_method
+from grmc_plugin import GradMoCo, get_method, list_methods, register_method
 from grmc_plugin.config import PretrainConfig
 from grmc_plugin.methods.base import PretrainMethod
 from grmc_plugin.transforms import GradientFieldCollate
@@ -9,7 +9,7 @@ from grmc_plugin.transforms import GradientFieldCollate
 
 def test_grmc_is_registered():
     assert "grmc" in list_methods()
-    assert get_method("grmc") is GradMoCo is GradientFieldMoCo
+    assert get_method("grmc") is GradMoCo
 
 
 def test_unknown_method_lists_the_known_ones():

@@ -15,10 +15,10 @@ from torch import nn
 from grmc_plugin.data.synthetic import render_scene
 from grmc_plugin.errors import DataFormatError
 from grmc_plugin.report import (
-    INVALID_COLOR,
-    _kernel_mosaic,
     first_layer_kernels,
     first_rgb_conv,
+    INVALID_COLOR,
+    kernel_mosaic,
     plot_first_layer_kernels,
     plot_gradient_field,
     plot_label_efficiency,
@@ -119,7 +119,7 @@ def test_kernel_mosaic_normalises_each_kernel():
     weight[0] = torch.linspace(-2.0, 5.0, 27).reshape(3, 3, 3)
     weight[1] = 1e-3 * torch.arange(27.0).reshape(3, 3, 3)  # tiny kernels still span [0, 1]
     # weight[2..4] are constant (zero): mid grey, not NaN
-    mosaic, shown = _kernel_mosaic(weight, max_kernels=4)
+    mosaic, shown = kernel_mosaic(weight, max_kernels=4)
     assert shown == 4
     assert np.isfinite(mosaic).all() and mosaic.min() >= 0.0 and mosaic.max() <= 1.0
     scale = round(28 / 3)

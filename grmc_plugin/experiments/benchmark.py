@@ -21,24 +21,21 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from grmc_plugin.errors import ConfigError
-from grmc_plugin.experiments.cells import _Cells, _import_baselines, _progress_bar, _write_csv
-from grmc_plugin.experiments.grid import (  # noqa: F401 - _finetune_config, _plan, ... are imported from here too
-    _evaluation_sets,
-    _finetune_config,
-    _finetune_rows,
-    _prior_rows,
-    _plan,
-    _pretrain_config,
-    _pretrain_encoders,
-    _pretrain_seed_for,
-    _Run,
+from grmc_plugin.experiments.cells import Cells
+from grmc_plugin.experiments.grid import (
+    BenchmarkRun,
+    evaluation_sets,
+    finetune_rows,
+    plan_cells,
+    pretrain_encoders,
+    prior_rows,
 )
 from grmc_plugin.experiments.paper import HEADS, LABEL_FRACTIONS, TABLE1_METHODS
 from grmc_plugin.experiments.parallel import fill_cells, job_count, torch_threads, usable_cores
 from grmc_plugin.experiments.tables import benchmark_markdown
-from grmc_plugin.io import atomic_write, atomic_write_json
+from grmc_plugin.io import atomic_write, atomic_write_json, write_csv
 from grmc_plugin.registry import get_method
-from grmc_plugin.runtime import numerics_environment
+from grmc_plugin.runtime import numerics_environment, progress_bar
 
 __all__ = ["BenchmarkSettings", "run_benchmark"]
 
@@ -236,7 +233,6 @@ class BenchmarkSettings:
         from grmc_plugin.depth import list_heads
         from grmc_plugin.registry import list_methods
 
-        _import_baselines()
         known = list_methods()
         bad = [m for m in self.methods if m not in known]
         if bad:
@@ -339,11 +335,10 @@ def run_benchmark(settings: BenchmarkSettings) -> dict[str, Any]:
     s = settings.resolved()
     out = Path(s.out)
     out.mkdir(parents=True, exist_ok=True)
-    _import_baselines()
-    plan = _plan(s)
-    evals = _evaluation_sets(s)
-    progress = _progress_bar(plan.steps, "benchmark", s.progress)
-    run = _Run(s, out, plan, evals, _Cells(out, progress))
+    plan = plan_cells(s)
+    evals = evaluation_sets(s)
+    progress = progress_bar(plan.steps, "benchmark", s.progress)
+    run = BenchmarkRun(s, out, plan, evals, Cells(out, progress))
     jobs, ran_in_workers = job_count(s), 0
     try:
         if jobs > 1:
@@ -352,8 +347,8 @@ def run_benchmark(settings: BenchmarkSettings) -> dict[str, Any]:
                 progress.close()
             progress = run.cells.progress = None  # the assembling pass below trains nothing
         with torch_threads(s.threads):  # the serial pass: every cell here when jobs == 1, else none
-            encoders = _pretrain_encoders(run)
-            rows = _finetune_rows(run, encoders) + _prior_rows(run)
+            encoders = pretrain_encoders(run)
+            rows = finetune_rows(run, encoders) + prior_rows(run)
     finally:
         if progress is not None:
             progress.close()
@@ -378,7 +373,7 @@ _CSV_COLUMNS = ("table", "head", "arch", "method", "protocol", "label_fraction",
 def _write_benchmark_outputs(out: Path, rows: list[dict], markdown: str, s: BenchmarkSettings,
                              environment: Mapping[str, Any] | None = None) -> dict[str, str]:
     md = atomic_write(out / "results.md", lambda p: p.write_text(markdown, encoding="utf-8"))
-    csv_path = _write_csv(out / "results.csv", rows, _CSV_COLUMNS)
+    csv_path = write_csv(out / "results.csv", rows, _CSV_COLUMNS)
     settings = {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(s).items()}
     settings["imagenet_weights"] = s.imagenet_files()
     js = atomic_write_json(out / "results.json", {"settings": settings, "preset": s.preset, "rows": rows,
@@ -396,7 +391,7 @@ def write_benchmark_figures(out: Path, rows: Sequence[Mapping[str, Any]], s: Ben
     """
     if importlib.util.find_spec("matplotlib") is None:
         return {}
-    from grmc_plugin.experiments.demo_report import latest_metrics_csv
+    from grmc_plugin.report.curves import latest_metrics_csv
     from grmc_plugin.report import plot_label_efficiency, plot_training_curves
 
     paths: dict[str, str] = {}

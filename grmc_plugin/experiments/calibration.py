@@ -34,7 +34,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["Criterion", "Calibration", "calibration_check"]
+__all__ = ["Criterion", "Calibration", "calibration_check", "run_calibration"]
 
 
 @dataclass(frozen=True)
@@ -163,6 +163,18 @@ def calibration_check(rows: Sequence[Mapping[str, Any]], pool_rows: Sequence[Map
         "d": _std_criterion(stats, budgets[1:], max_std),
     }
     return Calibration(budgets, stats, prior_mean, pool, criteria)
+
+
+def run_calibration(rows: Sequence[Mapping[str, Any]], pool_rows: Sequence[Mapping[str, Any]] = ()) -> Calibration | None:
+    """:func:`calibration_check` of a finished run, or None where it has nothing to calibrate on.
+
+    A run with one budget, or without random init, cannot say whether its
+    instrument sees; its report then shows no calibration instead of failing.
+    """
+    try:
+        return calibration_check(rows, pool_rows)
+    except ValueError:
+        return None
 
 
 def _std_criterion(stats: Mapping[int, tuple[float, float | None, int]], budgets: Sequence[int],

@@ -23,8 +23,7 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 import numpy as np
 
 from grmc_plugin.errors import CheckpointError, ConfigError
-from grmc_plugin.io import atomic_directory, atomic_write_json, write_csv
-from grmc_plugin.runtime import progress_bar as _progress_bar  # noqa: F401 - benchmark and demo import it from here
+from grmc_plugin.io import atomic_directory, atomic_write_json
 
 __all__ = ["CellSettingsError", "materialize_unlabeled"]
 
@@ -32,7 +31,7 @@ __all__ = ["CellSettingsError", "materialize_unlabeled"]
 # ======================================================================================
 # small helpers
 # ======================================================================================
-def _jsonable(obj: Any) -> Any:
+def jsonable(obj: Any) -> Any:
     return json.loads(json.dumps(obj, default=str))
 
 
@@ -53,7 +52,7 @@ def scoring_text(clip_min: float = 1e-3) -> str:
     return f"{crop} (at 480 x 640, scaled to the image), predictions clipped to [{clip_min:g}, 10] m, flip TTA, per-image mean"
 
 
-def _steps_multiple(steps: int, every: int) -> tuple[int, int]:
+def steps_multiple(steps: int, every: int) -> tuple[int, int]:
     """``(max_steps, checkpoint_every)``: exactly ``steps``, checkpointing every ``every`` (at most ``steps``).
 
     The run is never lengthened to a multiple of the interval (that made the
@@ -84,20 +83,14 @@ def paired_pretrain_seed(seeds: Sequence[int], pretrain_seeds: Sequence[int], se
     return pretrain_seeds[list(seeds).index(seed) % len(pretrain_seeds)]
 
 
-def _import_baselines() -> None:
-    # The built-in methods register themselves when their package is imported.
-    with contextlib.suppress(ImportError):
-        import grmc_plugin.methods  # noqa: F401
-
-
-def _all_metrics() -> tuple[str, ...]:
+def all_metrics() -> tuple[str, ...]:
     from grmc_plugin.metrics import METRIC_NAMES
 
     return tuple(METRIC_NAMES)
 
 
 @contextlib.contextmanager
-def _quiet_lightning() -> Iterator[None]:
+def quiet_lightning() -> Iterator[None]:
     """Silence Lightning's per-run banners and the warnings that tiny CPU runs always trigger."""
     names = ("pytorch_lightning", "lightning.pytorch", "lightning_fabric", "lightning")
     loggers = [logging.getLogger(n) for n in names]
@@ -125,7 +118,7 @@ def _quiet_lightning() -> Iterator[None]:
 # ======================================================================================
 # synthetic data
 # ======================================================================================
-def _synthetic(n: int, size: Sequence[int], **kwargs: Any):
+def cached_synthetic(n: int, size: Sequence[int], **kwargs: Any):
     """A cached ``SyntheticRGBD`` that also lists its sample names.
 
     Choosing a labeled subset needs every sample's name; without a ``names``
@@ -141,7 +134,7 @@ def _synthetic(n: int, size: Sequence[int], **kwargs: Any):
     return ds
 
 
-class _TrainSets:
+class TrainSets:
     """Synthetic labeled training sets shared by the fine-tuning cells of one run, each image rendered once.
 
     ``finetune()`` alone builds an uncached ``SyntheticRGBD`` when no data path
@@ -161,7 +154,7 @@ class _TrainSets:
             return None
         key = ("train", int(data.synthetic_images), tuple(int(s) for s in data.synthetic_size))
         if key not in self.datasets:
-            self.datasets[key] = _synthetic(key[1], key[2], split="train")
+            self.datasets[key] = cached_synthetic(key[1], key[2], split="train")
         return self.datasets[key]
 
 
@@ -207,7 +200,7 @@ class CellSettingsError(ConfigError):
     """A finished cell of the output directory was run with other settings (never mixed silently)."""
 
 
-class _Cells:
+class Cells:
     """Bookkeeping of finished / skipped cells, shared by the benchmark and the demo."""
 
     def __init__(self, root: str | os.PathLike, progress: Any = None) -> None:
@@ -247,7 +240,7 @@ class _Cells:
             state = json.loads(marker.read_text())
         except json.JSONDecodeError:
             return None  # a torn file cannot happen (atomic writes), but never trust a foreign one
-        saved, wanted = state.get("config"), self.portable(_jsonable(config))
+        saved, wanted = state.get("config"), self.portable(jsonable(config))
         if saved != wanted:
             diff = sorted(_diff_keys(saved or {}, wanted))
             raise CellSettingsError(
@@ -267,7 +260,7 @@ class _Cells:
         return obj
 
     def write(self, path: Path, state: Mapping[str, Any]) -> None:
-        atomic_write_json(path / "cell.json", self.portable(_jsonable(state)))
+        atomic_write_json(path / "cell.json", self.portable(jsonable(state)))
 
 
 def _diff_keys(a: Any, b: Any, prefix: str = "") -> list[str]:
@@ -279,7 +272,7 @@ def _diff_keys(a: Any, b: Any, prefix: str = "") -> list[str]:
     return [] if a == b else [prefix.rstrip(".")]
 
 
-def _pretrain_cell(cells: _Cells, run_dir: Path, cfg_dict: dict, *, keep_checkpoint: bool = True) -> dict:
+def pretrain_cell(cells: Cells, run_dir: Path, cfg_dict: dict, *, keep_checkpoint: bool = True) -> dict:
     """Pretrain once (resuming an interrupted run); returns pretrain()'s result.
 
     Without ``keep_checkpoint`` the Lightning checkpoint is deleted once the
@@ -295,7 +288,7 @@ def _pretrain_cell(cells: _Cells, run_dir: Path, cfg_dict: dict, *, keep_checkpo
     cfg = PretrainConfig.from_dict(cfg_dict, source=str(run_dir))
     last = run_dir / "checkpoints" / "last.ckpt"
     start = time.time()
-    with _quiet_lightning():
+    with quiet_lightning():
         result = pretrain(cfg, resume="auto" if last.is_file() else None)
     cells.trained += 1
     cells.write(run_dir, {"config": cfg_dict, "result": result, "elapsed_s": round(time.time() - start, 2),
@@ -305,14 +298,14 @@ def _pretrain_cell(cells: _Cells, run_dir: Path, cfg_dict: dict, *, keep_checkpo
     return result
 
 
-def _finetune_cell(
-    cells: _Cells,
+def finetune_cell(
+    cells: Cells,
     run_dir: Path,
     cfg_dict: dict,
     evaluations: Mapping[str, Callable[[str], dict]],
     *,
     keep_checkpoint: bool = True,
-    train_sets: _TrainSets | None = None,
+    train_sets: TrainSets | None = None,
 ) -> dict:
     """Fine-tune (or resume) and run every evaluation not yet recorded; returns the cell state.
 
@@ -334,7 +327,7 @@ def _finetune_cell(
         cfg = FinetuneConfig.from_dict(cfg_dict, source=str(run_dir))
         dataset = train_sets.get(cfg.data) if train_sets is not None else None
         start = time.time()
-        with _quiet_lightning():
+        with quiet_lightning():
             result = finetune(cfg, resume="auto" if ckpt.is_file() else None, dataset=dataset)
         _check_final_checkpoint(Path(result["checkpoint"]), int(result["global_step"]))
         cells.trained += 1
@@ -383,7 +376,7 @@ def _check_final_checkpoint(path: Path, global_step: int) -> None:
 # ======================================================================================
 # evaluation sets
 # ======================================================================================
-def _synthetic_evaluator(dataset: Any, device: str, batch_size: int = 16,
+def synthetic_evaluator(dataset: Any, device: str, batch_size: int = 16,
                          clip_min: float | None = None) -> Callable[[str], dict]:
     def run(ckpt: str) -> dict:
         from grmc_plugin.finetuning import load_depth_model
@@ -393,7 +386,7 @@ def _synthetic_evaluator(dataset: Any, device: str, batch_size: int = 16,
         result["data"] = repr(dataset)
         return result
 
-    run.clip_min = clip_min  # type: ignore[attr-defined] - _finetune_cell compares it with a stored evaluation
+    run.clip_min = clip_min  # type: ignore[attr-defined] - finetune_cell compares it with a stored evaluation
     run.dataset = dataset  # type: ignore[attr-defined] - what models other than checkpoints are scored on
     return run
 
@@ -408,7 +401,7 @@ def _synthetic_score(model: Any, dataset: Any, device: str, batch_size: int = 16
                     device=resolve_device(device), clip_min=clip_min)
 
 
-def _synthetic_prior_scores(train: Any, counts: Sequence[int], seeds: Sequence[int], dataset: Any, device: str,
+def synthetic_prior_scores(train: Any, counts: Sequence[int], seeds: Sequence[int], dataset: Any, device: str,
                             clip_min: float | None = None) -> Iterator[tuple[int, int, dict]]:
     """``(labels, seed, metrics)`` of the label-mean prior of every budget and seed, scored as the cells are.
 
@@ -420,7 +413,7 @@ def _synthetic_prior_scores(train: Any, counts: Sequence[int], seeds: Sequence[i
                              lambda prior: _synthetic_score(prior, dataset, device, clip_min=clip_min))
 
 
-def _file_evaluator(path: str, device: str, clip_min: float | None = None) -> Callable[[str], dict]:
+def file_evaluator(path: str, device: str, clip_min: float | None = None) -> Callable[[str], dict]:
     def run(ckpt: str) -> dict:
         from grmc_plugin.finetuning import evaluate_checkpoint
 
@@ -433,10 +426,8 @@ def _file_evaluator(path: str, device: str, clip_min: float | None = None) -> Ca
 # ======================================================================================
 # progress and results files
 # ======================================================================================
-def _advance(progress: Any, n: int = 1) -> None:
+def advance_progress(progress: Any, n: int = 1) -> None:
     if progress is not None:
         progress.update(n)
 
 
-def _write_csv(path: Path, rows: Sequence[Mapping[str, Any]], columns: Sequence[str]) -> Path:
-    return write_csv(path, rows, columns)

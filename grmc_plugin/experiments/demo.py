@@ -19,35 +19,32 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, NamedTuple, Sequence
 
 from grmc_plugin.experiments.cells import (
-    _advance,
-    _all_metrics,
-    _Cells,
-    _finetune_cell,
-    _import_baselines,
-    _jsonable,
-    _pretrain_cell,
-    _progress_bar,
-    _quiet_lightning,
-    _steps_multiple,
-    _synthetic,
-    _synthetic_evaluator,
-    _synthetic_prior_scores,
-    _TrainSets,
-    _write_csv,
+    advance_progress,
+    all_metrics,
+    cached_synthetic,
+    Cells,
+    finetune_cell,
+    jsonable,
     materialize_unlabeled,
+    pretrain_cell,
+    quiet_lightning,
+    steps_multiple,
+    synthetic_evaluator,
+    synthetic_prior_scores,
+    TrainSets,
 )
 from grmc_plugin.experiments.claim import claim_check
-from grmc_plugin.experiments.demo_report import _demo_figures, _write_demo_index
+from grmc_plugin.experiments.demo_report import demo_figures, write_demo_index
 from grmc_plugin.experiments.demo_settings import DemoSettings
-from grmc_plugin.experiments.calibration import calibration_check
-from grmc_plugin.experiments.efficiency import EfficiencyInterval, efficiency_per_budget
+from grmc_plugin.experiments.calibration import run_calibration
+from grmc_plugin.experiments.efficiency import efficiency_per_budget, EfficiencyInterval
 from grmc_plugin.experiments.parallel import job_count, run_in_workers, torch_threads, worker_state
-from grmc_plugin.experiments.stats import PairedDifference, paired_difference
+from grmc_plugin.experiments.stats import paired_difference, PairedDifference
 from grmc_plugin.experiments.paper import VALIDATION_SPLIT
-from grmc_plugin.experiments.tables import _demo_notes, demo_markdown, demo_table
-from grmc_plugin.io import atomic_write_json
+from grmc_plugin.experiments.tables import demo_markdown, demo_notes, demo_table
+from grmc_plugin.io import atomic_write_json, write_csv
 from grmc_plugin.registry import get_method
-from grmc_plugin.runtime import numerics_environment
+from grmc_plugin.runtime import numerics_environment, progress_bar
 
 __all__ = ["DemoSettings", "run_demo", "demo_markdown", "demo_table", "demo_verdict"]
 
@@ -72,15 +69,14 @@ def run_demo(settings: DemoSettings | None = None) -> dict[str, Any]:
     import torch
 
     s = (settings or DemoSettings()).resolved()
-    _import_baselines()
     started, load_start = time.time(), _load_avg()
     out = Path(s.out)
     report = out / "report"
     report.mkdir(parents=True, exist_ok=True)
     runs = _demo_runs(s)
-    progress = _progress_bar(1 + len(s.pretrain_methods) * len(s.pretrain_seeds) + len(runs) + 1, "demo",
+    progress = progress_bar(1 + len(s.pretrain_methods) * len(s.pretrain_seeds) + len(runs) + 1, "demo",
                              s.progress)
-    cells = _Cells(out, progress)
+    cells = Cells(out, progress)
     jobs, threads = _jobs_and_threads(s)
     try:
         folder = None  # no pretraining (e.g. --methods random): nothing to render
@@ -89,7 +85,7 @@ def run_demo(settings: DemoSettings | None = None) -> dict[str, Any]:
             folder = materialize_unlabeled(out / "data" / "unlabeled", s.unlabeled_images, s.input_size,
                                            num_workers=min(2, s.num_workers))
         eval_set, eval_name = _demo_eval_set(s)
-        _advance(progress)
+        advance_progress(progress)
         ran_in_workers = _fill_in_workers(s, cells, folder, runs, jobs, threads) if jobs > 1 else 0
         cells.progress = None if jobs > 1 else progress  # the workers advanced the bar for every cell
         with torch_threads(threads):  # every cell when jobs == 1; else none is left to train
@@ -100,9 +96,9 @@ def run_demo(settings: DemoSettings | None = None) -> dict[str, Any]:
         cells.skipped -= ran_in_workers
         cells.progress = progress
         cells.note("figures")
-        with torch.no_grad(), _quiet_lightning():
-            figures = _demo_figures(s, report, encoders, pretrain_dirs, [*results, *priors], eval_set, out)
-        _advance(progress)
+        with torch.no_grad(), quiet_lightning():
+            figures = demo_figures(s, report, encoders, pretrain_dirs, [*results, *priors], eval_set, out)
+        advance_progress(progress)
     finally:
         if progress is not None:
             progress.close()
@@ -112,11 +108,11 @@ def run_demo(settings: DemoSettings | None = None) -> dict[str, Any]:
     scored = [*results, *priors]
     verdict = demo_verdict(scored, s)
     table, markdown = demo_table(scored, s), demo_markdown(scored, s)
-    notes = _demo_notes(s, timing, verdict, eval_name)
-    index = _write_demo_index(report, markdown, figures, notes)
-    _write_csv(report / "results.csv", scored,
-               ("protocol", "method", "labels", "fraction", "seed", "pretrain_seed", *_all_metrics(), "run_dir"))
-    atomic_write_json(report / "results.json", {"settings": _jsonable(dataclasses.asdict(s)),
+    notes = demo_notes(s, timing, verdict, eval_name)
+    index = write_demo_index(report, markdown, figures, notes)
+    write_csv(report / "results.csv", scored,
+               ("protocol", "method", "labels", "fraction", "seed", "pretrain_seed", *all_metrics(), "run_dir"))
+    atomic_write_json(report / "results.json", {"settings": jsonable(dataclasses.asdict(s)),
                                                 "results": scored, "verdict": verdict, "timing": timing})
     return {"table": table, "markdown": markdown, "verdict": verdict, "timing": timing, "results": scored,
             "figures": figures, "index": str(index), "report_dir": str(report), "trained": cells.trained,
@@ -134,25 +130,25 @@ def _jobs_and_threads(s: DemoSettings) -> tuple[int, int | None]:
 
 def _demo_priors(s: DemoSettings, eval_set: Any) -> list[dict[str, Any]]:
     """The image-blind label-mean prior of every (budget, seed): what a network scores without reading the image."""
-    train = _synthetic(s.train_images, s.input_size, split="train")  # names only; just the labeled scenes render
+    train = cached_synthetic(s.train_images, s.input_size, split="train")  # names only; just the labeled scenes render
     return [dict(protocol="prior", method="prior", labels=n, fraction=n / s.train_images, seed=seed, pretrain_seed=None,
-                 run_dir="", **{k: m.get(k) for k in _all_metrics()})
-            for n, seed, m in _synthetic_prior_scores(train, s.labels, s.seeds, eval_set, s.device)]
+                 run_dir="", **{k: m.get(k) for k in all_metrics()})
+            for n, seed, m in synthetic_prior_scores(train, s.labels, s.seeds, eval_set, s.device)]
 
 
 def _demo_eval_set(s: DemoSettings) -> tuple[Any, str]:
     """The evaluation dataset and its description: the synthetic test split, or the validation split."""
     if s.eval_split == "validation":
-        eval_set = _synthetic(s.test_images, s.input_size, **VALIDATION_SPLIT)
+        eval_set = cached_synthetic(s.test_images, s.input_size, **VALIDATION_SPLIT)
         eval_name = f"validation split (SyntheticRGBD train scenes, base seed {VALIDATION_SPLIT['seed']})"
     else:
-        eval_set = _synthetic(s.test_images, s.input_size, split="test")
+        eval_set = cached_synthetic(s.test_images, s.input_size, split="test")
         eval_name = "synthetic test split (SyntheticRGBD split='test', base seed 0)"
     return eval_set, eval_name
 
 
-def _pretrain_config(s: DemoSettings, method: str, seed: int, run_dir: Path, folder: Path) -> dict[str, Any]:
-    steps, every = _steps_multiple(s.pretrain_steps, s.pretrain_steps)
+def demo_pretrain_config(s: DemoSettings, method: str, seed: int, run_dir: Path, folder: Path) -> dict[str, Any]:
+    steps, every = steps_multiple(s.pretrain_steps, s.pretrain_steps)
     return {
         "method": method,
         "model": {"arch": s.arch, "input_size": list(s.input_size), "batch_size": s.pretrain_batch_size,
@@ -177,15 +173,15 @@ def _pretrain_dir(s: DemoSettings, method: str, seed: int) -> Path:
     return Path(s.out) / "pretrain" / method / f"seed{seed}"
 
 
-def _pretrain_run(s: DemoSettings, cells: _Cells, folder: Path, method: str, seed: int) -> str:
+def _pretrain_run(s: DemoSettings, cells: Cells, folder: Path, method: str, seed: int) -> str:
     """Pretrain ``method`` with ``seed`` (or find it finished); returns its encoder."""
     cells.note(f"pretrain {method}, seed {seed}")
     run_dir = _pretrain_dir(s, method, seed)
-    cfg = _pretrain_config(s, method, seed, run_dir, folder)
-    return _pretrain_cell(cells, run_dir, cfg, keep_checkpoint=s.keep_checkpoints == "all")["encoder"]
+    cfg = demo_pretrain_config(s, method, seed, run_dir, folder)
+    return pretrain_cell(cells, run_dir, cfg, keep_checkpoint=s.keep_checkpoints == "all")["encoder"]
 
 
-def _demo_pretrain(s: DemoSettings, cells: _Cells,
+def _demo_pretrain(s: DemoSettings, cells: Cells,
                    folder: Path) -> tuple[dict[tuple[str, int], str], dict[tuple[str, int], Path]]:
     """Pretrain every method with every pretraining seed; returns encoders and run directories by (method, seed)."""
     encoders: dict[tuple[str, int], str] = {}
@@ -194,13 +190,13 @@ def _demo_pretrain(s: DemoSettings, cells: _Cells,
         for method in s.pretrain_methods:
             encoders[method, seed] = _pretrain_run(s, cells, folder, method, seed)
             pretrain_dirs[method, seed] = _pretrain_dir(s, method, seed)
-            _advance(cells.progress)
+            advance_progress(cells.progress)
     return encoders, pretrain_dirs
 
 
-def _finetune_config(s: DemoSettings, protocol: str, encoder: str, labels: int, seed: int,
+def demo_finetune_config(s: DemoSettings, protocol: str, encoder: str, labels: int, seed: int,
                      run_dir: Path) -> dict[str, Any]:
-    steps, every = _steps_multiple(s.finetune_steps_for(labels), s.finetune_steps_for(labels))
+    steps, every = steps_multiple(s.finetune_steps_for(labels), s.finetune_steps_for(labels))
     log_every, val_every = max(1, min(10, steps // 5)), s.val_every_for(labels)
     return {
         "model": {"encoder": encoder, "arch": s.arch, "head": s.head, "lr": s.finetune_lr,
@@ -224,34 +220,34 @@ def _encoder_key(s: DemoSettings, method: str, seed: int) -> tuple[str, int] | N
     return None if get_method(method).depth_encoder() is not None else (method, s.pretrain_seed_for(seed))
 
 
-def _finetune_run(s: DemoSettings, cells: _Cells, run: tuple[str, str, int, int],
-                  encoders: Mapping[tuple[str, int], str], evaluate_fn: Any, train_sets: _TrainSets) -> dict[str, Any]:
+def _finetune_run(s: DemoSettings, cells: Cells, run: tuple[str, str, int, int],
+                  encoders: Mapping[tuple[str, int], str], evaluate_fn: Any, train_sets: TrainSets) -> dict[str, Any]:
     """Fine-tune and evaluate one ``(protocol, method, labels, seed)`` run (or find it finished); its result row."""
     protocol, method, labels, seed = run
     cells.note(f"{protocol} {method}, {labels} labels, seed {seed}")
     run_dir = Path(s.out) / protocol / method / f"labels{labels}" / f"seed{seed}"
     key = _encoder_key(s, method, seed)
     encoder = get_method(method).depth_encoder() if key is None else encoders[key]
-    cfg = _finetune_config(s, protocol, encoder, labels, seed, run_dir)
+    cfg = demo_finetune_config(s, protocol, encoder, labels, seed, run_dir)
     # the report's figures use the first seed at the figure budget
     keep = s.keep_checkpoints == "all" or (seed == s.seeds[0] and protocol == "finetune"
                                           and labels == s.largest_budget_of(method))
-    state = _finetune_cell(cells, run_dir, cfg, {"eval": evaluate_fn}, keep_checkpoint=keep, train_sets=train_sets)
+    state = finetune_cell(cells, run_dir, cfg, {"eval": evaluate_fn}, keep_checkpoint=keep, train_sets=train_sets)
     metrics = state["evals"]["eval"]
     return dict(protocol=protocol, method=method, labels=labels, fraction=labels / s.train_images, seed=seed,
                 pretrain_seed=None if key is None else key[1], run_dir=str(run_dir),
-                **{k: metrics.get(k) for k in _all_metrics()})
+                **{k: metrics.get(k) for k in all_metrics()})
 
 
-def _demo_finetune(s: DemoSettings, cells: _Cells, out: Path, runs: Sequence[tuple[str, str, int, int]],
+def _demo_finetune(s: DemoSettings, cells: Cells, out: Path, runs: Sequence[tuple[str, str, int, int]],
                    encoders: Mapping[tuple[str, int], str], eval_set: Any) -> list[dict[str, Any]]:
     """Fine-tune and evaluate every ``(protocol, method, labels, seed)`` run; one result row each."""
-    evaluate_fn = _synthetic_evaluator(eval_set, s.device)
-    train_sets = _TrainSets()
+    evaluate_fn = synthetic_evaluator(eval_set, s.device)
+    train_sets = TrainSets()
     results: list[dict[str, Any]] = []
     for run in runs:
         results.append(_finetune_run(s, cells, run, encoders, evaluate_fn, train_sets))
-        _advance(cells.progress)
+        advance_progress(cells.progress)
     return results
 
 
@@ -262,13 +258,13 @@ class _Worker(NamedTuple):
     """A worker process's own bookkeeping, evaluation set and training-set cache."""
 
     s: DemoSettings
-    cells: _Cells
+    cells: Cells
     evaluate: Any
-    train_sets: _TrainSets
+    train_sets: TrainSets
 
 
 def _worker(s: DemoSettings) -> _Worker:
-    return _Worker(s, _Cells(Path(s.out)), _synthetic_evaluator(_demo_eval_set(s)[0], s.device), _TrainSets())
+    return _Worker(s, Cells(Path(s.out)), synthetic_evaluator(_demo_eval_set(s)[0], s.device), TrainSets())
 
 
 def _pretrain_task(folder: Path, method: str, seed: int) -> tuple[str, int]:
@@ -284,7 +280,7 @@ def _finetune_task(run: tuple[str, str, int, int], encoders: dict[tuple[str, int
     return None, w.cells.trained - before
 
 
-def _fill_in_workers(s: DemoSettings, cells: _Cells, folder: Path, runs: Sequence[tuple[str, str, int, int]],
+def _fill_in_workers(s: DemoSettings, cells: Cells, folder: Path, runs: Sequence[tuple[str, str, int, int]],
                      jobs: int, threads: int | None) -> int:
     """Train every unfinished cell in ``jobs`` processes (pretraining first); returns the cells they trained."""
     import torch
@@ -294,7 +290,7 @@ def _fill_in_workers(s: DemoSettings, cells: _Cells, folder: Path, runs: Sequenc
     def on_result(done: tuple[str | None, int]) -> str | None:
         nonlocal trained
         trained += done[1]
-        _advance(cells.progress)
+        advance_progress(cells.progress)
         return done[0]
 
     def finetune(run: tuple[str, str, int, int]) -> Callable[[dict], Any]:
@@ -318,7 +314,7 @@ def _load_avg() -> list[float] | None:
         return None
 
 
-def _demo_timing(s: DemoSettings, cells: _Cells, out: Path, report: Path, started: float,
+def _demo_timing(s: DemoSettings, cells: Cells, out: Path, report: Path, started: float,
                  load_start: list[float] | None) -> dict[str, Any]:
     import torch
 
@@ -343,9 +339,9 @@ def _previous_full_run(path: Path, s: DemoSettings) -> dict | None:
     except (OSError, json.JSONDecodeError):
         return None
     same = old.get("settings", {})
-    mine = _jsonable(dataclasses.asdict(s))
+    mine = jsonable(dataclasses.asdict(s))
     # a setting added after that run was written ran at its default there
-    defaults = _jsonable(dataclasses.asdict(DemoSettings()))
+    defaults = jsonable(dataclasses.asdict(DemoSettings()))
     keys = set(mine) - {"progress", "out"}
     if any(same.get(k, defaults[k]) != mine[k] for k in keys):
         return None
@@ -430,11 +426,8 @@ def _demo_calibration(results: Sequence[Mapping[str, Any]], s: DemoSettings) -> 
 
     A largest budget of the whole pool is also criterion (b)'s run.
     """
-    pool = [r for r in results if r["labels"] == s.train_images]
-    try:
-        return calibration_check(results, pool).to_dict()
-    except ValueError:  # one budget, or no random init: nothing to calibrate on
-        return None
+    check = run_calibration(results, [r for r in results if r["labels"] == s.train_images])
+    return None if check is None else check.to_dict()
 
 
 def _demo_efficiency(results: Sequence[Mapping[str, Any]], s: DemoSettings) -> dict[int, EfficiencyInterval]:

@@ -1,7 +1,7 @@
 """The demo's report: its figures (Figs. 3-5 of the paper, the label-efficiency and training curves) and index.
 
 Split from :mod:`~grmc_plugin.experiments.demo`, which runs the cells and
-calls :func:`_demo_figures` once they are all finished.
+calls :func:`demo_figures` once they are all finished.
 """
 
 from __future__ import annotations
@@ -12,26 +12,21 @@ from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 import numpy as np
 
-from grmc_plugin.experiments.cells import _synthetic
+from grmc_plugin.experiments.cells import cached_synthetic
+from grmc_plugin.report.curves import latest_metrics_csv
 
 if TYPE_CHECKING:  # pragma: no cover
     from grmc_plugin.experiments.demo_settings import DemoSettings
 
 
-def _write_demo_index(report: Path, markdown: str, figures: Mapping[str, Path], notes: str) -> Path:
+def write_demo_index(report: Path, markdown: str, figures: Mapping[str, Path], notes: str) -> Path:
     from grmc_plugin.report import write_report_index
 
     return write_report_index(report, title="grmc demo: gradient-field MoCo vs MoCo vs random initialisation",
                               tables_markdown=markdown, figures=figures, notes=notes)
 
 
-def latest_metrics_csv(run_dir: Path) -> Path | None:
-    """The newest ``logs/version_N/metrics.csv`` of a run (a resumed run logs to a new version), or None."""
-    versions = sorted((run_dir / "logs").glob("version_*/metrics.csv"), key=lambda p: int(p.parent.name[8:]))
-    return versions[-1] if versions else None
-
-
-def _demo_figures(s: DemoSettings, report: Path, encoders: Mapping[tuple[str, int], str],
+def demo_figures(s: DemoSettings, report: Path, encoders: Mapping[tuple[str, int], str],
                   pretrain_dirs: Mapping[tuple[str, int], Path], results: Sequence[Mapping[str, Any]], eval_set: Any,
                   out: Path) -> dict[str, Path]:
     from grmc_plugin.depth import predict_depth
@@ -41,7 +36,7 @@ def _demo_figures(s: DemoSettings, report: Path, encoders: Mapping[tuple[str, in
 
     figures: dict[str, Path] = {}
     # Fig. 3 on a larger render of the first pretraining scene, so the edges are visible.
-    scene = _synthetic(1, (240, 320), split="unlabeled", load_depth=False)[0]["rgb"]
+    scene = cached_synthetic(1, (240, 320), split="unlabeled", load_depth=False)[0]["rgb"]
     figures["Fig. 3: image, Sobel magnitude, Canny mask and gradient field (the GRMC key)"] = plot_gradient_field(
         scene, report / "fig3_gradient_field.png")
 

@@ -48,7 +48,7 @@ class LabelEfficiency:
     def describe(self, baseline: str = "random", method: str = "grmc", metric: str = "d1",
                  unit: Callable[[float], str] | None = None) -> str:
         """One sentence; ``unit`` formats a label amount (default: a fraction as a percentage)."""
-        unit = unit or _pct
+        unit = unit or format_percent
         at = unit(self.at)
         if self.factor is None:
             top = unit(self.at * self.max_factor)
@@ -131,7 +131,7 @@ class EfficiencyInterval:
 
     def text(self, unit: Callable[[float], str] | None = None) -> str:
         """``2.3x [1.4x, > 10x]``, or ``not measurable (...)`` when the method is above the baseline's range."""
-        unit = unit or _pct
+        unit = unit or format_percent
         e = self.estimate
         if not self.measurable:
             return (f"not measurable: the method's d1 {e.target:.3f} at {unit(e.at)} is above the baseline's at every "
@@ -204,11 +204,11 @@ def efficiency_per_budget(d1: Callable[[str, Any], Mapping[int, float]], budgets
     return out
 
 
-def _pct(fraction: float | None) -> str:
+def format_percent(fraction: float | None) -> str:
     return "-" if fraction is None else f"{100.0 * fraction:.3g} %"
 
 
-def _fraction_key(fraction: float | None) -> str:
+def fraction_key(fraction: float | None) -> str:
     """A label fraction as a directory / table name: ``all``, ``1pct``, ``10pct``."""
     return "all" if fraction is None else f"{100 * fraction:g}pct"
 
@@ -220,7 +220,7 @@ def _mean_std(values: Sequence[float]) -> tuple[float, float | None]:
     return float(arr.mean()), (float(arr.std(ddof=1)) if arr.size > 1 else None)
 
 
-def _fmt(values: Sequence[float], digits: int = 3) -> str:
+def format_mean_std(values: Sequence[float], digits: int = 3) -> str:
     values = [v for v in values if v is not None]
     if not values:
         return "–"

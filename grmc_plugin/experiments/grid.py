@@ -1,8 +1,8 @@
 """The benchmark's grid: which cells a :class:`~grmc_plugin.experiments.benchmark.BenchmarkSettings` asks for, their configs, and running one.
 
-:func:`_plan` lists the fine-tuning cells (with the tables each serves) and the
-pretraining they start from; :func:`_pretrain_one` and
-:func:`_finetune_cell_rows` run (or skip) one cell of the resumable store. The
+:func:`plan_cells` lists the fine-tuning cells (with the tables each serves) and the
+pretraining they start from; :func:`pretrain_one` and
+:func:`finetune_cell_rows` run (or skip) one cell of the resumable store. The
 serial pass (:func:`~grmc_plugin.experiments.benchmark.run_benchmark`) and the
 worker processes of ``--jobs`` (:mod:`~grmc_plugin.experiments.parallel`) both
 run cells through these.
@@ -16,24 +16,24 @@ from typing import TYPE_CHECKING, Any, Callable, Mapping, NamedTuple
 
 from grmc_plugin.errors import GrmcError
 from grmc_plugin.experiments.cells import (
-    epoch_steps,
+    advance_progress,
+    all_metrics,
+    cached_synthetic,
+    Cells,
     CellSettingsError,
-    _advance,
-    _all_metrics,
-    _Cells,
-    _file_evaluator,
-    _finetune_cell,
-    _pretrain_cell,
-    _steps_multiple,
-    _synthetic,
-    _synthetic_evaluator,
-    _synthetic_prior_scores,
-    _TrainSets,
+    epoch_steps,
+    file_evaluator,
+    finetune_cell,
     materialize_unlabeled,
     paired_pretrain_seed,
+    pretrain_cell,
+    steps_multiple,
+    synthetic_evaluator,
+    synthetic_prior_scores,
+    TrainSets,
 )
-from grmc_plugin.experiments.efficiency import _fraction_key
-from grmc_plugin.experiments.paper import SHIFT_DESCRIPTION, SHIFT_SPLIT, TABLE2_METHODS, TABLE3_METHODS, _arch_for
+from grmc_plugin.experiments.efficiency import fraction_key
+from grmc_plugin.experiments.paper import arch_for, SHIFT_DESCRIPTION, SHIFT_SPLIT, TABLE2_METHODS, TABLE3_METHODS
 from grmc_plugin.registry import get_method
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -42,7 +42,7 @@ if TYPE_CHECKING:  # pragma: no cover
 # ======================================================================================
 # run configs
 # ======================================================================================
-def _pretrain_config(s: BenchmarkSettings, method: str, arch: str, seed: int, run_dir: Path,
+def benchmark_pretrain_config(s: BenchmarkSettings, method: str, arch: str, seed: int, run_dir: Path,
                      data_path: str | None, num_unlabeled: int | None) -> dict:
     cls = get_method(method)
     model: dict[str, Any] = {"arch": arch, "batch_size": s.pretrain_batch_size}
@@ -60,7 +60,7 @@ def _pretrain_config(s: BenchmarkSettings, method: str, arch: str, seed: int, ru
         model.update(cls.dataset_arguments(int(num_unlabeled)))
     trainer: dict[str, Any] = {"run_dir": str(run_dir), "seed": int(seed), "device": s.device, "progress_bar": False}
     if s.pretrain_steps:
-        steps, every = _steps_multiple(s.pretrain_steps, s.checkpoint_every)
+        steps, every = steps_multiple(s.pretrain_steps, s.checkpoint_every)
         trainer.update(max_steps=steps, max_epochs=10**6, checkpoint_every_n_steps=every,
                        log_every_n_steps=max(1, min(10, steps // 5)))
     elif num_unlabeled is not None:
@@ -96,7 +96,7 @@ def _protocol_pretrain(s: BenchmarkSettings, cls: type, model: Mapping[str, Any]
     return switches
 
 
-def _finetune_config(s: BenchmarkSettings, encoder: str, arch: str, head: str, seed: int, run_dir: Path,
+def benchmark_finetune_config(s: BenchmarkSettings, encoder: str, arch: str, head: str, seed: int, run_dir: Path,
                      fraction: float | None, num_labeled: int, frozen: bool = False) -> dict:
     data: dict[str, Any] = {"path": s.nyu, "batch_size": int(s.finetune_batch_size), "subset_seed": int(seed),
                             "label_fraction": fraction}
@@ -107,9 +107,9 @@ def _finetune_config(s: BenchmarkSettings, encoder: str, arch: str, head: str, s
     trainer: dict[str, Any] = {"run_dir": str(run_dir), "seed": int(seed), "device": s.device, "progress_bar": False}
     if s.finetune_steps:
         total = s.finetune_steps
-    else:  # epochs -> steps, so that the last step lands on a checkpoint (see _steps_multiple)
+    else:  # epochs -> steps, so that the last step lands on a checkpoint (see steps_multiple)
         total = epoch_steps(s.finetune_epochs, num_labeled, s.finetune_batch_size, s.finetune_min_steps or 1)
-    steps, every = _steps_multiple(total, s.checkpoint_every)
+    steps, every = steps_multiple(total, s.checkpoint_every)
     trainer.update(max_steps=steps, max_epochs=10**6, checkpoint_every_n_steps=every,
                    log_every_n_steps=max(1, min(10, steps // 5)))
     model = {"encoder": encoder, "arch": arch, "head": head, "lr": float(s.finetune_lr)}
@@ -126,7 +126,7 @@ def _finetune_config(s: BenchmarkSettings, encoder: str, arch: str, head: str, s
     return {"model": model, "data": data, "trainer": trainer}
 
 
-def _num_train(s: BenchmarkSettings) -> int:
+def train_pool_size(s: BenchmarkSettings) -> int:
     if not s.nyu:
         return int(s.synthetic_train)
     from grmc_plugin.data.depth_datasets import open_depth_dataset
@@ -151,7 +151,7 @@ class _Plan:
         return len(self.finetunes) + len(self.pre_methods) * len(set(self.archs.values())) * len(self.pre_seeds)
 
 
-def _plan(s: BenchmarkSettings) -> _Plan:
+def plan_cells(s: BenchmarkSettings) -> _Plan:
     # A Table-1 DenseDepth cell also serves Table 3 (the same model, another evaluation set).
     ft_cells: list[dict[str, Any]] = []
     for head in s.heads:
@@ -174,7 +174,7 @@ def _plan(s: BenchmarkSettings) -> _Plan:
                     if s.frozen_readout and fraction == min(s.label_fractions):
                         ft_cells.append(dict(head="densedepth", method=method, fraction=fraction, seed=seed,
                                              tables=[2], protocol="frozen"))
-    archs = {head: _arch_for(head, s.arch) for head in s.heads}
+    archs = {head: arch_for(head, s.arch) for head in s.heads}
     pre_methods = sorted({c["method"] for c in ft_cells if get_method(c["method"]).requires_training})
     if s.pretrain_seeds:
         pre_seeds = list(s.pretrain_seeds)
@@ -189,48 +189,48 @@ class _EvalSets(NamedTuple):
     zero_shot: str  # "make3d", or "shift" (the synthetic stand-in for Make3D)
 
 
-def _evaluation_sets(s: BenchmarkSettings) -> _EvalSets:
+def evaluation_sets(s: BenchmarkSettings) -> _EvalSets:
     evaluators: dict[str, Callable[[str], dict]] = {}
     eval_desc: dict[str, str] = {}
     if s.nyu:
         test_path = s.nyu_test or s.nyu
-        evaluators["test"] = _file_evaluator(test_path, s.device, s.clip_min)
+        evaluators["test"] = file_evaluator(test_path, s.device, s.clip_min)
         eval_desc["test"] = f"NYU Depth v2 test split of {test_path}"  # how it is scored: under every table
     else:
-        evaluators["test"] = _synthetic_evaluator(_synthetic(s.synthetic_test, s.input_size, split="test"), s.device,
+        evaluators["test"] = synthetic_evaluator(cached_synthetic(s.synthetic_test, s.input_size, split="test"), s.device,
                                                   clip_min=s.clip_min)
         eval_desc["test"] = (f"synthetic test split (SyntheticRGBD, {s.synthetic_test} images of "
                              f"{s.input_size[0]}x{s.input_size[1]})")
     if s.make3d:
         zero_shot = "make3d"
-        evaluators[zero_shot] = _file_evaluator(s.make3d, s.device, s.clip_min)
+        evaluators[zero_shot] = file_evaluator(s.make3d, s.device, s.clip_min)
         eval_desc[zero_shot] = f"Make3D ({s.make3d}), C1 protocol (gt < 70 m), central crop, zero-shot"
     else:
         zero_shot = "shift"
         size = s.input_size or (480, 640)
         n = s.synthetic_test or 200
-        evaluators[zero_shot] = _synthetic_evaluator(_synthetic(n, size, **SHIFT_SPLIT), s.device, clip_min=s.clip_min)
+        evaluators[zero_shot] = synthetic_evaluator(cached_synthetic(n, size, **SHIFT_SPLIT), s.device, clip_min=s.clip_min)
         eval_desc[zero_shot] = f"{SHIFT_DESCRIPTION}; {n} images of {size[0]}x{size[1]}"
     return _EvalSets(evaluators, eval_desc, zero_shot)
 
 
 @dataclass
-class _Run:
+class BenchmarkRun:
     """One invocation of :func:`run_benchmark`: its settings, plan, evaluation sets and bookkeeping."""
 
     s: BenchmarkSettings
     out: Path
     plan: _Plan
     evals: _EvalSets
-    cells: _Cells
+    cells: Cells
     failed: list[str] = field(default_factory=list)
-    train_sets: _TrainSets = field(default_factory=_TrainSets)
+    train_sets: TrainSets = field(default_factory=TrainSets)
     failures: dict[str, str] = field(default_factory=dict)  # run dir -> error, of the cells that failed here
     given_up: dict[str, str] = field(default_factory=dict)  # the same, from worker processes (--jobs)
 
 
 
-def _unlabeled_source(run: _Run) -> tuple[str | None, int | None]:
+def unlabeled_source(run: BenchmarkRun) -> tuple[str | None, int | None]:
     """``(data path, number of images)`` the pretraining cells read; renders the synthetic pool once."""
     s, plan = run.s, run.plan
     if not plan.pre_methods:
@@ -245,12 +245,12 @@ def _unlabeled_source(run: _Run) -> tuple[str | None, int | None]:
     return s.nyu, len(open_unlabeled(s.nyu))
 
 
-def _pretraining_keys(plan: _Plan) -> list[tuple[str, str, int]]:
+def pretraining_keys(plan: _Plan) -> list[tuple[str, str, int]]:
     return [(method, arch, seed) for arch in sorted(set(plan.archs.values()))
             for method in plan.pre_methods for seed in plan.pre_seeds]
 
 
-def _pretrain_one(run: _Run, source: tuple[str | None, int | None], method: str, arch: str,
+def pretrain_one(run: BenchmarkRun, source: tuple[str | None, int | None], method: str, arch: str,
                   seed: int) -> str | None:
     """Pretrain (or skip) one ``(method, arch, seed)`` cell; its encoder, or ``None`` when it failed."""
     run_dir = run.out / "pretrain" / f"{method}-{arch}-seed{seed}"
@@ -259,9 +259,9 @@ def _pretrain_one(run: _Run, source: tuple[str | None, int | None], method: str,
         run.failed.append(f"{label}: {run.given_up[str(run_dir)]}")
         return None
     run.cells.note(f"pretrain {method} / {arch} / seed {seed}")
-    cfg = _pretrain_config(run.s, method, arch, seed, run_dir, *source)
+    cfg = benchmark_pretrain_config(run.s, method, arch, seed, run_dir, *source)
     try:
-        return _pretrain_cell(run.cells, run_dir, cfg, keep_checkpoint=bool(run.s.keep_checkpoints))["encoder"]
+        return pretrain_cell(run.cells, run_dir, cfg, keep_checkpoint=bool(run.s.keep_checkpoints))["encoder"]
     except CellSettingsError:
         raise
     except GrmcError as exc:
@@ -270,31 +270,31 @@ def _pretrain_one(run: _Run, source: tuple[str | None, int | None], method: str,
         return None
 
 
-def _pretrain_encoders(run: _Run) -> dict[tuple[str, str, int], str]:
+def pretrain_encoders(run: BenchmarkRun) -> dict[tuple[str, str, int], str]:
     """Pretrain every ``(method, arch, seed)`` the fine-tuning cells start from; returns their encoders."""
-    source = _unlabeled_source(run)
+    source = unlabeled_source(run)
     encoders: dict[tuple[str, str, int], str] = {}
-    for key in _pretraining_keys(run.plan):
-        encoder = _pretrain_one(run, source, *key)
+    for key in pretraining_keys(run.plan):
+        encoder = pretrain_one(run, source, *key)
         if encoder is not None:
             encoders[key] = encoder
-        _advance(run.cells.progress)
+        advance_progress(run.cells.progress)
     return encoders
 
 
-def _finetune_rows(run: _Run, encoders: Mapping[tuple[str, str, int], str]) -> list[dict[str, Any]]:
+def finetune_rows(run: BenchmarkRun, encoders: Mapping[tuple[str, str, int], str]) -> list[dict[str, Any]]:
     """Fine-tune and evaluate every cell; one result row per cell and table it serves."""
-    num_train = _num_train(run.s)
+    num_train = train_pool_size(run.s)
     rows: list[dict[str, Any]] = []
     for cell in run.plan.finetunes:
-        rows += _finetune_cell_rows(run, cell, encoders, num_train)
+        rows += finetune_cell_rows(run, cell, encoders, num_train)
     return rows
 
 
-def _prior_rows(run: _Run) -> list[dict[str, Any]]:
+def prior_rows(run: BenchmarkRun) -> list[dict[str, Any]]:
     """Table 2's image-blind row on the embedded scenes: the label-mean prior of every budget and seed (no training).
 
-    Not on NYU: its test file is scored by path (``_file_evaluator``), and the prior would read every labeled
+    Not on NYU: its test file is scored by path (``file_evaluator``), and the prior would read every labeled
     depth map of the training file.
     """
     from grmc_plugin.data.labels import num_labeled as count_labels
@@ -302,16 +302,16 @@ def _prior_rows(run: _Run) -> list[dict[str, Any]]:
     s = run.s
     if s.nyu or 2 not in s.tables:
         return []
-    train = _synthetic(s.synthetic_train, s.input_size, split="train")  # names only; just the labels render
+    train = cached_synthetic(s.synthetic_train, s.input_size, split="train")  # names only; just the labels render
     dataset = run.evals.evaluators["test"].dataset
-    base = dict(table=2, head="densedepth", arch=_arch_for("densedepth", s.arch), method="prior", eval_set="test",
+    base = dict(table=2, head="densedepth", arch=arch_for("densedepth", s.arch), method="prior", eval_set="test",
                 eval_data=run.evals.descriptions["test"], status="ok", run_dir="")
     rows = []
     for fraction in sorted(table2_fractions(s)):
         n = count_labels(len(train), fraction=fraction)
-        for _, seed, m in _synthetic_prior_scores(train, [n], s.seeds, dataset, s.device, clip_min=s.clip_min):
+        for _, seed, m in synthetic_prior_scores(train, [n], s.seeds, dataset, s.device, clip_min=s.clip_min):
             rows.append(dict(base, label_fraction=fraction, num_labeled=n, seed=seed, num_images=m.get("num_images"),
-                             **{k: m.get(k) for k in _all_metrics()}))
+                             **{k: m.get(k) for k in all_metrics()}))
     return rows
 
 
@@ -320,23 +320,23 @@ def table2_fractions(s: BenchmarkSettings) -> list[float]:
     return sorted(f for f in s.label_fractions if f < 1.0 or 1 not in s.tables)
 
 
-def _pretrain_seed_for(s: BenchmarkSettings, plan: _Plan, seed: int) -> int:
+def pretrain_seed_for(s: BenchmarkSettings, plan: _Plan, seed: int) -> int:
     if s.pretrain_seeds:
         return paired_pretrain_seed(s.seeds, plan.pre_seeds, seed)
     return plan.pre_seeds[0] if s.share_pretraining else seed
 
 
-def _pretraining_key(run: _Run, method: str, arch: str, seed: int) -> tuple[str, str, int] | None:
+def pretraining_key(run: BenchmarkRun, method: str, arch: str, seed: int) -> tuple[str, str, int] | None:
     """The pretraining ``(method, arch, seed)`` that fine-tuning seed ``seed`` starts from (``None``: none)."""
     if not get_method(method).requires_training:  # built by the depth fine-tuner itself (random, imagenet:<file>)
         return None
-    return method, arch, _pretrain_seed_for(run.s, run.plan, seed)
+    return method, arch, pretrain_seed_for(run.s, run.plan, seed)
 
 
-def _cell_encoder(run: _Run, encoders: Mapping[tuple[str, str, int], str], method: str, arch: str,
+def _cell_encoder(run: BenchmarkRun, encoders: Mapping[tuple[str, str, int], str], method: str, arch: str,
                   seed: int) -> tuple[str | None, str]:
     """``(encoder, status)`` of a fine-tuning cell; ``encoder`` is ``None`` when the cell cannot run."""
-    key = _pretraining_key(run, method, arch, seed)
+    key = pretraining_key(run, method, arch, seed)
     if key is None:
         spec = get_method(method).depth_encoder(run.s.imagenet_file(arch))
         return (spec, "ok") if spec else (None, "not run (no --imagenet-weights)")
@@ -344,7 +344,7 @@ def _cell_encoder(run: _Run, encoders: Mapping[tuple[str, str, int], str], metho
     return (encoder, "ok") if encoder is not None else (None, "not run (pretraining failed)")
 
 
-def _finetune_cell_rows(run: _Run, cell: Mapping[str, Any], encoders: Mapping[tuple[str, str, int], str],
+def finetune_cell_rows(run: BenchmarkRun, cell: Mapping[str, Any], encoders: Mapping[tuple[str, str, int], str],
                         num_train: int) -> list[dict[str, Any]]:
     from grmc_plugin.data.labels import num_labeled as count_labels
 
@@ -359,18 +359,18 @@ def _finetune_cell_rows(run: _Run, cell: Mapping[str, Any], encoders: Mapping[tu
     frozen = protocol == "frozen"
     base["protocol"] = protocol
     run_dir = (run.out / "finetune" / (f"{head}-{arch}-frozen" if frozen else f"{head}-{arch}") / method
-               / _fraction_key(fraction) / f"seed{seed}")
+               / fraction_key(fraction) / f"seed{seed}")
     state = None
-    label = f"{'frozen readout' if frozen else 'fine-tune'} {head}/{method}/{_fraction_key(fraction)}/seed {seed}"
+    label = f"{'frozen readout' if frozen else 'fine-tune'} {head}/{method}/{fraction_key(fraction)}/seed {seed}"
     encoder, status = _cell_encoder(run, encoders, method, arch, seed)
     if encoder is not None and str(run_dir) in run.given_up:  # failed in a worker process: not tried twice
         encoder, status = None, f"failed: {run.given_up[str(run_dir)]}"
         run.failed.append(f"{label}: {run.given_up[str(run_dir)]}")
     if encoder is not None:
         run.cells.note(label)
-        cfg = _finetune_config(s, encoder, arch, head, seed, run_dir, fraction, n_lab, frozen=frozen)
+        cfg = benchmark_finetune_config(s, encoder, arch, head, seed, run_dir, fraction, n_lab, frozen=frozen)
         try:
-            state = _finetune_cell(run.cells, run_dir, cfg, {k: run.evals.evaluators[k] for k in sets},
+            state = finetune_cell(run.cells, run_dir, cfg, {k: run.evals.evaluators[k] for k in sets},
                                    keep_checkpoint=bool(s.keep_checkpoints), train_sets=run.train_sets)
         except CellSettingsError:
             raise
@@ -378,7 +378,7 @@ def _finetune_cell_rows(run: _Run, cell: Mapping[str, Any], encoders: Mapping[tu
             status = f"failed: {exc}"
             run.failures[str(run_dir)] = str(exc)
             run.failed.append(f"{label}: {exc}")
-    _advance(run.cells.progress)
+    advance_progress(run.cells.progress)
     rows = []
     for table in cell["tables"]:
         eval_set = run.evals.zero_shot if table == 3 else "test"
@@ -387,7 +387,7 @@ def _finetune_cell_rows(run: _Run, cell: Mapping[str, Any], encoders: Mapping[tu
         if state is not None:
             row["num_labeled"] = int(state["finetune"].get("num_labeled", n_lab))
             metrics = state["evals"].get(eval_set, {})
-            row.update({k: metrics.get(k) for k in _all_metrics()})
+            row.update({k: metrics.get(k) for k in all_metrics()})
             row["num_images"] = metrics.get("num_images")
         rows.append(row)
     return rows

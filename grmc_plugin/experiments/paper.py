@@ -30,7 +30,7 @@ HEADS = ("densedepth", "fcrn")
 LABEL_FRACTIONS = (0.01, 0.03, 0.05, 0.10)
 ROW_METRICS = ("d1", "d2", "d3", "rel", "rms", "log10")
 ZERO_SHOT_METRICS = ("rel", "rms", "log10")
-_HEAD_TITLES = {"densedepth": "DenseDepth", "fcrn": "FCRN"}
+HEAD_TITLES = {"densedepth": "DenseDepth", "fcrn": "FCRN"}
 
 # The paper's numbers (NYU Depth v2 test, 654 images; Make3D Test134). Facts from
 # the paper's Tables I-III, shown only next to NYU results.
@@ -77,7 +77,7 @@ SHIFT_DESCRIPTION = (
 VALIDATION_SPLIT = dict(split="train", seed=1)
 
 
-def _arch_for(head: str, arch: str | None) -> str:
+def arch_for(head: str, arch: str | None) -> str:
     """The encoder of ``head`` in the grid: ``arch`` when given, else the paper's (DenseNet-161 / ResNet-50)."""
     from grmc_plugin.depth import DEFAULT_ARCH
 

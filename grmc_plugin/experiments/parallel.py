@@ -31,7 +31,7 @@ from grmc_plugin.registry import UnknownNameError
 
 if TYPE_CHECKING:  # pragma: no cover
     from grmc_plugin.experiments.benchmark import BenchmarkSettings
-    from grmc_plugin.experiments.grid import _Run
+    from grmc_plugin.experiments.grid import BenchmarkRun
 
 __all__ = ["usable_cores", "job_count", "torch_threads", "run_in_workers", "worker_state", "fill_cells"]
 
@@ -79,12 +79,10 @@ def _worker_start(build: Callable[..., Any], build_args: tuple, threads: int, pl
     try:
         import torch
 
-        from grmc_plugin.experiments.cells import _import_baselines
         from grmc_plugin.registry import import_plugins
 
         torch.set_num_threads(threads)
         import_plugins(plugins)  # a third-party method or head registers in this process too
-        _import_baselines()
         _WORKER["state"] = build(*build_args)
     except Exception as err:  # raised again by the first task, so the parent reports it (not "a worker died")
         _WORKER["error"] = err
@@ -171,15 +169,15 @@ class _Done(NamedTuple):
     evaluated: int
 
 
-def _benchmark_run(settings: "BenchmarkSettings") -> "_Run":
-    from grmc_plugin.experiments.cells import _Cells
-    from grmc_plugin.experiments.grid import _evaluation_sets, _plan, _Run
+def _benchmark_run(settings: "BenchmarkSettings") -> "BenchmarkRun":
+    from grmc_plugin.experiments.cells import Cells
+    from grmc_plugin.experiments.grid import BenchmarkRun, evaluation_sets, plan_cells
 
     out = Path(settings.out)
-    return _Run(settings, out, _plan(settings), _evaluation_sets(settings), _Cells(out))
+    return BenchmarkRun(settings, out, plan_cells(settings), evaluation_sets(settings), Cells(out))
 
 
-def _report(run: "_Run", encoder: str | None, before: tuple[int, int]) -> _Done:
+def _report(run: "BenchmarkRun", encoder: str | None, before: tuple[int, int]) -> _Done:
     failures = dict(run.failures)
     run.failures.clear()
     run.failed.clear()
@@ -187,34 +185,34 @@ def _report(run: "_Run", encoder: str | None, before: tuple[int, int]) -> _Done:
 
 
 def _pretrain_task(source: tuple[str | None, int | None], key: tuple[str, str, int]) -> _Done:
-    from grmc_plugin.experiments.grid import _pretrain_one
+    from grmc_plugin.experiments.grid import pretrain_one
 
     run = worker_state()
     before = (run.cells.trained, run.cells.evaluated)
-    return _report(run, _pretrain_one(run, source, *key), before)
+    return _report(run, pretrain_one(run, source, *key), before)
 
 
 def _finetune_task(index: int, encoders: dict[tuple[str, str, int], str], num_train: int) -> _Done:
-    from grmc_plugin.experiments.grid import _finetune_cell_rows
+    from grmc_plugin.experiments.grid import finetune_cell_rows
 
     run = worker_state()
     before = (run.cells.trained, run.cells.evaluated)
-    _finetune_cell_rows(run, run.plan.finetunes[index], encoders, num_train)
+    finetune_cell_rows(run, run.plan.finetunes[index], encoders, num_train)
     return _report(run, None, before)
 
 
-def fill_cells(run: "_Run", jobs: int, threads: int) -> int:
+def fill_cells(run: "BenchmarkRun", jobs: int, threads: int) -> int:
     """Train and evaluate every unfinished cell of ``run`` in ``jobs`` processes; returns the cells they ran.
 
     Failures are recorded in ``run.given_up`` (the serial pass reports them
     without trying again); an error in the settings of a finished cell, or a
     bug, stops the whole run as it would without ``--jobs``.
     """
-    from grmc_plugin.experiments.cells import _advance
-    from grmc_plugin.experiments.grid import _num_train, _pretraining_key, _pretraining_keys, _unlabeled_source
+    from grmc_plugin.experiments.cells import advance_progress
+    from grmc_plugin.experiments.grid import train_pool_size, pretraining_key, pretraining_keys, unlabeled_source
 
-    source = _unlabeled_source(run)  # rendered once, here, before any worker reads it
-    num_train = _num_train(run.s)
+    source = unlabeled_source(run)  # rendered once, here, before any worker reads it
+    num_train = train_pool_size(run.s)
     ran = 0
 
     def on_result(done: _Done) -> str | None:
@@ -223,17 +221,17 @@ def fill_cells(run: "_Run", jobs: int, threads: int) -> int:
         run.cells.trained += done.trained
         run.cells.evaluated += done.evaluated
         ran += bool(done.trained or done.evaluated)
-        _advance(run.cells.progress)
+        advance_progress(run.cells.progress)
         return done.encoder
 
     def finetune(index: int) -> Callable[[dict], Task]:
         return lambda encoders: (_finetune_task, (index, encoders, num_train))
 
-    roots = {key: (_pretrain_task, (source, key)) for key in _pretraining_keys(run.plan)}
-    dependents = [(_pretraining_key(run, cell["method"], run.plan.archs[cell["head"]], cell["seed"]), finetune(index))
+    roots = {key: (_pretrain_task, (source, key)) for key in pretraining_keys(run.plan)}
+    dependents = [(pretraining_key(run, cell["method"], run.plan.archs[cell["head"]], cell["seed"]), finetune(index))
                   for index, cell in enumerate(run.plan.finetunes)]
     run_in_workers(jobs, threads, _benchmark_run, (run.s,), roots, dependents, on_result,
-                   on_orphans=lambda n: _advance(run.cells.progress, n), what=f"{run.out}: a benchmark")
+                   on_orphans=lambda n: advance_progress(run.cells.progress, n), what=f"{run.out}: a benchmark")
     return ran
 
 

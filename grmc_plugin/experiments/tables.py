@@ -13,10 +13,11 @@ from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 from grmc_plugin.experiments.cells import scoring_text
 from grmc_plugin.experiments.claim import claim_check
-from grmc_plugin.experiments.efficiency import EfficiencyInterval, _fmt, _fraction_key, _pct, efficiency_per_budget
-from grmc_plugin.experiments.stats import PairedDifference, paired_difference
+from grmc_plugin.experiments.efficiency import efficiency_per_budget, EfficiencyInterval, format_mean_std, format_percent, fraction_key
+from grmc_plugin.experiments.stats import paired_difference, PairedDifference
 from grmc_plugin.experiments.paper import (
-    _HEAD_TITLES,
+    arch_for,
+    HEAD_TITLES,
     PAPER_TABLE1,
     PAPER_TABLE2,
     PAPER_TABLE3,
@@ -24,7 +25,6 @@ from grmc_plugin.experiments.paper import (
     TABLE2_METHODS,
     TABLE3_METHODS,
     ZERO_SHOT_METRICS,
-    _arch_for,
 )
 from grmc_plugin.experiments.grid import table2_fractions
 from grmc_plugin.runtime import environment_text
@@ -62,7 +62,7 @@ def benchmark_markdown(rows: Rows, s: BenchmarkSettings, eval_desc: Mapping[str,
     if any(r["status"].startswith("failed") for r in rows):
         lines += ["## Failed cells", ""]
         lines += [f"- {r['head']} / {r['method']} / {r.get('protocol') or 'finetune'} / "
-                  f"{_fraction_key(r['label_fraction'])} / seed {r['seed']}: "
+                  f"{fraction_key(r['label_fraction'])} / seed {r['seed']}: "
                   f"{r['status']}" for r in rows if r["status"].startswith("failed")]
         lines.append("")
     return "\n".join(lines).rstrip() + "\n"
@@ -125,7 +125,7 @@ def _scored_line(zero_shot: str | None = None, clip_min: float = 1e-3) -> str:
         from grmc_plugin.data.make3d import MAKE3D_MAX_DEPTH
         from grmc_plugin.metrics import crop_description
 
-        # what _file_evaluator -> evaluate_checkpoint does on a Make3D folder with its defaults
+        # what file_evaluator -> evaluate_checkpoint does on a Make3D folder with its defaults
         text = (f"{crop_description({'protocol': 'make3d'})} (gt < {MAKE3D_MAX_DEPTH:g} m), predictions clipped to "
                 f"[{clip_min:g}, {MAKE3D_MAX_DEPTH:g}] m, flip TTA, per-image mean")
     else:
@@ -140,13 +140,13 @@ def _table1_lines(rows: Rows, s: BenchmarkSettings) -> list[str]:
              "| model | init | | d1 ↑ | d2 ↑ | d3 ↑ | rel ↓ | rms ↓ | log10 ↓ |",
              "|---|---|---|---|---|---|---|---|---|"]
     for head in s.heads:
-        arch = _arch_for(head, s.arch)
+        arch = arch_for(head, s.arch)
         first = True
         for method in s.methods:
             group = _group(rows, table=1, head=head, method=method)
             if not group:
                 continue
-            model = f"{_HEAD_TITLES.get(head, head)} / {arch}" if first else ""
+            model = f"{HEAD_TITLES.get(head, head)} / {arch}" if first else ""
             first = False
             n = sum(r["status"] == "ok" for r in group)
             status = _status_text(group)
@@ -167,7 +167,7 @@ def _table2_lines(rows: Rows, s: BenchmarkSettings) -> list[str]:
     from grmc_plugin.depth import DEFAULT_ARCH
 
     fractions = table2_fractions(s)
-    arch = _arch_for("densedepth", s.arch)
+    arch = arch_for("densedepth", s.arch)
     t2 = [r for r in rows if r["table"] == 2 and r.get("protocol", "finetune") == "finetune"]
     frozen = [r for r in rows if r["table"] == 2 and r.get("protocol") == "frozen"]
     # the image-blind label-mean prior (experiments.prior), on the embedded scenes: a row, and every init against it
@@ -175,7 +175,7 @@ def _table2_lines(rows: Rows, s: BenchmarkSettings) -> list[str]:
     methods = [m for m in (s.table2_methods or TABLE2_METHODS) if m in s.methods] + prior
     lines = [f"## Table 2: label efficiency (DenseDepth / {arch})", ""]
     counts = {f: next((r["num_labeled"] for r in t2 if r["label_fraction"] == f), None) for f in fractions}
-    header = "| " + " | ".join(f"{_pct(f)} ({counts[f]} labels)" for f in fractions) + " |"
+    header = "| " + " | ".join(f"{format_percent(f)} ({counts[f]} labels)" for f in fractions) + " |"
     lines += ["| init | metric " + header, "|---|---|" + "---|" * len(fractions)]
     for metric in ("d1", "d2", "d3"):
         for method in methods:
@@ -207,14 +207,12 @@ def _table2_lines(rows: Rows, s: BenchmarkSettings) -> list[str]:
 
 def _calibration_lines(rows: Rows) -> list[str]:
     """Whether this run's instrument could see: random init and the prior only (:mod:`.calibration`)."""
-    from grmc_plugin.experiments.calibration import calibration_check
+    from grmc_plugin.experiments.calibration import run_calibration
 
     good = [r for r in rows if r["status"] == "ok" and r.get("d1") is not None]
     ok = [dict(method=r["method"], labels=r["num_labeled"], seed=r["seed"], d1=r["d1"]) for r in good]
     pool = [o for o, r in zip(ok, good) if r["label_fraction"] == 1.0]  # the whole pool: its own criterion (b)
-    try:
-        check = calibration_check(ok, pool)
-    except ValueError:  # one budget, or no random init: nothing to calibrate on
+    if (check := run_calibration(ok, pool)) is None:
         return []
     return ["Calibration of this run (random init and the prior only; the protocol itself was chosen on the "
             "validation scenes, `benchmarks/calibrate.py`):", "", check.markdown(), "", check.summary(), ""]
@@ -234,13 +232,25 @@ def _efficiency_lines(intervals: Mapping[float, EfficiencyInterval], budgets: in
         why = "it needs two or more budgets" if budgets < 2 else "it needs random and grmc at every budget"
         return [f"Label efficiency: not computed ({why}).", ""]
     return ["Label efficiency (the labels random init needs to match grmc's d1, interpolated on random's curve):",
-            "", *(f"- grmc at {_pct(f)}: {e.text()}" for f, e in intervals.items()), ""]
+            "", *(f"- grmc at {format_percent(f)}: {e.text()}" for f, e in intervals.items()), ""]
+
+
+def comparison_pairs(methods: Sequence[str]) -> list[tuple[str, str]]:
+    """The ``(method, baseline)`` pairs every table compares, in order: each init against random, grmc
+    against each other init, and each one against the prior where the prior is among ``methods``.
+
+    >>> comparison_pairs(["random", "moco", "grmc", "prior"])[:3]
+    [('moco', 'random'), ('grmc', 'random'), ('grmc', 'moco')]
+    """
+    pairs = [(m, "random") for m in methods if m not in ("random", "prior")]
+    pairs += [("grmc", m) for m in methods if m not in ("grmc", "random", "prior") and "grmc" in methods]
+    return pairs + [(m, "prior") for m in methods if m != "prior" and "prior" in methods]
 
 
 def _frozen_lines(frozen: Rows, methods: Sequence[str], fraction: float, clip_min: float) -> list[str]:
     """The frozen-encoder readout at the smallest budget: the head alone trains, so it reads the representation."""
     n = next((r["num_labeled"] for r in frozen), None)
-    lines = [f"### Frozen encoder, {_pct(fraction)} ({n} labels): the head alone trains", "",
+    lines = [f"### Frozen encoder, {format_percent(fraction)} ({n} labels): the head alone trains", "",
              "| init | d1 | d2 | d3 | rel | rms |", "|---|---|---|---|---|---|"]
     for method in methods:
         group = _group(frozen, method=method)
@@ -248,8 +258,7 @@ def _frozen_lines(frozen: Rows, methods: Sequence[str], fraction: float, clip_mi
             lines.append(f"| {method} | " + " | ".join(_cell_text(group, m) for m in ("d1", "d2", "d3", "rel", "rms"))
                          + " |")
     lines += ["", "Paired differences in d1, frozen encoder (95 % t interval over seeds):", ""]
-    for method, baseline in [(m, "random") for m in methods if m != "random"] + [
-            ("grmc", m) for m in methods if m not in ("grmc", "random") and "grmc" in methods]:
+    for method, baseline in comparison_pairs([m for m in methods if m != "prior"]):
         ours = {r["seed"]: r["d1"] for r in _group(frozen, method=method) if r.get("d1") is not None}
         base = {r["seed"]: r["d1"] for r in _group(frozen, method=baseline) if r.get("d1") is not None}
         if len(set(ours) & set(base)) >= 2:
@@ -260,12 +269,9 @@ def _frozen_lines(frozen: Rows, methods: Sequence[str], fraction: float, clip_mi
 def _table2_differences(t2: Rows, methods: Sequence[str], fractions: Sequence[float],
                         efficiency: EfficiencyInterval | None = None) -> dict[str, Any]:
     """Rows of paired d1 differences (every method vs random, grmc vs every other) and the smallest-budget verdict."""
-    pairs = [(m, "random") for m in methods if m not in ("random", "prior")]
-    pairs += [("grmc", m) for m in methods if m not in ("grmc", "random", "prior") and "grmc" in methods]
-    pairs += [(m, "prior") for m in methods if m != "prior" and "prior" in methods]
     lines, verdicts, grmc_better = [], [], False
     smallest: dict[tuple[str, str], PairedDifference] = {}
-    for method, baseline in pairs:
+    for method, baseline in comparison_pairs(methods):
         cells = []
         for f in fractions:
             ours = {r["seed"]: r["d1"] for r in _group(t2, method=method, label_fraction=f) if r.get("d1") is not None}
@@ -282,7 +288,7 @@ def _table2_differences(t2: Rows, methods: Sequence[str], fractions: Sequence[fl
                 grmc_better |= (method, baseline) == ("grmc", "random") and d.favours_method
         lines.append(f"| {method} - {baseline} | " + " | ".join(cells) + " |")
     verdict = "; ".join(verdicts) if verdicts else "no paired results"
-    budget = f"{_pct(min(fractions))} of the labels" if fractions else "the smallest budget"
+    budget = f"{format_percent(min(fractions))} of the labels" if fractions else "the smallest budget"
     claim = claim_check(smallest.get(("grmc", "random")), smallest.get(("grmc", "moco")), budget, efficiency)
     if len(fractions) > 1 and efficiency is None and claim["reproduced"] is not None:
         # a ladder without a factor (random or grmc missing at a budget) must not pass on the gap alone
@@ -294,7 +300,7 @@ def _table2_differences(t2: Rows, methods: Sequence[str], fractions: Sequence[fl
 def _table3_lines(rows: Rows, s: BenchmarkSettings, eval_desc: Mapping[str, str], zero_shot: str) -> list[str]:
     from grmc_plugin.depth import DEFAULT_ARCH
 
-    arch = _arch_for("densedepth", s.arch)
+    arch = arch_for("densedepth", s.arch)
     title = "Make3D, zero-shot" if zero_shot == "make3d" else "shifted synthetic split, zero-shot (NOT Make3D)"
     lines = [f"## Table 3: {title} (DenseDepth / {arch}, fine-tuned on the training data only)", "",
              f"Evaluation set: {eval_desc[zero_shot]}.", ""]
@@ -327,7 +333,7 @@ def _group(rows: Rows, **match: Any) -> list[Mapping[str, Any]]:
 
 def _cell_text(rows: Rows, metric: str) -> str:
     ok = [r for r in rows if r["status"] == "ok" and r.get(metric) is not None]
-    return _fmt([r[metric] for r in ok])
+    return format_mean_std([r[metric] for r in ok])
 
 
 def _status_text(rows: Rows) -> str | None:
@@ -348,8 +354,8 @@ def demo_table(results: Rows, s: DemoSettings) -> str:
              "|---|---|---|---|---|---|---|---|---|---|"]
 
     def row(protocol: str, init: str, labels: int, group: Rows) -> str:
-        return (f"| {protocol} | {init} | {labels} ({_pct(labels / s.train_images)}) | {len(group)} | "
-                + " | ".join(_fmt([r[m] for r in group]) for m in ROW_METRICS) + " |")
+        return (f"| {protocol} | {init} | {labels} ({format_percent(labels / s.train_images)}) | {len(group)} | "
+                + " | ".join(format_mean_std([r[m] for r in group]) for m in ROW_METRICS) + " |")
 
     for protocol in s.protocols:
         for labels in s.labels:
@@ -373,7 +379,7 @@ def demo_markdown(results: Rows, s: DemoSettings) -> str:
             + f"\n\n{_scored_line()}{note}\n")
 
 
-def _demo_notes(s: DemoSettings, timing: Mapping[str, Any], verdict: Mapping[str, Any], eval_name: str) -> str:
+def demo_notes(s: DemoSettings, timing: Mapping[str, Any], verdict: Mapping[str, Any], eval_name: str) -> str:
     """The text above the demo's table: data, verdict, settings and timing."""
     lines = [
         "Synthetic indoor scenes (`grmc_plugin.data.synthetic`), not NYU Depth v2: the numbers are not comparable "

@@ -29,7 +29,7 @@ bases: :mod:`.base` (every method), :mod:`.moco_base` (``grmc``, ``moco``),
 # import, and the method registry imports this package to find the built-ins.
 from grmc_plugin.methods.base import PretrainMethod, method_arguments
 from grmc_plugin.methods.exemplar import ExemplarCNN
-from grmc_plugin.methods.grmc import GradientFieldMoCo, GradMoCo
+from grmc_plugin.methods.grmc import GradMoCo
 from grmc_plugin.methods.initializers import ImageNetInit, RandomInit
 from grmc_plugin.methods.moco import MoCoV2
 from grmc_plugin.methods.moco_base import MoCoBase
@@ -39,7 +39,6 @@ __all__ = [
     "PretrainMethod",
     "MoCoBase",
     "GradMoCo",
-    "GradientFieldMoCo",
     "MoCoV2",
     "RotNet",
     "ExemplarCNN",

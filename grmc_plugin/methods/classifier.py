@@ -18,7 +18,7 @@ from grmc_plugin.methods.base import PretrainMethod
 __all__ = ["ClassifierPretext"]
 
 
-def _classifier(in_dim: int, num_classes: int, hidden_dim: int) -> nn.Module:
+def classifier_head(in_dim: int, num_classes: int, hidden_dim: int) -> nn.Module:
     if not isinstance(hidden_dim, int) or hidden_dim < 0:
         raise ConfigError(f"head_hidden_dim must be an integer >= 0 (0 = linear head), got {hidden_dim!r}")
     if hidden_dim == 0:
@@ -52,5 +52,3 @@ class ClassifierPretext(PretrainMethod):
             self.log_lr()
         return loss
 
-
-_ClassifierPretext = ClassifierPretext  # the name it had in methods.baselines

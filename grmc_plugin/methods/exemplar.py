@@ -19,16 +19,16 @@ from torchvision.transforms import v2 as T
 from torchvision.transforms.v2 import functional as TF
 
 from grmc_plugin.errors import CheckpointError, ConfigError
-from grmc_plugin.methods.classifier import ClassifierPretext, _classifier
+from grmc_plugin.methods.classifier import classifier_head, ClassifierPretext
 from grmc_plugin.checks import check_prob, check_range
 from grmc_plugin.registry import register_method
 from grmc_plugin.transforms import (
+    first_image,
     IMAGENET_MEAN,
     IMAGENET_STD,
-    _first,
-    _size2,
-    _target_ratio,
-    _to_normalized_tensor,
+    size2,
+    target_ratio,
+    to_normalized_tensor,
     to_pil_rgb,
 )
 
@@ -83,7 +83,7 @@ class ExemplarTransform:
         mean: Sequence[float] = IMAGENET_MEAN,
         std: Sequence[float] = IMAGENET_STD,
     ) -> None:
-        self.input_size = _size2(input_size)
+        self.input_size = size2(input_size)
         self.scale = check_range("crop_scale", scale, 0.0, 1.0, positive=True)
         if not isinstance(rotation_degrees, (int, float)) or not 0 <= rotation_degrees <= 180:
             raise ConfigError(f"rotation_degrees must be in [0, 180], got {rotation_degrees!r}")
@@ -97,7 +97,7 @@ class ExemplarTransform:
             raise ConfigError(f"hue_shift must be in [0, 0.5] (a fraction of the hue circle), got {hue_shift!r}")
         self.hue_shift = float(hue_shift)
         self.mean, self.std = tuple(mean), tuple(std)
-        ratio = _target_ratio(self.input_size)
+        ratio = target_ratio(self.input_size)
         self._crop = T.RandomResizedCrop(self.input_size, scale=self.scale, ratio=ratio, antialias=True)
 
     def __call__(self, image: Any) -> torch.Tensor:
@@ -109,7 +109,7 @@ class ExemplarTransform:
         if torch.rand(()) < self.hflip_prob:
             pil = TF.horizontal_flip(pil)
         pil = hsv_jitter(pil, self.hsv_power, self.hsv_scale, self.hsv_shift, self.hue_shift)
-        return _to_normalized_tensor(pil, self.mean, self.std)
+        return to_normalized_tensor(pil, self.mean, self.std)
 
 
 class ExemplarSubset(Dataset):
@@ -139,7 +139,7 @@ class ExemplarSubset(Dataset):
         item = self.dataset[self.indices[i]]
         if item is None:
             return None
-        return {"rgb": _first(item), "exemplar": int(i)}
+        return {"rgb": first_image(item), "exemplar": int(i)}
 
     @property
     def bad_files(self) -> list[Any]:
@@ -247,7 +247,7 @@ class ExemplarCNN(ClassifierPretext):
             mean=self.input_mean,
             std=self.input_std,
         )
-        self.head = _classifier(self.feature_dim, num_exemplars, head_hidden_dim)
+        self.head = classifier_head(self.feature_dim, num_exemplars, head_hidden_dim)
         # -1 until prepare_dataset chose the subset.
         self.register_buffer("exemplar_indices", torch.full((num_exemplars,), -1, dtype=torch.long))
 

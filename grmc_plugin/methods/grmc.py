@@ -27,7 +27,7 @@ from grmc_plugin.checks import check_prob, check_range
 from grmc_plugin.registry import register_method
 from grmc_plugin.transforms import GradientFieldCollate, GradientFieldPairTransform
 
-__all__ = ["MoCoBase", "GradMoCo", "GradientFieldMoCo"]
+__all__ = ["MoCoBase", "GradMoCo"]
 
 
 @register_method("grmc")
@@ -96,5 +96,3 @@ class GradMoCo(MoCoBase):
             field = (field - KEY_MEAN) / KEY_STD
         return field.expand(-1, 3, -1, -1).contiguous()
 
-
-GradientFieldMoCo = GradMoCo

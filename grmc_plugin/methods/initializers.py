@@ -19,7 +19,7 @@ from torchvision.transforms import v2 as T
 from grmc_plugin.errors import ConfigError
 from grmc_plugin.methods.base import PretrainMethod
 from grmc_plugin.registry import register_method
-from grmc_plugin.transforms import IMAGENET_MEAN, IMAGENET_STD, _first, _size2, _to_normalized_tensor, to_pil_rgb
+from grmc_plugin.transforms import first_image, IMAGENET_MEAN, IMAGENET_STD, size2, to_normalized_tensor, to_pil_rgb
 
 __all__ = ["RandomInit", "ImageNetInit", "RGBCollate", "load_timm_backbone"]
 
@@ -38,13 +38,13 @@ class RGBCollate:
         mean: Sequence[float] = IMAGENET_MEAN,
         std: Sequence[float] = IMAGENET_STD,
     ) -> None:
-        self.input_size = _size2(input_size)
+        self.input_size = size2(input_size)
         self.mean, self.std = tuple(mean), tuple(std)
         self._resize = T.Resize(self.input_size, antialias=True)
 
     def __call__(self, batch: Sequence[Any]) -> torch.Tensor:
         images = [
-            _to_normalized_tensor(self._resize(to_pil_rgb(_first(item))), self.mean, self.std)
+            to_normalized_tensor(self._resize(to_pil_rgb(first_image(item))), self.mean, self.std)
             for item in batch
             if item is not None
         ]
@@ -53,7 +53,7 @@ class RGBCollate:
         return torch.stack(images)
 
 
-class _NoTraining:
+class NoTraining:
     """Mixin for initializations that are exported as built (``requires_training = False``)."""
 
     requires_training = False
@@ -69,7 +69,7 @@ class _NoTraining:
 
 
 @register_method("random")
-class RandomInit(_NoTraining, PretrainMethod):
+class RandomInit(NoTraining, PretrainMethod):
     """He et al. 2015 initialization, exported without training (``requires_training = False``).
 
     ``grmc_plugin.depth.he_init_`` is applied explicitly to the backbone:
@@ -129,14 +129,14 @@ def load_timm_backbone(arch: str, weights: str | Path | None) -> nn.Module:
     return load_timm_weights(arch, path, num_classes=0)
 
 
-def _sha256(path: Path) -> str | None:
+def file_sha256(path: Path) -> str | None:
     from grmc_plugin.io import file_sha256
 
     return file_sha256(path)
 
 
 @register_method("imagenet")
-class ImageNetInit(_NoTraining, PretrainMethod):
+class ImageNetInit(NoTraining, PretrainMethod):
     """timm's supervised ImageNet weights from a local file, exported without training.
 
     ``backbone_weights`` (the base's argument) is required: a timm state dict
@@ -177,7 +177,7 @@ class ImageNetInit(_NoTraining, PretrainMethod):
         path = Path(self.hparams.backbone_weights).expanduser()
         meta["init"] = "imagenet"
         meta["weights_file"] = str(path)
-        meta["weights_sha256"] = _sha256(path)
+        meta["weights_sha256"] = file_sha256(path)
         meta["timm_pretrained_tag"] = _pretrained_tag(self.backbone)
         return meta
 

@@ -25,20 +25,20 @@ from grmc_plugin.methods.moco_base import MoCoBase
 from grmc_plugin.checks import check_prob, check_range
 from grmc_plugin.registry import register_method
 from grmc_plugin.transforms import (
+    GradientFieldCollate,
     IMAGENET_MEAN,
     IMAGENET_STD,
-    GradientFieldCollate,
-    _size2,
-    _target_ratio,
+    size2,
+    target_ratio,
     to_pil_rgb,
 )
 
 __all__ = ["MoCoV2", "MoCoV2PairTransform", "ViewPairCollate"]
 
 
-def _crops_following_aspect(transform: Any, size: tuple[int, int]) -> int:
+def crops_following_aspect(transform: Any, size: tuple[int, int]) -> int:
     """Replace the RandomResizedCrop of every view of a lightly multi-view transform; returns how many."""
-    ratio = _target_ratio(size)
+    ratio = target_ratio(size)
     seen: set[int] = set()
     replaced = 0
     for view in getattr(transform, "transforms", ()):
@@ -95,7 +95,7 @@ class MoCoV2PairTransform:
     ) -> None:
         from lightly.transforms import MoCoV2Transform
 
-        self.input_size = _size2(input_size)
+        self.input_size = size2(input_size)
         self.transform = MoCoV2Transform(
             input_size=self.input_size,  # type: ignore[arg-type]  # a tuple works, see the docstring
             cj_prob=cj_prob,
@@ -111,7 +111,7 @@ class MoCoV2PairTransform:
             hf_prob=hflip_prob,
             normalize={"mean": list(mean), "std": list(std)},
         )
-        if keep_aspect and _crops_following_aspect(self.transform, self.input_size) == 0:
+        if keep_aspect and crops_following_aspect(self.transform, self.input_size) == 0:
             raise RuntimeError(
                 "lightly's MoCoV2Transform no longer exposes its RandomResizedCrop, so keep_aspect cannot be "
                 "applied; set keep_aspect=False (lightly's square-centred aspect range) or pin lightly==1.6"

@@ -25,14 +25,14 @@ import torch
 from torchvision.transforms import v2 as T
 from torchvision.transforms.v2 import functional as TF
 
-from grmc_plugin.methods.classifier import ClassifierPretext, _classifier
+from grmc_plugin.methods.classifier import classifier_head, ClassifierPretext
 from grmc_plugin.checks import check_prob, check_range
 from grmc_plugin.registry import register_method
 from grmc_plugin.transforms import (
+    first_image,
     IMAGENET_MEAN,
     IMAGENET_STD,
-    _first,
-    _to_normalized_tensor,
+    to_normalized_tensor,
     to_pil_rgb,
 )
 
@@ -66,7 +66,7 @@ class RotationTransform:
         pil = self._crop(to_pil_rgb(image))
         if torch.rand(()) < self.hflip_prob:
             pil = TF.horizontal_flip(pil)
-        return _to_normalized_tensor(pil, self.mean, self.std)
+        return to_normalized_tensor(pil, self.mean, self.std)
 
     def __call__(self, image: Any) -> torch.Tensor:
         x = self.crop(image)
@@ -80,7 +80,7 @@ class RotationCollate:
         self.transform = transform
 
     def __call__(self, batch: Sequence[Any]) -> tuple[torch.Tensor, torch.Tensor]:
-        stacks = [self.transform(_first(item)) for item in batch if item is not None]
+        stacks = [self.transform(first_image(item)) for item in batch if item is not None]
         if not stacks:
             raise ValueError("RotationCollate: every item of this batch was unreadable (None)")
         labels = torch.arange(4).repeat(len(stacks))
@@ -113,7 +113,7 @@ class RotNet(ClassifierPretext):
         self.crop_side = min(self.input_size)
         self.rotation_transform = RotationTransform(self.crop_side, scale=crop_scale, hflip_prob=hflip_prob,
                                                     mean=self.input_mean, std=self.input_std)
-        self.head = _classifier(self.feature_dim, 4, head_hidden_dim)
+        self.head = classifier_head(self.feature_dim, 4, head_hidden_dim)
 
     def collate_fn(self) -> RotationCollate:
         return RotationCollate(self.rotation_transform)

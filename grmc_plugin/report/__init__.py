@@ -32,8 +32,8 @@ from grmc_plugin.report.curves import plot_training_curves, read_lightning_metri
 from grmc_plugin.report.fields import plot_gradient_field
 from grmc_plugin.report.figure import DEPTH_CMAP, DPI, INVALID_COLOR, method_color  # noqa: F401 (INVALID_COLOR: tests)
 from grmc_plugin.report.index import write_report_index
-from grmc_plugin.report.kernels import (  # noqa: F401 (_kernel_mosaic: imported from here by the tests)
-    _kernel_mosaic,
+from grmc_plugin.report.kernels import (  # noqa: F401 (kernel_mosaic: imported from here by the tests)
+    kernel_mosaic,
     first_layer_kernels,
     first_rgb_conv,
     plot_first_layer_kernels,

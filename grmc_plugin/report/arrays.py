@@ -3,9 +3,9 @@
 Example::
 
     >>> import numpy as np
-    >>> from grmc_plugin.report.arrays import _display_rgb, _resize
-    >>> rgb = _display_rgb(np.full((2, 2, 3), 255, np.uint8), "rgb")
-    >>> rgb.dtype.name, float(rgb.max()), _resize(rgb, (4, 4)).shape
+    >>> from grmc_plugin.report.arrays import display_rgb, resize_array
+    >>> rgb = display_rgb(np.full((2, 2, 3), 255, np.uint8), "rgb")
+    >>> rgb.dtype.name, float(rgb.max()), resize_array(rgb, (4, 4)).shape
     ('float32', 1.0, (4, 4, 3))
 """
 
@@ -26,7 +26,7 @@ def _as_numpy(x: Any, name: str) -> np.ndarray:
     return x
 
 
-def _display_rgb(rgb: Any, name: str) -> np.ndarray:
+def display_rgb(rgb: Any, name: str) -> np.ndarray:
     """Float32 ``H x W x 3`` in [0, 1] from RGB/RGBA/gray arrays (uint8, uint16, float in [0, 1]).
 
     A ``3 x H x W`` tensor (the datasets' layout) is accepted too.
@@ -57,7 +57,7 @@ def _display_rgb(rgb: Any, name: str) -> np.ndarray:
     raise ValueError(f"{name}: unsupported dtype {arr.dtype}; expected uint8, uint16 or float in [0, 1]")
 
 
-def _as_depth(x: Any, name: str) -> np.ndarray:
+def as_depth(x: Any, name: str) -> np.ndarray:
     arr = _as_numpy(x, name)
     arr = np.squeeze(arr) if arr.ndim > 2 else arr
     if arr.ndim != 2 or arr.shape[0] < 1 or arr.shape[1] < 1:
@@ -67,7 +67,7 @@ def _as_depth(x: Any, name: str) -> np.ndarray:
     return arr.astype(np.float32)
 
 
-def _resize(arr: np.ndarray, size: tuple[int, int], *, interpolation: int | None = None) -> np.ndarray:
+def resize_array(arr: np.ndarray, size: tuple[int, int], *, interpolation: int | None = None) -> np.ndarray:
     """Resize ``arr`` (H x W or H x W x C) to ``size = (H, W)``; non-finite pixels stay non-finite."""
     h, w = size
     if arr.shape[:2] == (h, w):

@@ -23,9 +23,9 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from grmc_plugin.errors import DataFormatError
-from grmc_plugin.report.figure import _check_png_path, _new_figure, _save, method_color
+from grmc_plugin.report.figure import check_png_path, method_color, new_figure, save_figure
 
-__all__ = ["read_lightning_metrics", "plot_training_curves"]
+__all__ = ["latest_metrics_csv", "read_lightning_metrics", "plot_training_curves"]
 
 _SIM_KEYS = ("train/pos_sim", "train/neg_sim")
 _CURVE_TITLES = {
@@ -35,6 +35,12 @@ _CURVE_TITLES = {
     "train/queue_filled": "queue fill ratio",
     "val/loss": "validation loss",
 }
+
+
+def latest_metrics_csv(run_dir: str | os.PathLike) -> Path | None:
+    """The newest ``logs/version_N/metrics.csv`` of a run (a resumed run logs to a new version), or None."""
+    versions = sorted((Path(run_dir) / "logs").glob("version_*/metrics.csv"), key=lambda p: int(p.parent.name[8:]))
+    return versions[-1] if versions else None
 
 
 def read_lightning_metrics(path: str | os.PathLike) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -119,7 +125,7 @@ def plot_training_curves(
     files is simply left out for those methods, a panel no file has data for
     is dropped (with a warning); ``ValueError`` only when nothing is left.
     """
-    path = _check_png_path(path, "plot_training_curves")
+    path = check_png_path(path, "plot_training_curves")
     if not isinstance(csv_paths, Mapping) or not csv_paths:
         raise ValueError("plot_training_curves: csv_paths must be a non-empty dict {method: metrics.csv path}")
     data = {str(m): read_lightning_metrics(p) for m, p in csv_paths.items()}
@@ -137,7 +143,7 @@ def plot_training_curves(
         if (title, cols) not in kept and title != "similarity":  # similarity is optional (MoCo-style runs only)
             warnings.warn(f"plot_training_curves: no file has a {title!r} column; its panel is left out", stacklevel=2)
 
-    fig = _new_figure(4.3 * len(kept) + 0.3, 3.3)
+    fig = new_figure(4.3 * len(kept) + 0.3, 3.3)
     axes = np.atleast_1d(fig.subplots(1, len(kept)))
     for ax, (title, cols) in zip(axes, kept):
         for idx, (method, cols_data) in enumerate(data.items()):
@@ -157,4 +163,4 @@ def plot_training_curves(
         ax.set_xlabel("step")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, frameon=False)
-    return _save(fig, path)
+    return save_figure(fig, path)

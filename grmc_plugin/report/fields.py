@@ -18,15 +18,15 @@ from pathlib import Path
 import numpy as np
 
 from grmc_plugin.gradient_field import (
+    canny_mask,
     DEFAULT_HIGH,
     DEFAULT_LOW,
-    canny_mask,
     gradient_field,
     sobel_magnitude,
     to_luminance,
 )
-from grmc_plugin.report.arrays import _display_rgb
-from grmc_plugin.report.figure import DPI, _check_png_path, _clean_axes, _new_figure, _save, _side_colorbar
+from grmc_plugin.report.arrays import display_rgb
+from grmc_plugin.report.figure import check_png_path, clean_axes, DPI, new_figure, save_figure, side_colorbar
 
 __all__ = ["plot_gradient_field"]
 
@@ -41,19 +41,19 @@ def plot_gradient_field(
     ``rgb`` is anything :func:`~grmc_plugin.gradient_field.gradient_field` accepts
     (RGB/RGBA/gray arrays of uint8, uint16 or float in [0, 1], PIL images).
     """
-    path = _check_png_path(path, "plot_gradient_field")
+    path = check_png_path(path, "plot_gradient_field")
     if hasattr(rgb, "convert") and not isinstance(rgb, np.ndarray):  # a PIL image
         rgb = np.asarray(rgb.convert("RGB"))
     lum = to_luminance(rgb)  # validates the image and names the problem
     magnitude = sobel_magnitude(lum)
     mask = canny_mask(lum, low, high)
     field = gradient_field(rgb, low, high)
-    image = _display_rgb(rgb, "plot_gradient_field: rgb")
+    image = display_rgb(rgb, "plot_gradient_field: rgb")
 
     h, w = lum.shape
     panel_w = float(np.clip(w / DPI, 2.4, 3.6))
     panel_h = panel_w * h / w
-    fig = _new_figure(4 * panel_w + 1.0, panel_h + 0.75)
+    fig = new_figure(4 * panel_w + 1.0, panel_h + 0.75)
     axes = fig.subplots(1, 4)
     upsampled = panel_w * DPI > 1.5 * w  # pixel-exact masks for small images
     interp = "nearest" if upsampled else "antialiased"
@@ -62,13 +62,13 @@ def plot_gradient_field(
     axes[0].set_title("image")
     im_e = axes[1].imshow(magnitude, cmap="inferno", vmin=0.0, interpolation=interp)
     axes[1].set_title("Sobel magnitude |E|")
-    _side_colorbar(fig, axes[1], im_e)
+    side_colorbar(fig, axes[1], im_e)
     axes[2].imshow(mask, cmap="gray", vmin=0, vmax=1, interpolation=interp)
     axes[2].set_title(f"Canny mask B ({100.0 * mask.mean():.1f}% edges)\nlow={low:g}, high={high:g}", fontsize=9)
     im_g = axes[3].imshow(field, cmap="inferno", vmin=0.0, vmax=1.0, interpolation=interp)
     axes[3].set_title("gradient field G = B·|E| / max")
-    _side_colorbar(fig, axes[3], im_g)
+    side_colorbar(fig, axes[3], im_g)
     for ax in axes:
-        _clean_axes(ax)
+        clean_axes(ax)
         ax.title.set_fontsize(9)
-    return _save(fig, path)
+    return save_figure(fig, path)

@@ -37,7 +37,7 @@ _KNOWN_COLORS = {
 _OTHER_COLORS = ("#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22")
 
 
-def _mpl() -> tuple[Any, Any]:
+def matplotlib_classes() -> tuple[Any, Any]:
     """``(Figure, FigureCanvasAgg)``, or an ImportError that names the extra to install."""
     try:
         import matplotlib  # noqa: F401
@@ -51,21 +51,21 @@ def _mpl() -> tuple[Any, Any]:
     return Figure, FigureCanvasAgg
 
 
-def _new_figure(width: float, height: float) -> Any:
-    Figure, FigureCanvasAgg = _mpl()
+def new_figure(width: float, height: float) -> Any:
+    Figure, FigureCanvasAgg = matplotlib_classes()
     fig = Figure(figsize=(width, height), dpi=DPI, layout="constrained")
     FigureCanvasAgg(fig)  # attach the Agg canvas: no pyplot, no GUI backend
     return fig
 
 
-def _check_png_path(path: str | os.PathLike, func: str) -> Path:
+def check_png_path(path: str | os.PathLike, func: str) -> Path:
     path = Path(path)
     if path.suffix.lower() != ".png":
         raise ValueError(f"{func}: the figure is written as PNG, so path must end in .png, got {str(path)!r}")
     return path
 
 
-def _save(fig: Any, path: Path) -> Path:
+def save_figure(fig: Any, path: Path) -> Path:
     # No "Software" tag: the bytes do not depend on the installed matplotlib version string.
     return atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=DPI, metadata={"Software": None},
                                                       bbox_inches="tight", pad_inches=0.06))
@@ -80,7 +80,7 @@ def method_color(name: str, index: int = 0) -> str:
     return _OTHER_COLORS[index % len(_OTHER_COLORS)]
 
 
-def _side_colorbar(fig: Any, ax: Any, mappable: Any, label: str | None = None) -> Any:
+def side_colorbar(fig: Any, ax: Any, mappable: Any, label: str | None = None) -> Any:
     """A slim colorbar exactly as tall as the image shown in ``ax``."""
     # An inset in axes coordinates follows the aspect-shrunk image box, where
     # ``fig.colorbar(ax=...)`` would take the height of the whole grid cell.
@@ -92,7 +92,7 @@ def _side_colorbar(fig: Any, ax: Any, mappable: Any, label: str | None = None) -
     return cbar
 
 
-def _clean_axes(ax: Any) -> None:
+def clean_axes(ax: Any) -> None:
     ax.set_xticks([])
     ax.set_yticks([])
     for spine in ax.spines.values():

@@ -3,7 +3,7 @@
 Example::
 
     >>> from torch import nn
-    >>> from grmc_plugin.report import first_rgb_conv, first_layer_kernels
+    >>> from grmc_plugin.report import first_layer_kernels, first_rgb_conv
     >>> net = nn.Sequential(nn.Conv2d(1, 4, 3), nn.Conv2d(3, 8, 5))
     >>> first_rgb_conv(net)[0], tuple(first_layer_kernels(net).shape)
     ('1', (8, 3, 5, 5))
@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from grmc_plugin.report.figure import _check_png_path, _new_figure, _save
+from grmc_plugin.report.figure import check_png_path, new_figure, save_figure
 
 __all__ = ["first_rgb_conv", "first_layer_kernels", "plot_first_layer_kernels"]
 
@@ -49,7 +49,7 @@ def first_layer_kernels(model: nn.Module) -> torch.Tensor:
     return first_rgb_conv(model)[1].weight.detach().float().cpu().clone()
 
 
-def _kernel_mosaic(weight: torch.Tensor, max_kernels: int) -> tuple[np.ndarray, int]:
+def kernel_mosaic(weight: torch.Tensor, max_kernels: int) -> tuple[np.ndarray, int]:
     """An RGB mosaic (H x W x 3 in [0, 1], white gaps) of the first ``max_kernels`` kernels."""
     n = min(int(weight.shape[0]), max_kernels)
     w = weight[:n].numpy().transpose(0, 2, 3, 1)  # n, kh, kw, 3 (input channel order is RGB)
@@ -84,7 +84,7 @@ def plot_first_layer_kernels(
     normalised on its own over its three channels: tiles show the *pattern*
     of a kernel, not its magnitude relative to other kernels.
     """
-    path = _check_png_path(path, "plot_first_layer_kernels")
+    path = check_png_path(path, "plot_first_layer_kernels")
     if not isinstance(encoders, Mapping) or not encoders:
         raise ValueError("plot_first_layer_kernels: encoders must be a non-empty dict {label: nn.Module}")
     if isinstance(max_kernels, bool) or not isinstance(max_kernels, int) or max_kernels < 1:
@@ -96,18 +96,18 @@ def plot_first_layer_kernels(
         except ValueError as exc:
             raise ValueError(f"plot_first_layer_kernels: encoder {label!r}: {exc}") from None
         weight = conv.weight.detach().float().cpu()
-        mosaic, shown = _kernel_mosaic(weight, max_kernels)
+        mosaic, shown = kernel_mosaic(weight, max_kernels)
         kh, kw = weight.shape[-2:]
         info = f"{name}: {kh}×{kw}, {shown} of {weight.shape[0]} kernels"
         grids.append((str(label), info, mosaic))
 
     n = len(grids)
     panel = 3.2
-    fig = _new_figure(n * panel + 0.3, panel + 0.9)
+    fig = new_figure(n * panel + 0.3, panel + 0.9)
     axes = np.atleast_1d(fig.subplots(1, n))
     for ax, (label, info, mosaic) in zip(axes, grids):
         ax.imshow(mosaic, interpolation="nearest")
         ax.set_title(f"{label}\n{info}", fontsize=9)
         ax.set_axis_off()
     fig.suptitle("first-layer kernels (each min-max normalised on its own)", fontsize=10)
-    return _save(fig, path)
+    return save_figure(fig, path)

@@ -17,7 +17,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from grmc_plugin.report.figure import _check_png_path, _new_figure, _save, method_color
+from grmc_plugin.report.figure import check_png_path, method_color, new_figure, save_figure
 
 __all__ = ["plot_label_efficiency"]
 
@@ -144,10 +144,10 @@ def plot_label_efficiency(
     drawn as a faint dot. ``paper[method][fraction]`` values (same units) are
     drawn dashed for reference. Fractions may be given as strings (JSON keys).
     """
-    path = _check_png_path(path, "plot_label_efficiency")
+    path = check_png_path(path, "plot_label_efficiency")
     curves = _collect_curves(results, metric)
 
-    fig = _new_figure(6.4, 4.2)
+    fig = new_figure(6.4, 4.2)
     ax = fig.subplots()
     fractions: set[float] = set()
     colors: dict[str, str] = {}
@@ -156,4 +156,4 @@ def plot_label_efficiency(
         fractions.update(_draw_measured(ax, method, points, colors[method]))
     fractions |= _draw_paper(ax, paper or {}, colors, start=len(curves))
     _format_axes(ax, fractions, metric)
-    return _save(fig, path)
+    return save_figure(fig, path)

@@ -19,8 +19,8 @@ from typing import Any, Mapping, NamedTuple, Sequence
 
 import numpy as np
 
-from grmc_plugin.report.arrays import _as_depth, _display_rgb, _resize
-from grmc_plugin.report.figure import DEPTH_CMAP, INVALID_COLOR, _check_png_path, _clean_axes, _mpl, _new_figure, _save
+from grmc_plugin.report.arrays import as_depth, display_rgb, resize_array
+from grmc_plugin.report.figure import check_png_path, clean_axes, DEPTH_CMAP, INVALID_COLOR, matplotlib_classes, new_figure, save_figure
 
 __all__ = ["plot_predictions"]
 
@@ -77,13 +77,13 @@ def _color_range(gt: np.ndarray, valid: np.ndarray, maps: Mapping[str, np.ndarra
 def _prepare_row(
     i: int, rgb: Any, gt_raw: Any, preds: Mapping[str, Sequence[Any]], max_depth: float | None
 ) -> _Row:
-    gt = _as_depth(gt_raw, f"plot_predictions: gts[{i}]")
+    gt = as_depth(gt_raw, f"plot_predictions: gts[{i}]")
     valid = np.isfinite(gt) & (gt > 0)
     if max_depth is not None:
         valid &= gt <= max_depth
     size = gt.shape
-    image = _resize(_display_rgb(rgb, f"plot_predictions: rgbs[{i}]"), size)
-    maps = {m: _resize(_as_depth(v[i], f"plot_predictions: preds[{m!r}][{i}]"), size) for m, v in preds.items()}
+    image = resize_array(display_rgb(rgb, f"plot_predictions: rgbs[{i}]"), size)
+    maps = {m: resize_array(as_depth(v[i], f"plot_predictions: preds[{m!r}][{i}]"), size) for m, v in preds.items()}
     vmin, vmax = _color_range(gt, valid, maps)
     return _Row(image, np.where(valid, gt, np.nan), valid, maps, vmin, vmax)
 
@@ -100,7 +100,7 @@ def _draw_row(fig: Any, ax_row: Sequence[Any], row: _Row, cmap: Any, label: str)
                 bbox=dict(boxstyle="round,pad=0.2", facecolor="black", alpha=0.55, linewidth=0),
             )
     for ax in ax_row:
-        _clean_axes(ax)
+        clean_axes(ax)
     ax_row[0].set_ylabel(label, fontsize=8)
     cbar = fig.colorbar(im, ax=list(ax_row), fraction=0.025, pad=0.01)
     cbar.set_label("depth [m]", fontsize=8)
@@ -125,11 +125,11 @@ def plot_predictions(
     with its AbsRel on this image (all valid ground-truth pixels, no crop, so
     it may differ from the protocol's table numbers).
     """
-    path = _check_png_path(path, "plot_predictions")
+    path = check_png_path(path, "plot_predictions")
     rgbs, gts = list(rgbs), list(gts)
     _check_inputs(rgbs, gts, preds, names, max_depth)
 
-    _mpl()  # the extra's ImportError before matplotlib's own
+    matplotlib_classes()  # the extra's ImportError before matplotlib's own
     from matplotlib import colormaps
 
     cmap = colormaps[DEPTH_CMAP].with_extremes(bad=INVALID_COLOR)
@@ -140,11 +140,11 @@ def plot_predictions(
     panel_w = float(np.clip(10.0 / ncols, 1.5, 2.2))  # ~330 px panels keep 5 columns under 2k px
     ratios = [r.gt.shape[0] / r.gt.shape[1] for r in rows]
     height = panel_w * sum(ratios) + 0.12 * len(rows) + 0.55  # panels, gaps, column headers
-    fig = _new_figure(ncols * panel_w + 0.9, height)
+    fig = new_figure(ncols * panel_w + 0.9, height)
     axes = np.asarray(fig.subplots(len(rows), ncols, squeeze=False, gridspec_kw={"height_ratios": ratios}))
     headers = ["RGB", "ground truth" + ("\n(grey: invalid)" if any_invalid else ""), *map(str, preds)]
     for r, row in enumerate(rows):
         _draw_row(fig, axes[r], row, cmap, names[r] if names is not None else f"#{r + 1}")
     for ax, header in zip(axes[0], headers):
         ax.set_title(header, fontsize=9)
-    return _save(fig, path)
+    return save_figure(fig, path)

@@ -38,18 +38,18 @@ from grmc_plugin.data.nyu.common import (
     NYU_MAX_DEPTH,
     # private, but importable from the path they had before the split into modules
     ZipMemberTable as ZipMemberTable,
-    _NYUBase as _NYUBase,
-    _local_data_offset as _local_data_offset,
-    _open_zip as _open_zip,
-    _read_member as _read_member,
+    NYUBase as NYUBase,
+    local_data_offset as local_data_offset,
+    open_zip as open_zip,
+    read_member as read_member,
     check_metres,
     decode_image_bytes,
     eigen_crop_slices,
     sanitize_depth,
 )
 from grmc_plugin.data.nyu.data_zip import NYUDataZip
-from grmc_plugin.data.nyu.labeled_mat import NYULabeledMat, _LazyH5 as _LazyH5, _load_mat_any as _load_mat_any, load_nyu_splits
-from grmc_plugin.data.nyu.test_zip import NYUTestZip, _npy_header as _npy_header
+from grmc_plugin.data.nyu.labeled_mat import NYULabeledMat, LazyH5 as LazyH5, load_mat_any as load_mat_any, load_nyu_splits
+from grmc_plugin.data.nyu.test_zip import NYUTestZip, npy_header as npy_header
 
 __all__ = [
     "EIGEN_CROP",

@@ -118,7 +118,7 @@ def decode_image_bytes(data: bytes, where: str, *, depth: bool = False) -> np.nd
     return img[:, :, ::-1].copy()  # OpenCV decodes BGR
 
 
-class _NYUBase(Dataset):
+class NYUBase(Dataset):
     """Shared bookkeeping: names, split sizes, non-finite pixel counting."""
 
     format_name = "nyu"
@@ -168,7 +168,7 @@ class _NYUBase(Dataset):
         return f"{type(self).__name__}({str(self.path)!r}, split={self.split!r}, n={len(self)}, load_depth={self.load_depth})"
 
 
-def _open_zip(path: Path) -> zipfile.ZipFile:
+def open_zip(path: Path) -> zipfile.ZipFile:
     if not path.exists():
         raise DataFormatError(f"{path}: no such file")
     if path.is_dir():
@@ -179,7 +179,7 @@ def _open_zip(path: Path) -> zipfile.ZipFile:
         raise DataFormatError(f"{path}: not a readable zip archive (truncated or corrupt download?): {exc}") from None
 
 
-def _read_member(zf: zipfile.ZipFile, member: str, path: Path) -> bytes:
+def read_member(zf: zipfile.ZipFile, member: str, path: Path) -> bytes:
     try:
         return zf.read(member)
     except KeyError:
@@ -188,7 +188,7 @@ def _read_member(zf: zipfile.ZipFile, member: str, path: Path) -> bytes:
         raise DataFormatError(f"{path}: member {member!r} is corrupt or truncated ({exc})") from None
 
 
-def _local_data_offset(path: Path, info: zipfile.ZipInfo) -> int:
+def local_data_offset(path: Path, info: zipfile.ZipInfo) -> int:
     """Byte offset of a member's data in the zip (after its local header)."""
     with open(path, "rb") as fh:
         fh.seek(info.header_offset)

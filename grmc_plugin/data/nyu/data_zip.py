@@ -13,13 +13,13 @@ from typing import Any
 import numpy as np
 
 from grmc_plugin.data.nyu.common import (
-    NYU_MAX_DEPTH,
-    ZipMemberTable,
-    _NYUBase,
-    _open_zip,
-    _read_member,
     decode_image_bytes,
     log,
+    NYU_MAX_DEPTH,
+    NYUBase,
+    open_zip,
+    read_member,
+    ZipMemberTable,
 )
 from grmc_plugin.errors import DataFormatError
 
@@ -28,7 +28,7 @@ __all__ = ["NYUDataZip"]
 _IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 
 
-class NYUDataZip(_NYUBase):
+class NYUDataZip(NYUBase):
     """DenseDepth's ``nyu_data.zip``, read in place.
 
     Args:
@@ -61,11 +61,11 @@ class NYUDataZip(_NYUBase):
         if split not in ("train", "test"):
             raise DataFormatError(f"{path}: split must be 'train' or 'test' for nyu_data.zip, got {split!r}")
         super().__init__(path, split, load_depth, max_depth)
-        zf = _open_zip(self.path)
+        zf = open_zip(self.path)
         try:
             names = zf.namelist()
             csv_member = self._find_csv(names, split)
-            text = _read_member(zf, csv_member, self.path)
+            text = read_member(zf, csv_member, self.path)
             self.csv_member = csv_member
             rows = self._parse_csv(text, csv_member)
             rgb, depth = self._resolve(rows, set(names), csv_member)

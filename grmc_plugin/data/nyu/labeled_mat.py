@@ -9,13 +9,13 @@ from typing import Any
 
 import numpy as np
 
-from grmc_plugin.data.nyu.common import NYU_MAX_DEPTH, _NYUBase, check_metres, log
+from grmc_plugin.data.nyu.common import check_metres, log, NYU_MAX_DEPTH, NYUBase
 from grmc_plugin.errors import DataFormatError
 
 __all__ = ["NYULabeledMat", "load_nyu_splits"]
 
 
-def _load_mat_any(path: Path) -> dict[str, np.ndarray]:
+def load_mat_any(path: Path) -> dict[str, np.ndarray]:
     """Read a small MATLAB file of either flavour (v5 via scipy, v7.3 via h5py) into arrays."""
     import scipy.io
 
@@ -47,7 +47,7 @@ def load_nyu_splits(path: str | os.PathLike, n_images: int | None = None) -> dic
     path = Path(path)
     if not path.is_file():
         raise DataFormatError(f"{path}: splits file not found (expected NYU's splits.mat with trainNdxs/testNdxs)")
-    arrays = _load_mat_any(path)
+    arrays = load_mat_any(path)
     out: dict[str, np.ndarray] = {}
     for split, key in (("train", "trainNdxs"), ("test", "testNdxs")):
         if key not in arrays:
@@ -72,7 +72,7 @@ def load_nyu_splits(path: str | os.PathLike, n_images: int | None = None) -> dic
     return out
 
 
-class _LazyH5:
+class LazyH5:
     """An h5py file opened on first use and re-opened after a fork (HDF5 handles are per process)."""
 
     def __init__(self, path: Path) -> None:
@@ -101,7 +101,7 @@ class _LazyH5:
         return {"path": self.path, "_f": None, "_pid": None}
 
 
-class NYULabeledMat(_NYUBase):
+class NYULabeledMat(NYUBase):
     """The official ``nyu_depth_v2_labeled.mat`` (1449 images) with its ``splits.mat``.
 
     Args:
@@ -188,7 +188,7 @@ class NYULabeledMat(_NYUBase):
             self.indices = load_nyu_splits(sp, n_images=n)[split]
             self.splits_path = sp
         self.names = [f"{p.name}#{int(i) + 1:04d}" for i in self.indices]  # 1-based, like splits.mat
-        self._h5 = _LazyH5(p)
+        self._h5 = LazyH5(p)
         log.info("%s", self.describe())
 
     @staticmethod

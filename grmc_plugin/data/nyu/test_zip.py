@@ -12,21 +12,21 @@ from typing import Any
 import numpy as np
 
 from grmc_plugin.data.nyu.common import (
-    EIGEN_CROP,
-    NYU_MAX_DEPTH,
-    _local_data_offset,
-    _NYUBase,
-    _open_zip,
-    _read_member,
     check_metres,
+    EIGEN_CROP,
+    local_data_offset,
     log,
+    NYU_MAX_DEPTH,
+    NYUBase,
+    open_zip,
+    read_member,
 )
 from grmc_plugin.errors import DataFormatError
 
 __all__ = ["NYUTestZip"]
 
 
-def _npy_header(fh: Any, where: str) -> tuple[tuple[int, ...], bool, np.dtype, int]:
+def npy_header(fh: Any, where: str) -> tuple[tuple[int, ...], bool, np.dtype, int]:
     fmt = np.lib.format
     try:
         version = fmt.read_magic(fh)
@@ -43,7 +43,7 @@ def _npy_header(fh: Any, where: str) -> tuple[tuple[int, ...], bool, np.dtype, i
     return tuple(shape), bool(fortran), dtype, fh.tell()
 
 
-class NYUTestZip(_NYUBase):
+class NYUTestZip(NYUBase):
     """DenseDepth's ``nyu_test.zip``: the 654 Eigen-split test images as ``.npy`` arrays.
 
     Members: ``eigen_test_rgb.npy`` (N, 480, 640, 3) uint8, ``eigen_test_depth.npy``
@@ -77,7 +77,7 @@ class NYUTestZip(_NYUBase):
             )
         super().__init__(path, split, load_depth, max_depth)
         p = self.path
-        zf = _open_zip(p)
+        zf = open_zip(p)
         try:
             by_base = {}
             for info in zf.infolist():
@@ -124,7 +124,7 @@ class NYUTestZip(_NYUBase):
         where = f"{self.path} member {info.filename!r}"
         try:
             with zf.open(info) as fh:
-                shape, fortran, dtype, hdr_len = _npy_header(fh, where)
+                shape, fortran, dtype, hdr_len = npy_header(fh, where)
         except (zipfile.BadZipFile, zlib.error, OSError, EOFError) as exc:
             raise DataFormatError(f"{where}: corrupt member ({exc})") from None
         expected = hdr_len + int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
@@ -147,7 +147,7 @@ class NYUTestZip(_NYUBase):
     def _read_crop(self, zf: zipfile.ZipFile, hw: tuple[int, int]) -> tuple[int, int, int, int]:
         where = f"{self.path} member {self.CROP!r}"
         try:
-            crop = np.load(io.BytesIO(_read_member(zf, self._infos[self.CROP].filename, self.path)), allow_pickle=False)
+            crop = np.load(io.BytesIO(read_member(zf, self._infos[self.CROP].filename, self.path)), allow_pickle=False)
         except ValueError as exc:
             raise DataFormatError(f"{where}: not a readable .npy array ({exc})") from None
         crop = np.asarray(crop).reshape(-1)
@@ -165,7 +165,7 @@ class NYUTestZip(_NYUBase):
         where = f"{self.path} member {info.filename!r}"
         if info.compress_type == zipfile.ZIP_STORED:
             # Memory-map: nothing is read until an image is indexed, and workers share the page cache.
-            offset = _local_data_offset(self.path, info) + hdr_len
+            offset = local_data_offset(self.path, info) + hdr_len
             return np.memmap(self.path, dtype=dtype, mode="r", offset=offset, shape=shape, order="F" if fortran else "C")
         try:
             with zf.open(info) as fh:
@@ -178,7 +178,7 @@ class NYUTestZip(_NYUBase):
         if self._arrays_pid != pid:
             self._arrays, self._arrays_pid = {}, pid
         if key not in self._arrays:
-            zf = _open_zip(self.path)
+            zf = open_zip(self.path)
             try:
                 self._arrays[key] = self._load(zf, key)
             finally:
