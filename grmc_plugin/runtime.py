@@ -100,12 +100,12 @@ def numerics_environment() -> dict[str, Any]:
 
 
 def run_environment(seed: int) -> dict[str, Any]:
-    """A run directory's ``environment.json``: :func:`numerics_environment` plus the version, seed and command line."""
-    import sys
-
+    """A run directory's ``environment.json``: :func:`numerics_environment` plus the version, the CUDA
+    build torch runs on (None on CPU), the seed and the command line."""
     from grmc_plugin._version import __version__
 
-    return {"grmc_plugin": __version__, **numerics_environment(), "seed": seed, "argv": list(sys.argv)}
+    return {"grmc_plugin": __version__, **numerics_environment(),
+            "cuda": torch.version.cuda if torch.cuda.is_available() else None, "seed": seed, "argv": list(sys.argv)}
 
 
 def environment_text(env: dict[str, Any]) -> str:

@@ -10,7 +10,7 @@ import torch
 from safetensors.torch import save_file
 from torch.utils.data import DataLoader
 
-from grmc_plugin import get_method, GradMoCo, list_methods
+from grmc_plugin import GradMoCo, get_method, list_methods
 from grmc_plugin.config import PretrainConfig
 from grmc_plugin.depth import build_encoder
 from grmc_plugin.errors import CheckpointError, ConfigError, EncoderLoadError

@@ -38,7 +38,8 @@ def test_pretrain_on_a_folder_writes_checkpoint_and_timm_loadable_encoder(image_
     # the one environment record: the results files' numerics_environment, plus version, seed and argv
     from grmc_plugin.runtime import numerics_environment
 
-    assert {k: v for k, v in env.items() if k not in ("grmc_plugin", "seed", "argv")} == numerics_environment()
+    assert {k: v for k, v in env.items() if k not in ("grmc_plugin", "cuda", "seed", "argv")} == numerics_environment()
+    assert env["cuda"] == (torch.version.cuda if torch.cuda.is_available() else None)
     assert env["packages"]["torch"] == metadata.version("torch") and env["seed"] == 0 and env["grmc_plugin"]
     assert env["cpu_kernels"] == torch.backends.cpu.get_cpu_capability() and env["cpu"]
     out = capsys.readouterr().out

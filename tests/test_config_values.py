@@ -16,12 +16,12 @@ import pytest
 from grmc_plugin.cli import main
 from grmc_plugin.errors import ConfigError
 from grmc_plugin.config import (
-    argument_types,
-    DataConfig,
     FINETUNE_TRAINER_DEFAULTS,
+    DataConfig,
     FinetuneDataConfig,
     ProbeConfig,
     TrainerConfig,
+    argument_types,
 )
 from grmc_plugin.methods.base import method_arguments
 from grmc_plugin.registry import get_method, list_methods
@@ -380,7 +380,7 @@ def test_benchmark_calibrated_protocol_flags_reach_each_fine_tuning_cell(tmp_pat
     assert benchmark_finetune_config(s, "random", "resnet18", "densedepth", 0, tmp_path / "f", 0.01, 2)["trainer"][
         "max_steps"] == 7  # 2 epochs of 2 labels would be 2 steps
     for flags, flag in ((["--decoder-width", "0"], "--decoder-width"), (["--finetune-min-steps", "0"],
-                                                                         "--finetune-min-steps"),
+                                                                        "--finetune-min-steps"),
                         (["--whole-pool-methods", "nope"], "whole_pool_methods"),
                         (["--finetune-min-steps", "5"], "give --finetune-epochs with it")):  # quick: 3 steps
         with pytest.raises(ConfigError, match=flag):
@@ -484,7 +484,7 @@ def test_demo_encoder_lr_scale_reaches_every_fine_tuned_init_and_not_the_frozen_
     DepthModel(**{**frozen, "arch": "resnet18"})  # the frozen readout's model is one DepthModel accepts
     # the default records nothing, so the cells of earlier runs keep their settings and are skipped
     assert "encoder_lr_scale" not in demo_finetune_config(_demo_settings().resolved(), "finetune", "random", 10, 0,
-                                                      tmp_path / "d")["model"]
+                                                          tmp_path / "d")["model"]
     # and the report's settings say which ran
     from grmc_plugin.experiments.tables import demo_notes
 

@@ -231,7 +231,7 @@ def test_cpu_profile_plans_table2_with_five_seeds_on_two_pretraining_seeds():
     assert benchmark_finetune_config(s, "grmc", "resnet18", "densedepth", 0, Path("r"), 0.01, 10, frozen=True)["model"][
         "freeze_encoder"] is True
     other = benchmark_finetune_config(BenchmarkSettings(quick=True).resolved(), "random", "resnet18", "densedepth", 0,
-                             Path("r"), 0.01, 2)
+                                      Path("r"), 0.01, 2)
     assert "fused_adam" not in other["model"]
     with pytest.raises(ConfigError, match="fused_adam"):
         BenchmarkSettings(profile="cpu", fused_adam="yes").resolved()
@@ -455,7 +455,7 @@ def test_demo_runs_end_to_end_and_writes_every_figure(tmp_path, monkeypatch):
         used = read_subset_file(tmp_path / "demo" / "finetune" / "random" / "labels4" / f"seed{seed}" /
                                 "labeled_subset.txt")
         assert sorted(used) == sorted(train.names[i] for i in select_labeled_subset(train.names, num_labels=4,
-                                                                                   seed=seed))
+                                                                                    seed=seed))
     assert "`prior`: the per-pixel geometric mean" in md
     assert (report / "results.csv").read_text().count("prior,prior,") == 4
     assert all(math.isfinite(r["d1"]) for r in result["results"])
@@ -495,7 +495,7 @@ def test_demo_runs_end_to_end_and_writes_every_figure(tmp_path, monkeypatch):
     ours = {(r["method"], r["labels"], r["seed"]): r for r in result["results"] if r["protocol"] != "frozen"}
     for row in serial["results"]:
         assert [row[m] for m in METRIC_NAMES] == [ours[row["method"], row["labels"], row["seed"]][m]
-                                                   for m in METRIC_NAMES], row
+                                                  for m in METRIC_NAMES], row
 
 
 def test_demo_timing_names_the_set_up_that_trained_the_cells_when_a_rerun_differs():
@@ -511,7 +511,7 @@ def test_demo_timing_names_the_set_up_that_trained_the_cells_when_a_rerun_differ
     assert lines[-1] == f"- the cells were trained on another set-up: {environment_text(there)}"
     assert "AVX2" in lines[-1] and "torch 2.2.0" in lines[-1]
     assert "another set-up" not in "\n".join(_timing_lines({**timing, "full_run": {**timing["full_run"],
-                                                                                    "environment": here}}))
+                                                                                   "environment": here}}))
 
 
 def test_numerics_environment_reports_this_interpreter_torch_and_its_cpu_kernels():

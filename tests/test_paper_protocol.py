@@ -148,7 +148,7 @@ def test_every_benchmark_table_is_followed_by_its_scoring_line(quick, zero_shot)
 
 def test_the_demo_report_prints_the_scoring_line_under_its_table(tmp_path):
     from grmc_plugin.experiments.cells import scoring_text
-    from grmc_plugin.experiments.demo import _demo_runs, demo_verdict, DemoSettings, write_demo_index
+    from grmc_plugin.experiments.demo import DemoSettings, _demo_runs, demo_verdict, write_demo_index
     from grmc_plugin.experiments.tables import demo_markdown, demo_notes
 
     s = DemoSettings(tiny=True, frozen_readout=True).resolved()

@@ -15,9 +15,9 @@ from torch import nn
 from grmc_plugin.data.synthetic import render_scene
 from grmc_plugin.errors import DataFormatError
 from grmc_plugin.report import (
+    INVALID_COLOR,
     first_layer_kernels,
     first_rgb_conv,
-    INVALID_COLOR,
     kernel_mosaic,
     plot_first_layer_kernels,
     plot_gradient_field,

@@ -377,7 +377,7 @@ def _check_final_checkpoint(path: Path, global_step: int) -> None:
 # evaluation sets
 # ======================================================================================
 def synthetic_evaluator(dataset: Any, device: str, batch_size: int = 16,
-                         clip_min: float | None = None) -> Callable[[str], dict]:
+                        clip_min: float | None = None) -> Callable[[str], dict]:
     def run(ckpt: str) -> dict:
         from grmc_plugin.finetuning import load_depth_model
 
@@ -402,7 +402,7 @@ def _synthetic_score(model: Any, dataset: Any, device: str, batch_size: int = 16
 
 
 def synthetic_prior_scores(train: Any, counts: Sequence[int], seeds: Sequence[int], dataset: Any, device: str,
-                            clip_min: float | None = None) -> Iterator[tuple[int, int, dict]]:
+                           clip_min: float | None = None) -> Iterator[tuple[int, int, dict]]:
     """``(labels, seed, metrics)`` of the label-mean prior of every budget and seed, scored as the cells are.
 
     One place for the demo's and Table 2's prior rows, so the baseline cannot be scored unlike the networks.

@@ -19,10 +19,11 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, NamedTuple, Sequence
 
 from grmc_plugin.experiments.cells import (
+    Cells,
+    TrainSets,
     advance_progress,
     all_metrics,
     cached_synthetic,
-    Cells,
     finetune_cell,
     jsonable,
     materialize_unlabeled,
@@ -31,15 +32,14 @@ from grmc_plugin.experiments.cells import (
     steps_multiple,
     synthetic_evaluator,
     synthetic_prior_scores,
-    TrainSets,
 )
 from grmc_plugin.experiments.claim import claim_check
 from grmc_plugin.experiments.demo_report import demo_figures, write_demo_index
 from grmc_plugin.experiments.demo_settings import DemoSettings
 from grmc_plugin.experiments.calibration import run_calibration
-from grmc_plugin.experiments.efficiency import efficiency_per_budget, EfficiencyInterval
+from grmc_plugin.experiments.efficiency import EfficiencyInterval, efficiency_per_budget
 from grmc_plugin.experiments.parallel import job_count, run_in_workers, torch_threads, worker_state
-from grmc_plugin.experiments.stats import paired_difference, PairedDifference
+from grmc_plugin.experiments.stats import PairedDifference, paired_difference
 from grmc_plugin.experiments.paper import VALIDATION_SPLIT
 from grmc_plugin.experiments.tables import demo_markdown, demo_notes, demo_table
 from grmc_plugin.io import atomic_write_json, write_csv
@@ -75,7 +75,7 @@ def run_demo(settings: DemoSettings | None = None) -> dict[str, Any]:
     report.mkdir(parents=True, exist_ok=True)
     runs = _demo_runs(s)
     progress = progress_bar(1 + len(s.pretrain_methods) * len(s.pretrain_seeds) + len(runs) + 1, "demo",
-                             s.progress)
+                            s.progress)
     cells = Cells(out, progress)
     jobs, threads = _jobs_and_threads(s)
     try:
@@ -111,7 +111,7 @@ def run_demo(settings: DemoSettings | None = None) -> dict[str, Any]:
     notes = demo_notes(s, timing, verdict, eval_name)
     index = write_demo_index(report, markdown, figures, notes)
     write_csv(report / "results.csv", scored,
-               ("protocol", "method", "labels", "fraction", "seed", "pretrain_seed", *all_metrics(), "run_dir"))
+              ("protocol", "method", "labels", "fraction", "seed", "pretrain_seed", *all_metrics(), "run_dir"))
     atomic_write_json(report / "results.json", {"settings": jsonable(dataclasses.asdict(s)),
                                                 "results": scored, "verdict": verdict, "timing": timing})
     return {"table": table, "markdown": markdown, "verdict": verdict, "timing": timing, "results": scored,
@@ -195,7 +195,7 @@ def _demo_pretrain(s: DemoSettings, cells: Cells,
 
 
 def demo_finetune_config(s: DemoSettings, protocol: str, encoder: str, labels: int, seed: int,
-                     run_dir: Path) -> dict[str, Any]:
+                         run_dir: Path) -> dict[str, Any]:
     steps, every = steps_multiple(s.finetune_steps_for(labels), s.finetune_steps_for(labels))
     log_every, val_every = max(1, min(10, steps // 5)), s.val_every_for(labels)
     return {
@@ -231,7 +231,7 @@ def _finetune_run(s: DemoSettings, cells: Cells, run: tuple[str, str, int, int],
     cfg = demo_finetune_config(s, protocol, encoder, labels, seed, run_dir)
     # the report's figures use the first seed at the figure budget
     keep = s.keep_checkpoints == "all" or (seed == s.seeds[0] and protocol == "finetune"
-                                          and labels == s.largest_budget_of(method))
+                                           and labels == s.largest_budget_of(method))
     state = finetune_cell(cells, run_dir, cfg, {"eval": evaluate_fn}, keep_checkpoint=keep, train_sets=train_sets)
     metrics = state["evals"]["eval"]
     return dict(protocol=protocol, method=method, labels=labels, fraction=labels / s.train_images, seed=seed,

@@ -27,8 +27,8 @@ def write_demo_index(report: Path, markdown: str, figures: Mapping[str, Path], n
 
 
 def demo_figures(s: DemoSettings, report: Path, encoders: Mapping[tuple[str, int], str],
-                  pretrain_dirs: Mapping[tuple[str, int], Path], results: Sequence[Mapping[str, Any]], eval_set: Any,
-                  out: Path) -> dict[str, Path]:
+                 pretrain_dirs: Mapping[tuple[str, int], Path], results: Sequence[Mapping[str, Any]], eval_set: Any,
+                 out: Path) -> dict[str, Path]:
     from grmc_plugin.depth import predict_depth
     from grmc_plugin.export import create_encoder
     from grmc_plugin.finetuning import load_depth_model

@@ -16,11 +16,12 @@ from typing import TYPE_CHECKING, Any, Callable, Mapping, NamedTuple
 
 from grmc_plugin.errors import GrmcError
 from grmc_plugin.experiments.cells import (
+    CellSettingsError,
+    Cells,
+    TrainSets,
     advance_progress,
     all_metrics,
     cached_synthetic,
-    Cells,
-    CellSettingsError,
     epoch_steps,
     file_evaluator,
     finetune_cell,
@@ -30,10 +31,9 @@ from grmc_plugin.experiments.cells import (
     steps_multiple,
     synthetic_evaluator,
     synthetic_prior_scores,
-    TrainSets,
 )
 from grmc_plugin.experiments.efficiency import fraction_key
-from grmc_plugin.experiments.paper import arch_for, SHIFT_DESCRIPTION, SHIFT_SPLIT, TABLE2_METHODS, TABLE3_METHODS
+from grmc_plugin.experiments.paper import SHIFT_DESCRIPTION, SHIFT_SPLIT, TABLE2_METHODS, TABLE3_METHODS, arch_for
 from grmc_plugin.registry import get_method
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -43,7 +43,7 @@ if TYPE_CHECKING:  # pragma: no cover
 # run configs
 # ======================================================================================
 def benchmark_pretrain_config(s: BenchmarkSettings, method: str, arch: str, seed: int, run_dir: Path,
-                     data_path: str | None, num_unlabeled: int | None) -> dict:
+                              data_path: str | None, num_unlabeled: int | None) -> dict:
     cls = get_method(method)
     model: dict[str, Any] = {"arch": arch, "batch_size": s.pretrain_batch_size}
     model["input_size"] = list(s.input_size) if s.input_size is not None else [480, 640]
@@ -97,7 +97,7 @@ def _protocol_pretrain(s: BenchmarkSettings, cls: type, model: Mapping[str, Any]
 
 
 def benchmark_finetune_config(s: BenchmarkSettings, encoder: str, arch: str, head: str, seed: int, run_dir: Path,
-                     fraction: float | None, num_labeled: int, frozen: bool = False) -> dict:
+                              fraction: float | None, num_labeled: int, frozen: bool = False) -> dict:
     data: dict[str, Any] = {"path": s.nyu, "batch_size": int(s.finetune_batch_size), "subset_seed": int(seed),
                             "label_fraction": fraction}
     if s.nyu:
@@ -198,7 +198,7 @@ def evaluation_sets(s: BenchmarkSettings) -> _EvalSets:
         eval_desc["test"] = f"NYU Depth v2 test split of {test_path}"  # how it is scored: under every table
     else:
         evaluators["test"] = synthetic_evaluator(cached_synthetic(s.synthetic_test, s.input_size, split="test"), s.device,
-                                                  clip_min=s.clip_min)
+                                                 clip_min=s.clip_min)
         eval_desc["test"] = (f"synthetic test split (SyntheticRGBD, {s.synthetic_test} images of "
                              f"{s.input_size[0]}x{s.input_size[1]})")
     if s.make3d:
@@ -251,7 +251,7 @@ def pretraining_keys(plan: _Plan) -> list[tuple[str, str, int]]:
 
 
 def pretrain_one(run: BenchmarkRun, source: tuple[str | None, int | None], method: str, arch: str,
-                  seed: int) -> str | None:
+                 seed: int) -> str | None:
     """Pretrain (or skip) one ``(method, arch, seed)`` cell; its encoder, or ``None`` when it failed."""
     run_dir = run.out / "pretrain" / f"{method}-{arch}-seed{seed}"
     label = f"pretrain {method}/{arch}/seed {seed}"
@@ -345,7 +345,7 @@ def _cell_encoder(run: BenchmarkRun, encoders: Mapping[tuple[str, str, int], str
 
 
 def finetune_cell_rows(run: BenchmarkRun, cell: Mapping[str, Any], encoders: Mapping[tuple[str, str, int], str],
-                        num_train: int) -> list[dict[str, Any]]:
+                       num_train: int) -> list[dict[str, Any]]:
     from grmc_plugin.data.labels import num_labeled as count_labels
 
     s = run.s
@@ -371,7 +371,7 @@ def finetune_cell_rows(run: BenchmarkRun, cell: Mapping[str, Any], encoders: Map
         cfg = benchmark_finetune_config(s, encoder, arch, head, seed, run_dir, fraction, n_lab, frozen=frozen)
         try:
             state = finetune_cell(run.cells, run_dir, cfg, {k: run.evals.evaluators[k] for k in sets},
-                                   keep_checkpoint=bool(s.keep_checkpoints), train_sets=run.train_sets)
+                                  keep_checkpoint=bool(s.keep_checkpoints), train_sets=run.train_sets)
         except CellSettingsError:
             raise
         except GrmcError as exc:

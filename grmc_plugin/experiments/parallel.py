@@ -209,7 +209,7 @@ def fill_cells(run: "BenchmarkRun", jobs: int, threads: int) -> int:
     bug, stops the whole run as it would without ``--jobs``.
     """
     from grmc_plugin.experiments.cells import advance_progress
-    from grmc_plugin.experiments.grid import train_pool_size, pretraining_key, pretraining_keys, unlabeled_source
+    from grmc_plugin.experiments.grid import pretraining_key, pretraining_keys, train_pool_size, unlabeled_source
 
     source = unlabeled_source(run)  # rendered once, here, before any worker reads it
     num_train = train_pool_size(run.s)

@@ -13,10 +13,15 @@ from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 from grmc_plugin.experiments.cells import scoring_text
 from grmc_plugin.experiments.claim import claim_check
-from grmc_plugin.experiments.efficiency import efficiency_per_budget, EfficiencyInterval, format_mean_std, format_percent, fraction_key
-from grmc_plugin.experiments.stats import paired_difference, PairedDifference
+from grmc_plugin.experiments.efficiency import (
+    EfficiencyInterval,
+    efficiency_per_budget,
+    format_mean_std,
+    format_percent,
+    fraction_key,
+)
+from grmc_plugin.experiments.stats import PairedDifference, paired_difference
 from grmc_plugin.experiments.paper import (
-    arch_for,
     HEAD_TITLES,
     PAPER_TABLE1,
     PAPER_TABLE2,
@@ -25,6 +30,7 @@ from grmc_plugin.experiments.paper import (
     TABLE2_METHODS,
     TABLE3_METHODS,
     ZERO_SHOT_METRICS,
+    arch_for,
 )
 from grmc_plugin.experiments.grid import table2_fractions
 from grmc_plugin.runtime import environment_text
@@ -258,7 +264,7 @@ def _frozen_lines(frozen: Rows, methods: Sequence[str], fraction: float, clip_mi
             lines.append(f"| {method} | " + " | ".join(_cell_text(group, m) for m in ("d1", "d2", "d3", "rel", "rms"))
                          + " |")
     lines += ["", "Paired differences in d1, frozen encoder (95 % t interval over seeds):", ""]
-    for method, baseline in comparison_pairs([m for m in methods if m != "prior"]):
+    for method, baseline in comparison_pairs(methods):  # the caller leaves the prior out
         ours = {r["seed"]: r["d1"] for r in _group(frozen, method=method) if r.get("d1") is not None}
         base = {r["seed"]: r["d1"] for r in _group(frozen, method=baseline) if r.get("d1") is not None}
         if len(set(ours) & set(base)) >= 2:

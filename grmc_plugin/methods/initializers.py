@@ -19,7 +19,7 @@ from torchvision.transforms import v2 as T
 from grmc_plugin.errors import ConfigError
 from grmc_plugin.methods.base import PretrainMethod
 from grmc_plugin.registry import register_method
-from grmc_plugin.transforms import first_image, IMAGENET_MEAN, IMAGENET_STD, size2, to_normalized_tensor, to_pil_rgb
+from grmc_plugin.transforms import IMAGENET_MEAN, IMAGENET_STD, first_image, size2, to_normalized_tensor, to_pil_rgb
 
 __all__ = ["RandomInit", "ImageNetInit", "RGBCollate", "load_timm_backbone"]
 

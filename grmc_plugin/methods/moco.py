@@ -25,9 +25,9 @@ from grmc_plugin.methods.moco_base import MoCoBase
 from grmc_plugin.checks import check_prob, check_range
 from grmc_plugin.registry import register_method
 from grmc_plugin.transforms import (
-    GradientFieldCollate,
     IMAGENET_MEAN,
     IMAGENET_STD,
+    GradientFieldCollate,
     size2,
     target_ratio,
     to_pil_rgb,

@@ -25,13 +25,13 @@ import torch
 from torchvision.transforms import v2 as T
 from torchvision.transforms.v2 import functional as TF
 
-from grmc_plugin.methods.classifier import classifier_head, ClassifierPretext
+from grmc_plugin.methods.classifier import ClassifierPretext, classifier_head
 from grmc_plugin.checks import check_prob, check_range
 from grmc_plugin.registry import register_method
 from grmc_plugin.transforms import (
-    first_image,
     IMAGENET_MEAN,
     IMAGENET_STD,
+    first_image,
     to_normalized_tensor,
     to_pil_rgb,
 )

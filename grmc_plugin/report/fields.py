@@ -18,15 +18,15 @@ from pathlib import Path
 import numpy as np
 
 from grmc_plugin.gradient_field import (
-    canny_mask,
     DEFAULT_HIGH,
     DEFAULT_LOW,
+    canny_mask,
     gradient_field,
     sobel_magnitude,
     to_luminance,
 )
 from grmc_plugin.report.arrays import display_rgb
-from grmc_plugin.report.figure import check_png_path, clean_axes, DPI, new_figure, save_figure, side_colorbar
+from grmc_plugin.report.figure import DPI, check_png_path, clean_axes, new_figure, save_figure, side_colorbar
 
 __all__ = ["plot_gradient_field"]
 

@@ -20,7 +20,7 @@ from typing import Any, Mapping, NamedTuple, Sequence
 import numpy as np
 
 from grmc_plugin.report.arrays import as_depth, display_rgb, resize_array
-from grmc_plugin.report.figure import check_png_path, clean_axes, DEPTH_CMAP, INVALID_COLOR, matplotlib_classes, new_figure, save_figure
+from grmc_plugin.report.figure import DEPTH_CMAP, INVALID_COLOR, check_png_path, clean_axes, matplotlib_classes, new_figure, save_figure
 
 __all__ = ["plot_predictions"]
 

@@ -48,7 +48,7 @@ from grmc_plugin.data.nyu.common import (
     sanitize_depth,
 )
 from grmc_plugin.data.nyu.data_zip import NYUDataZip
-from grmc_plugin.data.nyu.labeled_mat import NYULabeledMat, LazyH5 as LazyH5, load_mat_any as load_mat_any, load_nyu_splits
+from grmc_plugin.data.nyu.labeled_mat import LazyH5 as LazyH5, NYULabeledMat, load_mat_any as load_mat_any, load_nyu_splits
 from grmc_plugin.data.nyu.test_zip import NYUTestZip, npy_header as npy_header
 
 __all__ = [

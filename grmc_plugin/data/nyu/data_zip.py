@@ -13,13 +13,13 @@ from typing import Any
 import numpy as np
 
 from grmc_plugin.data.nyu.common import (
-    decode_image_bytes,
-    log,
     NYU_MAX_DEPTH,
     NYUBase,
+    ZipMemberTable,
+    decode_image_bytes,
+    log,
     open_zip,
     read_member,
-    ZipMemberTable,
 )
 from grmc_plugin.errors import DataFormatError
 

@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from grmc_plugin.data.nyu.common import check_metres, log, NYU_MAX_DEPTH, NYUBase
+from grmc_plugin.data.nyu.common import NYU_MAX_DEPTH, NYUBase, check_metres, log
 from grmc_plugin.errors import DataFormatError
 
 __all__ = ["NYULabeledMat", "load_nyu_splits"]

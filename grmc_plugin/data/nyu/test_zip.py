@@ -12,12 +12,12 @@ from typing import Any
 import numpy as np
 
 from grmc_plugin.data.nyu.common import (
-    check_metres,
     EIGEN_CROP,
-    local_data_offset,
-    log,
     NYU_MAX_DEPTH,
     NYUBase,
+    check_metres,
+    local_data_offset,
+    log,
     open_zip,
     read_member,
 )
