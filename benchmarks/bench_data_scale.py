@@ -102,12 +102,12 @@ def measure_one(path: Path, workers: int, batches: int, size: tuple[int, int], b
 
     from grmc_plugin.methods.grmc import GradMoCo
     from grmc_plugin.trainer import resumable_loader
-    from grmc_plugin.training import open_unlabeled
+    from grmc_plugin.data import open_dataset
 
     torch.set_num_threads(1)
     before = memory_mb()
     t0 = time.perf_counter()
-    dataset = open_unlabeled(str(path))
+    dataset = open_dataset(str(path), labeled=False)
     index_s = time.perf_counter() - t0
     indexed = memory_mb()
     method = GradMoCo(arch="resnet18", input_size=size, batch_size=batch_size, queue_size=batch_size * 4)

@@ -37,7 +37,7 @@ def build_net(head: str, arch: str):
     from grmc_plugin.depth import DepthNet, build_encoder
 
     torch.manual_seed(0)
-    return DepthNet(build_encoder("random", arch)[0], head=head).eval()
+    return DepthNet(build_encoder("random", arch, features_only=True)[0], head=head).eval()
 
 
 def time_forward(net, x: torch.Tensor, device: torch.device, bf16: bool, min_time: float, min_reps: int,

@@ -13,7 +13,8 @@ from grmc_plugin._version import __version__
 from grmc_plugin.registry import get_method, list_methods, register_method
 from grmc_plugin.methods import ExemplarCNN, GradMoCo, ImageNetInit, MoCoV2, PretrainMethod, RandomInit, RotNet
 from grmc_plugin.transforms import GradientFieldCollate, GradientFieldPairTransform
-from grmc_plugin.export import create_encoder, export_encoder, load_encoder_into, register_grmc_models, timm_overlay
+from grmc_plugin.encoders import BuiltEncoder, build_encoder
+from grmc_plugin.export import export_checkpoint, export_encoder, load_encoder_into, register_grmc_models, timm_overlay
 
 __all__ = [
     "__version__",
@@ -29,8 +30,10 @@ __all__ = [
     "register_method",
     "get_method",
     "list_methods",
+    "build_encoder",
+    "BuiltEncoder",
     "export_encoder",
-    "create_encoder",
+    "export_checkpoint",
     "load_encoder_into",
     "timm_overlay",
     "register_grmc_models",
@@ -50,7 +53,6 @@ def __getattr__(name: str):
         "evaluate": "grmc_plugin.metrics",
         "compute_depth_metrics": "grmc_plugin.metrics",
         "SyntheticRGBD": "grmc_plugin.data.synthetic",
-        "open_depth_dataset": "grmc_plugin.data.depth_datasets",
         "open_dataset": "grmc_plugin.data",
     }
     if name in lazy:

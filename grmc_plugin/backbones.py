@@ -1,21 +1,22 @@
 """timm backbones from local weight files, and which of their feature maps a depth decoder sees.
 
 :func:`load_timm_weights` is the one place where a local timm weights file is
-read into a model: it loads with ``load_state_dict(strict=False)`` and judges
-the missing / unexpected keys that reports, so a file that does not fill the
-backbone is an :class:`~grmc_plugin.errors.EncoderLoadError`, never a
+read into a model (:func:`load_timm_state_dict` for tensors already in memory,
+e.g. from a pretraining checkpoint): it loads with ``load_state_dict(strict=False)``
+and judges the missing / unexpected keys that reports, so a file that does not
+fill the backbone is an :class:`~grmc_plugin.errors.EncoderLoadError`, never a
 half-random encoder. :func:`features_model` / :func:`densedepth_taps` build
 the ``features_only`` encoders the depth heads read (DenseDepth's taps for
-DenseNets, timm's ``feature_info`` for the rest). Exports, pretraining
-methods and depth encoders all load through here, and this module imports
-none of them.
+DenseNets, timm's ``feature_info`` for the rest). :func:`grmc_plugin.encoders.build_encoder`
+(every encoder source) loads through here, and this module imports none of
+the exports, methods or depth modules.
 """
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping
 
 import timm
 import torch
@@ -23,8 +24,8 @@ from torch import nn
 
 from grmc_plugin.errors import ConfigError, EncoderLoadError
 
-__all__ = ["load_timm_weights", "features_model", "densedepth_taps", "resolve_taps", "DENSEDEPTH_TAPS",
-           "ENCODER_TAPS"]
+__all__ = ["load_timm_weights", "load_timm_state_dict", "features_model", "densedepth_taps", "resolve_taps",
+           "DENSEDEPTH_TAPS", "ENCODER_TAPS"]
 
 
 # --------------------------------------------------------------------------------------
@@ -103,6 +104,32 @@ def load_timm_weights(model_or_arch: nn.Module | str, file: str | os.PathLike, *
         not a timm 'resnet18' state dict: 25 missing tensors
     """
     path = Path(os.fspath(file)).expanduser()
+    model, arch = _target_model(model_or_arch, features_only, create_kwargs)
+    if not path.is_file():
+        raise EncoderLoadError(f"{path}: weights file for {arch!r} not found; nothing is downloaded")
+    return _load_and_wrap(model, arch, _read_timm_state(path, arch), path, features_only, taps, create_kwargs)
+
+
+def load_timm_state_dict(model_or_arch: nn.Module | str, state: Mapping[str, torch.Tensor], *,
+                         source: str | os.PathLike, features_only: bool = False, taps: str = "timm",
+                         **create_kwargs: Any) -> nn.Module:
+    """:func:`load_timm_weights` for a state dict already in memory (e.g. read from a pretraining checkpoint).
+
+    The same model creation, the same checks, the same ``features_only``
+    wrapping; ``source`` (the file the tensors came from) names them in errors.
+
+        >>> src = timm.create_model("resnet18", num_classes=0)
+        >>> enc = load_timm_state_dict("resnet18", src.state_dict(), source="mem", num_classes=0)
+        >>> bool(torch.equal(enc.conv1.weight, src.conv1.weight))
+        True
+    """
+    model, arch = _target_model(model_or_arch, features_only, create_kwargs)
+    return _load_and_wrap(model, arch, dict(state), Path(os.fspath(source)), features_only, taps, create_kwargs)
+
+
+def _target_model(model_or_arch: nn.Module | str, features_only: bool,
+                  create_kwargs: dict[str, Any]) -> tuple[nn.Module, str]:
+    """The model the tensors are loaded into, and its architecture name."""
     if isinstance(model_or_arch, str):
         arch = model_or_arch
         # Features models rename or drop modules, so the check runs on the plain model.
@@ -114,23 +141,25 @@ def load_timm_weights(model_or_arch: nn.Module | str, file: str | os.PathLike, *
                 model = timm.create_model(arch, pretrained=False, **kwargs)
         else:
             model = timm.create_model(arch, pretrained=False, **kwargs)
-    else:
-        if features_only or create_kwargs:
-            raise TypeError("features_only / timm.create_model arguments apply only when an architecture name is given")
-        model = model_or_arch
-        if isinstance(model, _FEATURE_WRAPPERS):
-            raise TypeError(f"{type(model).__name__} renames the model's modules: pass the architecture name "
-                            "and features_only=True instead")
-        cfg = getattr(model, "pretrained_cfg", None) or {}
-        arch = (cfg.get("architecture") if isinstance(cfg, dict) else None) or type(model).__name__
-    if not path.is_file():
-        raise EncoderLoadError(f"{path}: weights file for {arch!r} not found; nothing is downloaded")
-    _load_checked(model, _read_timm_state(path, arch), path, arch)
+        return model, arch
+    if features_only or create_kwargs:
+        raise TypeError("features_only / timm.create_model arguments apply only when an architecture name is given")
+    model = model_or_arch
+    if isinstance(model, _FEATURE_WRAPPERS):
+        raise TypeError(f"{type(model).__name__} renames the model's modules: pass the architecture name "
+                        "and features_only=True instead")
+    cfg = getattr(model, "pretrained_cfg", None) or {}
+    return model, (cfg.get("architecture") if isinstance(cfg, dict) else None) or type(model).__name__
+
+
+def _load_and_wrap(model: nn.Module, arch: str, state: dict[str, torch.Tensor], path: Path, features_only: bool,
+                   taps: str, create_kwargs: dict[str, Any]) -> nn.Module:
+    _load_checked(model, state, path, arch)
     if not features_only:
         return model
     if resolve_taps(arch, taps) == "densedepth":
         return densedepth_taps(model)  # wraps the loaded model itself: same tensors, checked above
-    return _features_from(model, arch, path, create_kwargs)
+    return _features_from(model, arch, create_kwargs)
 
 
 # --------------------------------------------------------------------------------------
@@ -172,14 +201,18 @@ def densedepth_taps(model: nn.Module) -> nn.Module:
     return features
 
 
-def features_model(arch: str, *, taps: str = "auto") -> nn.Module:
-    """A randomly initialized ``features_only`` encoder of ``arch`` with the given ``taps``."""
+def features_model(arch: str, *, taps: str = "auto", **create_kwargs: Any) -> nn.Module:
+    """A randomly initialized ``features_only`` encoder of ``arch`` with the given ``taps``.
+
+        >>> features_model("resnet18").feature_info.channels()
+        [64, 64, 128, 256, 512]
+    """
     if resolve_taps(arch, taps) == "densedepth":
-        return densedepth_taps(timm.create_model(arch, pretrained=False, num_classes=0))
-    return timm.create_model(arch, pretrained=False, features_only=True)
+        return densedepth_taps(timm.create_model(arch, pretrained=False, **{"num_classes": 0, **create_kwargs}))
+    return timm.create_model(arch, pretrained=False, features_only=True, **create_kwargs)
 
 
-def _features_from(model: nn.Module, arch: str, path: Path, create_kwargs: dict[str, Any]) -> nn.Module:
+def _features_from(model: nn.Module, arch: str, create_kwargs: dict[str, Any]) -> nn.Module:
     """timm's ``features_only`` model of ``arch`` with the (checked) weights of ``model``.
 
     Feature models keep a subset of the backbone's tensors under names timm
@@ -202,6 +235,7 @@ def _features_from(model: nn.Module, arch: str, path: Path, create_kwargs: dict[
         features.load_state_dict({k: source[by_name[k]] for k in wanted}, strict=True)
         return features
     # A wrapper whose names this mapping does not know: let timm build it from the
-    # file (already checked above); source=None: never let a hub source win.
-    overlay = {"file": str(path), "source": None}
+    # tensors already checked above (in memory, so a checkpoint's work too); source=None:
+    # never let a hub source win.
+    overlay = {"state_dict": source, "source": None}
     return timm.create_model(arch, pretrained=True, features_only=True, pretrained_cfg_overlay=overlay, **create_kwargs)

@@ -19,7 +19,11 @@ from typing import Any, Sequence
 
 from grmc_plugin.errors import ConfigError
 
-__all__ = ["check_size", "check_range", "check_prob", "check_positive"]
+__all__ = ["MAX_SEED", "check_size", "check_range", "check_prob", "check_positive", "check_int", "check_seed",
+           "check_seeds", "check_timm_arch", "check_multiple"]
+
+#: the largest seed: numpy's range, which Lightning's ``seed_everything`` enforces with a traceback
+MAX_SEED = 2**32 - 1
 
 
 def _integral(v: Any) -> bool:
@@ -72,3 +76,56 @@ def check_positive(name: str, value: Any, hint: str = "") -> None:
     """A finite number > 0 (not a bool, not a string); ``hint`` goes into the message after "number"."""
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < float("inf"):
         raise ConfigError(f"{name} must be a positive number{hint}, got {value!r}")
+
+
+def check_int(name: str, value: Any, minimum: int = 1) -> None:
+    """An integer (not a bool, not 2.0) of at least ``minimum``.
+
+        >>> check_int("batch_size", 0)
+        Traceback (most recent call last):
+        ...
+        grmc_plugin.errors.ConfigError: batch_size must be a positive integer, got 0
+    """
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
+        what = "a positive integer" if minimum == 1 else f"an integer >= {minimum}"
+        raise ConfigError(f"{name} must be {what}, got {value!r}")
+
+
+def check_seed(name: str, value: Any) -> None:
+    """A seed in ``[0, MAX_SEED]``."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or not 0 <= value <= MAX_SEED:
+        raise ConfigError(f"{name} must be an integer in [0, {MAX_SEED}] (numpy's seed range), got {value!r}")
+
+
+def check_seeds(name: str, values: Any) -> None:
+    """A non-empty list of distinct seeds, each in ``[0, MAX_SEED]``.
+
+        >>> check_seeds("seeds", [0, 0])
+        Traceback (most recent call last):
+        ...
+        grmc_plugin.errors.ConfigError: seeds must be distinct integers in [0, 4294967295], got [0, 0]
+    """
+    ok = isinstance(values, Sequence) and not isinstance(values, (str, bytes)) and bool(values)
+    if not ok or len(set(values)) != len(values) or not all(
+            not isinstance(v, bool) and isinstance(v, numbers.Integral) and 0 <= v <= MAX_SEED for v in values):
+        raise ConfigError(f"{name} must be distinct integers in [0, {MAX_SEED}], got {_shown(values)}")
+
+
+def check_timm_arch(name: str, arch: Any) -> None:
+    """A name ``timm.create_model`` knows (nothing is downloaded to check it)."""
+    import timm  # timm's import costs about a second; the other checks here need none of it
+
+    if not isinstance(arch, str) or not timm.is_model(arch):
+        raise ConfigError(f"{name} {arch!r} is not a timm model name (see timm.list_models())")
+
+
+def check_multiple(name: str, value: int, of_name: str, of: int, why: str = "") -> None:
+    """``value`` is a whole multiple of ``of`` (both already checked to be positive integers).
+
+        >>> check_multiple("queue_size", 100, "batch_size", 32)
+        Traceback (most recent call last):
+        ...
+        grmc_plugin.errors.ConfigError: queue_size (100) must be a multiple of batch_size (32)
+    """
+    if value % of:
+        raise ConfigError(f"{name} ({value}) must be a multiple of {of_name} ({of})" + (f" {why}" if why else ""))

@@ -142,14 +142,11 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from grmc_plugin.checkpoints import load_checkpoint
-    from grmc_plugin.training import method_from_checkpoint
+    from grmc_plugin.export import export_checkpoint, read_export_metadata
 
-    model = method_from_checkpoint(args.checkpoint)
-    ckpt = load_checkpoint(args.checkpoint)
-    meta = {"source_checkpoint": str(Path(args.checkpoint).resolve()), "global_step": int(ckpt.get("global_step", 0))}
-    out = model.export(args.out, meta)
-    print(f"exported {model.method_name} / {model.arch} encoder to {out}")
+    out = export_checkpoint(args.checkpoint, args.out)
+    meta = read_export_metadata(out)
+    print(f"exported {meta.get('method', '?')} / {meta.get('architecture', '?')} encoder to {out}")
     return 0
 
 
@@ -160,7 +157,8 @@ def _add_finetune(sub: argparse._SubParsersAction) -> None:
         description="Precedence: defaults < --config YAML < explicit flags < --set overrides.",
     )
     p.add_argument("--config", help="YAML config file, or the name of a bundled one; sections: imports, model, data, trainer")
-    p.add_argument("--encoder", help="random | imagenet:FILE | exported encoder file or directory")
+    p.add_argument("--encoder", help="random | imagenet:FILE | exported encoder file or directory | "
+                   "pretraining checkpoint (RUN/checkpoints/last.ckpt)")
     p.add_argument("--arch", help="timm encoder for random / imagenet: (an export carries its own)")
     p.add_argument("--head", help="depth head: densedepth | fcrn (or a registered head)")
     p.add_argument("--data", help="NYU Depth v2 file (nyu_data.zip, nyu_depth_v2_labeled.mat), a Make3D folder, or "

@@ -32,7 +32,7 @@ from typing import Any, Mapping, Sequence
 
 import yaml
 
-from grmc_plugin.checks import check_size
+from grmc_plugin.checks import check_int, check_seed, check_size, check_timm_arch
 from grmc_plugin.errors import ConfigError
 
 __all__ = ["DataConfig", "TrainerConfig", "ProbeConfig", "PretrainConfig", "load_yaml", "parse_override",
@@ -55,8 +55,8 @@ class DataConfig:
     def validate(self) -> None:
         if self.on_bad_image not in ("skip", "error"):
             raise ConfigError(f"data.on_bad_image must be 'skip' or 'error', got {self.on_bad_image!r}")
-        _nonneg_int("data.num_workers", self.num_workers)
-        _pos_int("data.synthetic_images", self.synthetic_images)
+        check_int("data.num_workers", self.num_workers, 0)
+        check_int("data.synthetic_images", self.synthetic_images)
 
 
 #: trainer.strategy values (Lightning strategies we set up and test)
@@ -101,23 +101,21 @@ class TrainerConfig:
             raise ConfigError(f"trainer.logger must be one of {', '.join(LOGGERS)} or a list of them, got {self.logger!r}")
         if self.device not in ("auto", "cpu", "cuda", "gpu"):
             raise ConfigError(f"trainer.device must be auto, cpu or cuda, got {self.device!r}")
-        _pos_int("trainer.devices", self.devices)
-        _pos_int("trainer.num_nodes", self.num_nodes)
+        check_int("trainer.devices", self.devices)
+        check_int("trainer.num_nodes", self.num_nodes)
         if self.strategy not in STRATEGIES:
             raise ConfigError(f"trainer.strategy must be one of {', '.join(STRATEGIES)}, got {self.strategy!r}")
-        _pos_int("trainer.max_epochs", self.max_epochs)
+        check_int("trainer.max_epochs", self.max_epochs)
         if not isinstance(self.max_steps, int) or isinstance(self.max_steps, bool) or (self.max_steps < 1 and self.max_steps != -1):
             raise ConfigError(f"trainer.max_steps must be a positive integer or -1 (no limit), got {self.max_steps!r}")
         valid_precision = ("32-true", "32", "16-mixed", "bf16-mixed", "bf16-true", "16-true", "64-true")
         if str(self.precision) not in valid_precision:
             raise ConfigError(f"trainer.precision must be one of {', '.join(valid_precision)}, got {self.precision!r}")
-        _nonneg_int("trainer.seed", self.seed)
-        if self.seed > 2**32 - 1:  # Lightning's seed_everything takes numpy's range and raises a ValueError beyond
-            raise ConfigError(f"trainer.seed must be at most {2**32 - 1} (numpy's seed range), got {self.seed!r}")
-        _pos_int("trainer.checkpoint_every_n_steps", self.checkpoint_every_n_steps)
-        _pos_int("trainer.log_every_n_steps", self.log_every_n_steps)
+        check_seed("trainer.seed", self.seed)
+        check_int("trainer.checkpoint_every_n_steps", self.checkpoint_every_n_steps)
+        check_int("trainer.log_every_n_steps", self.log_every_n_steps)
         if self.val_every_n_steps is not None:
-            _pos_int("trainer.val_every_n_steps", self.val_every_n_steps)
+            check_int("trainer.val_every_n_steps", self.val_every_n_steps)
 
 
 @dataclass
@@ -148,10 +146,9 @@ class ProbeConfig:
     def validate(self) -> None:
         _labeled_source("probe.data", self.data, "probe.split", self.split)
         _check_depth_encoding("probe", self)
-        _pos_int("probe.every_n_steps", self.every_n_steps)
-        _pos_int("probe.num_val", self.num_val)
-        if not isinstance(self.num_train, int) or isinstance(self.num_train, bool) or self.num_train < 4:
-            raise ConfigError(f"probe.num_train must be an integer >= 4, got {self.num_train!r}")
+        check_int("probe.every_n_steps", self.every_n_steps)
+        check_int("probe.num_val", self.num_val)
+        check_int("probe.num_train", self.num_train, 4)
         if self.input_size is not None:
             _size_hw("probe.input_size", self.input_size)
 
@@ -170,16 +167,6 @@ def _labeled_source(data_key: str, data: Any, split_key: str, split: Any) -> Non
 
 def _size_hw(name: str, value: Any) -> None:
     check_size(value, name, minimum=16)
-
-
-def _pos_int(name: str, value: Any) -> None:
-    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-        raise ConfigError(f"{name} must be a positive integer, got {value!r}")
-
-
-def _nonneg_int(name: str, value: Any) -> None:
-    if not isinstance(value, int) or isinstance(value, bool) or value < 0:
-        raise ConfigError(f"{name} must be an integer >= 0, got {value!r}")
 
 
 # --------------------------------------------------------------------------------------
@@ -389,12 +376,11 @@ class PretrainConfig:
                 f"{source}: unknown key(s) {bad} in 'model' for method {method!r}; valid keys: {', '.join(sorted(valid))}"
             )
         check_types(model, argument_types(method_cls), "model", source)
-        arch = model.get("arch")
-        if arch is not None:
-            import timm
-
-            if not isinstance(arch, str) or not timm.is_model(arch):
-                raise ConfigError(f"{source}: model.arch {arch!r} is not a timm model name (see timm.list_models())")
+        if model.get("arch") is not None:
+            try:
+                check_timm_arch("model.arch", model["arch"])
+            except ConfigError as err:
+                raise ConfigError(f"{source}: {err}") from None
         trainer = _build_dataclass(TrainerConfig, raw.get("trainer"), "trainer", source)
         if trainer.strategy == "fsdp":
             # The key encoder follows the query encoder parameter by parameter and the queue is
@@ -505,7 +491,7 @@ class FinetuneDataConfig:
     def validate(self) -> None:
         _labeled_source("data.val_data", self.val_data, "data.val_split", self.val_split)
         _check_depth_encoding("data", self)
-        _pos_int("data.val_images", self.val_images)
+        check_int("data.val_images", self.val_images)
         if self.label_fraction is not None and self.num_labels is not None:
             raise ConfigError("give either data.label_fraction or data.num_labels, not both")
         if self.label_fraction is not None:
@@ -514,11 +500,11 @@ class FinetuneDataConfig:
                 hint = f" ({f} % is {f / 100:g})" if isinstance(f, (int, float)) and 1 < f <= 100 else ""
                 raise ConfigError(f"data.label_fraction must be in (0, 1], got {f!r}{hint}")
         if self.num_labels is not None:
-            _pos_int("data.num_labels", self.num_labels)
-        _nonneg_int("data.subset_seed", self.subset_seed)
-        _pos_int("data.batch_size", self.batch_size)
-        _nonneg_int("data.num_workers", self.num_workers)
-        _pos_int("data.synthetic_images", self.synthetic_images)
+            check_int("data.num_labels", self.num_labels)
+        check_int("data.subset_seed", self.subset_seed, 0)
+        check_int("data.batch_size", self.batch_size)
+        check_int("data.num_workers", self.num_workers, 0)
+        check_int("data.synthetic_images", self.synthetic_images)
         for name in ("input_size", "synthetic_size"):
             value = getattr(self, name)
             if value is None and name == "input_size":

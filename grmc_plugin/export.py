@@ -18,12 +18,15 @@ Two layouts, both safetensors (tensors only, nothing is unpickled on load):
 Example::
 
     >>> import timm, tempfile, os
-    >>> from grmc_plugin.export import export_encoder, create_encoder
+    >>> from grmc_plugin.export import export_encoder, read_export_metadata
     >>> enc = timm.create_model("resnet18", num_classes=0)
     >>> path = export_encoder(enc, os.path.join(tempfile.mkdtemp(), "enc.safetensors"),
     ...                       arch="resnet18", metadata={"method": "grmc"})
-    >>> create_encoder(path).num_classes
-    0
+    >>> read_export_metadata(path)["architecture"]
+    'resnet18'
+
+:func:`grmc_plugin.encoders.build_encoder` builds a model from an export (or
+from a pretraining checkpoint, through :func:`checkpoint_encoder`).
 """
 
 from __future__ import annotations
@@ -46,7 +49,9 @@ __all__ = [
     "headless_state_dict",
     "load_encoder_state_dict",
     "read_export_metadata",
-    "create_encoder",
+    "export_weights_file",
+    "checkpoint_encoder",
+    "export_checkpoint",
     "load_encoder_into",
     "timm_overlay",
     "register_grmc_models",
@@ -167,6 +172,19 @@ def _resolve(path: str | os.PathLike) -> tuple[Path, Path | None, str]:
     return p, (side if side.is_file() else None), "file"
 
 
+def export_weights_file(path: str | os.PathLike) -> Path:
+    """The safetensors file holding an export's tensors (the file itself, or the directory's ``model.safetensors``).
+
+    ``path`` may carry timm's ``local-dir:`` prefix. Anything that is not an
+    export is an :class:`EncoderLoadError` naming it.
+
+        >>> export_weights_file("nowhere.safetensors")  # doctest: +IGNORE_EXCEPTION_DETAIL
+        Traceback (most recent call last):
+        grmc_plugin.errors.EncoderLoadError: nowhere.safetensors: no such file or directory ...
+    """
+    return _resolve(path)[0]
+
+
 def read_export_metadata(path: str | os.PathLike) -> dict[str, Any]:
     """Metadata of an exported encoder (the sidecar, or config.json's ``grmc`` field)."""
     weights, meta_file, layout = _resolve(path)
@@ -245,28 +263,43 @@ def load_encoder_into(model: nn.Module, path: str | os.PathLike, *, strict_arch:
     return model
 
 
-def create_encoder(path: str | os.PathLike, arch: str | None = None, **timm_kwargs: Any) -> nn.Module:
-    """``timm.create_model`` for an export: the architecture comes from its metadata.
+def checkpoint_encoder(checkpoint: str | os.PathLike) -> tuple[nn.Module, str, dict[str, Any]]:
+    """The query encoder of a pretraining checkpoint, its architecture and the metadata its export records.
 
-    ``timm_kwargs`` are passed on (``num_classes``, ``features_only``, ...);
-    with ``num_classes`` omitted the encoder is headless. Passing ``arch`` that
-    disagrees with the export is an ``EncoderLoadError``.
+    What ``grmc export`` writes, in memory: the method is rebuilt with
+    :func:`grmc_plugin.training.method_from_checkpoint` (weights checked, read
+    with ``weights_only=True``), and the metadata is the method's own plus the
+    checkpoint's path and step, exactly as :func:`export_checkpoint` writes
+    it. Rebuilding the method draws random initial weights before the
+    checkpoint's replace them; that happens on a forked RNG, so loading a
+    checkpoint never moves the caller's seed stream. A missing or foreign
+    file is a :class:`~grmc_plugin.errors.CheckpointError` naming it.
+
+        >>> checkpoint_encoder("nowhere.ckpt")  # doctest: +IGNORE_EXCEPTION_DETAIL
+        Traceback (most recent call last):
+        grmc_plugin.errors.CheckpointError: nowhere.ckpt: ...
     """
-    meta = read_export_metadata(path)
-    exported = meta.get("architecture")
-    if not exported and not arch:
-        raise EncoderLoadError(f"{path}: export names no architecture; pass arch=...")
-    if arch and exported and arch != exported:
-        raise EncoderLoadError(f"{path}: encoder was exported for architecture {exported!r}, not {arch!r}")
-    weights, _, _ = _resolve(path)
-    timm_kwargs.setdefault("num_classes", 0)
-    from grmc_plugin.backbones import load_timm_weights
+    from grmc_plugin.checkpoints import load_checkpoint
+    from grmc_plugin.training import method_from_checkpoint
 
-    # checked like every other weights file; for features_only the tensors the
-    # features model does not use are dropped quietly (no timm "Unexpected keys")
-    features_only = bool(timm_kwargs.pop("features_only", False))
-    taps = timm_kwargs.pop("taps", "timm")  # features_only: which maps (see depth.encoders.features_model)
-    return load_timm_weights(arch or exported, weights, features_only=features_only, taps=taps, **timm_kwargs)
+    with torch.random.fork_rng(devices=[]):
+        method = method_from_checkpoint(checkpoint)
+    step = int(load_checkpoint(checkpoint, mmap=True).get("global_step", 0))  # mmap: a second read costs nothing
+    meta = {**method.export_metadata(), "source_checkpoint": str(Path(checkpoint).resolve()), "global_step": step}
+    return method.query_encoder, method.arch, _metadata(method.arch, meta)
+
+
+def export_checkpoint(checkpoint: str | os.PathLike, path: str | os.PathLike) -> Path:
+    """Export the query encoder of a pretraining checkpoint to ``path`` (what ``grmc export`` does).
+
+    ``path`` is a ``.safetensors`` file or a directory, as for :func:`export_encoder`.
+
+        >>> export_checkpoint("nowhere.ckpt", "enc.safetensors")  # doctest: +IGNORE_EXCEPTION_DETAIL
+        Traceback (most recent call last):
+        grmc_plugin.errors.CheckpointError: nowhere.ckpt: ...
+    """
+    encoder, arch, meta = checkpoint_encoder(checkpoint)
+    return export_encoder(encoder, path, arch=arch, metadata=meta)
 
 
 def timm_overlay(path: str | os.PathLike) -> dict[str, Any]:

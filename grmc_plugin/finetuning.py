@@ -18,13 +18,13 @@ import pytorch_lightning as pl
 from torch.utils.data import DataLoader, Dataset
 
 from grmc_plugin.config import FinetuneConfig
+from grmc_plugin.data import open_dataset
 from grmc_plugin.errors import CheckpointError, ConfigError
 from grmc_plugin.io import atomic_write_json, write_csv
 from grmc_plugin.runtime import resolve_device
 
 __all__ = [
     "TransformedDataset",
-    "open_labeled",
     "finetune",
     "load_depth_model",
     "evaluate_checkpoint",
@@ -46,20 +46,9 @@ class TransformedDataset(Dataset):
         return self.transform(self.dataset[index])
 
 
-def open_labeled(path: str | None, split: str, *, synthetic_images: int = 1000, synthetic_size: Sequence[int] = (96, 128),
-                 **options: Any):
-    """A labeled depth dataset: an NYU / Make3D file, an ``rgb/`` + ``depth/`` folder, or the synthetic scenes when ``path`` is None.
-
-    :func:`grmc_plugin.data.open_dataset` with ``labeled=True``; ``options``
-    go to the format (e.g. ``depth_scale=`` for an ``rgb/`` + ``depth/`` folder).
-    """
-    from grmc_plugin.data import open_dataset
-
-    if path is None:
-        if options:
-            raise ConfigError(f"option(s) {sorted(options)} need a data path; the synthetic scenes are in metres")
-        return open_dataset(None, split, num_images=synthetic_images, size=tuple(synthetic_size))
-    return open_dataset(path, split, **options)
+def _synthetic_options(path: str | None, num_images: int, size: Sequence[int]) -> dict[str, Any]:
+    """How many synthetic scenes of what size, when the data is the synthetic scenes (``path`` None)."""
+    return {"num_images": num_images, "size": size} if path is None else {}
 
 
 def _describe(dataset: Any) -> str:
@@ -74,7 +63,7 @@ def finetune(cfg: FinetuneConfig, resume: str | None = None, *, dataset: Any = N
     ``dataset``: a labeled training set to use as it is instead of opening
     ``cfg.data.path`` (or rendering ``cfg.data.synthetic_images`` synthetic
     scenes), e.g. one the caller keeps cached across runs. Its samples are
-    dicts like those of :func:`open_labeled`'s datasets (``rgb``, ``depth``,
+    dicts like those of :func:`~grmc_plugin.data.open_dataset`'s datasets (``rgb``, ``depth``,
     ``mask``, ``name``); a ``names`` attribute lets a labeled subset be chosen
     without reading every sample. ``label_fraction`` / ``num_labels`` and a
     resumed run's ``labeled_subset.txt`` select from it as from an opened one.
@@ -101,7 +90,7 @@ def finetune(cfg: FinetuneConfig, resume: str | None = None, *, dataset: Any = N
     _check_resume_optimizer(ckpt_path, cfg.model)
     pl.seed_everything(cfg.trainer.seed, workers=True, verbose=False)
     if dataset is None:
-        base = open_labeled(d.path, "train", synthetic_images=d.synthetic_images, synthetic_size=d.synthetic_size,
+        base = open_dataset(d.path, "train", **_synthetic_options(d.path, d.synthetic_images, d.synthetic_size),
                             **d.depth_options())
     else:
         base = dataset
@@ -262,7 +251,7 @@ def evaluate_checkpoint(
         raise ConfigError(f"limit must be a positive number of images, got {limit!r}")
     model = load_depth_model(model_path)
     options = {k: v for k, v in (("depth_scale", depth_scale), ("invalid_value", invalid_value)) if v is not None}
-    dataset = open_labeled(data, "test", synthetic_images=synthetic_images, synthetic_size=synthetic_size, **options)
+    dataset = open_dataset(data, "test", **_synthetic_options(data, synthetic_images, synthetic_size), **options)
     if protocol == "auto":
         from grmc_plugin.data.make3d import Make3DDataset
 

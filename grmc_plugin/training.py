@@ -20,7 +20,6 @@ from pathlib import Path
 from typing import Any
 
 import pytorch_lightning as pl
-from torch.utils.data import Dataset
 
 from grmc_plugin.checkpoints import (
     RunStateCallback,
@@ -31,30 +30,12 @@ from grmc_plugin.checkpoints import (
     write_run_record,
 )
 from grmc_plugin.config import PretrainConfig, ProbeConfig
+from grmc_plugin.data import open_dataset
 from grmc_plugin.errors import CheckpointError, ConfigError, DataFormatError, GrmcError
 from grmc_plugin.io import atomic_write_json
 from grmc_plugin.trainer import build_trainer, check_launcher, resumable_loader
 
-__all__ = ["open_unlabeled", "build_checked", "build_probe", "pretrain", "method_from_checkpoint"]
-
-
-def open_unlabeled(
-    path: str | None,
-    *,
-    on_bad_image: str = "skip",
-    synthetic_images: int = 2000,
-    size=(96, 128),
-    bad_file_log: str | os.PathLike | None = None,
-) -> Dataset:
-    """The unlabeled source: an image folder, an NYU Depth v2 file (RGB only), or synthetic scenes.
-
-    :func:`grmc_plugin.data.open_dataset` with ``labeled=False``.
-    """
-    from grmc_plugin.data import open_dataset
-
-    if path is None:
-        return open_dataset(None, labeled=False, num_images=synthetic_images, size=tuple(size))
-    return open_dataset(path, labeled=False, on_bad_image=on_bad_image, bad_file_log=bad_file_log)
+__all__ = ["build_checked", "build_probe", "pretrain", "method_from_checkpoint"]
 
 
 def build_checked(cls: Any, kwargs: dict[str, Any]) -> Any:
@@ -91,7 +72,7 @@ def pretrain(cfg: PretrainConfig, resume: str | None = None, *, dataset: Any = N
     ``dataset``: unlabeled images to use as they are instead of opening
     ``cfg.data.path`` (or rendering the synthetic scenes): any map-style
     dataset whose items the method's collate takes, i.e. what
-    :func:`open_unlabeled` returns (sample dicts with ``rgb``), PIL images, or
+    :func:`~grmc_plugin.data.open_dataset` returns (sample dicts with ``rgb``), PIL images, or
     lightly's ``(image, target, filename)`` triples.
     """
     from grmc_plugin.registry import get_method
@@ -105,13 +86,10 @@ def pretrain(cfg: PretrainConfig, resume: str | None = None, *, dataset: Any = N
     run_dir.mkdir(parents=True, exist_ok=True)
     bad_log = run_dir / "skipped_images.tsv"
     if dataset is None:
-        dataset = open_unlabeled(
-            cfg.data.path,
-            on_bad_image=cfg.data.on_bad_image,
-            synthetic_images=cfg.data.synthetic_images,
-            size=method.input_size,
-            bad_file_log=bad_log,
-        )
+        d = cfg.data
+        options = ({"num_images": d.synthetic_images, "size": method.input_size} if d.path is None else
+                   {"on_bad_image": d.on_bad_image, "bad_file_log": bad_log})
+        dataset = open_dataset(d.path, labeled=False, **options)
     dataset = method.prepare_dataset(dataset, seed=cfg.trainer.seed)
     world = cfg.trainer.world_size
     if len(dataset) < method.batch_size * world:

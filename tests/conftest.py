@@ -48,3 +48,16 @@ def image_folder(tmp_path, photos):
         img = Image.fromarray(photos[i % len(photos)]).resize((80 + i, 64 + i))
         img.save(sub / (f"{i:02d}.jpg" if i % 2 else f"{i:02d}.png"))
     return root
+
+
+@pytest.fixture(scope="session")
+def resnet18_file(tmp_path_factory):
+    """A timm resnet18 state dict with its 1000-way classifier, as timm's own files are."""
+    import timm
+    from safetensors.torch import save_file
+
+    torch.manual_seed(3)
+    full = timm.create_model("resnet18")
+    path = tmp_path_factory.mktemp("weights") / "resnet18.safetensors"
+    save_file({k: v.contiguous() for k, v in full.state_dict().items()}, str(path))
+    return path, full.state_dict()

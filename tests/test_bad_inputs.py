@@ -43,6 +43,7 @@ def _folder(tmp_path, n=8):
     return root
 
 
+@pytest.mark.slow
 def test_unreadable_images_are_skipped_and_counted(tmp_path, capsys):
     root = _folder(tmp_path)
     (root / "empty.jpg").write_bytes(b"")
@@ -65,6 +66,7 @@ def test_on_bad_image_error_names_the_file(tmp_path, capsys):
     assert_clear(rc, err, "broken.jpg")
 
 
+@pytest.mark.slow
 def test_odd_but_valid_images_are_converted(tmp_path, capsys):
     root = tmp_path / "odd"
     root.mkdir()
@@ -142,6 +144,7 @@ def test_mat_without_depths(tmp_path, capsys):
     assert_clear(rc, err, "nyu_depth_v2_labeled.mat", "depths")
 
 
+@pytest.mark.slow
 def test_depth_in_millimetres_is_detected(tmp_path, capsys):
     path, _ = make_nyu_test_zip(tmp_path / "nyu_test.zip", n=2, depth_scale=1000.0)
     run = tmp_path / "ft"
@@ -164,6 +167,7 @@ def test_nan_inf_and_zero_depth_are_masked_not_scored():
 
 
 # ---------------------------------------------------------------- checkpoints and encoders
+@pytest.mark.slow
 def test_resume_with_a_checkpoint_for_another_architecture(tmp_path, capsys):
     root = _folder(tmp_path)
     run = tmp_path / "r"
@@ -249,6 +253,7 @@ def test_impossible_arguments(tmp_path, capsys, argv, needle):
     assert_clear(rc, err, needle)
 
 
+@pytest.mark.slow
 def test_non_finite_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, capsys):
     from grmc_plugin import GradMoCo, register_method
 

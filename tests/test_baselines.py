@@ -65,20 +65,29 @@ def test_every_baseline_is_registered_and_listed():
     assert {n for n, c in CLASSES.items() if c.requires_training} == {"moco", "rotation", "exemplar"}
 
 
-def test_what_callers_need_to_know_is_on_the_method_classes(imagenet_file):
-    assert {n for n, c in CLASSES.items() if c.uses_queue} == {"moco"} and GradMoCo.uses_queue
+def test_what_the_experiments_ask_of_a_method_goes_through_their_interface(imagenet_file):
+    from grmc_plugin.experiments.method_view import method_view
+
+    views = {n: method_view(n) for n in [*CLASSES, "grmc"]}
+    assert {n for n, v in views.items() if v.takes("queue_size")} == {"moco", "grmc"}
     # exemplar: one class per image, at most the default 8000
-    assert ExemplarCNN.dataset_arguments(16) == {"num_exemplars": 16}
-    assert ExemplarCNN.dataset_arguments(10**5) == {"num_exemplars": 8000} == {
+    assert views["exemplar"].dataset_arguments(16) == {"num_exemplars": 16}
+    assert views["exemplar"].dataset_arguments(10**5) == {"num_exemplars": 8000} == {
         "num_exemplars": method_arguments(ExemplarCNN)["num_exemplars"]}
-    assert all(CLASSES[n].dataset_arguments(16) == {} for n in ("moco", "rotation", "random", "imagenet"))
+    assert all(views[n].dataset_arguments(16) == {} for n in ("moco", "rotation", "random", "imagenet"))
+    assert views["exemplar"].images_per_epoch(50688, {}) == 8000 and views["moco"].images_per_epoch(50688, {}) == 50688
     # the depth fine-tuner builds the untrained initializations itself
-    assert RandomInit.depth_encoder() == RandomInit.depth_encoder("w.pth") == "random"
-    assert ImageNetInit.depth_encoder(str(imagenet_file[0])) == f"imagenet:{imagenet_file[0]}"
-    assert ImageNetInit.depth_encoder(None) is None
-    assert all(CLASSES[n].depth_encoder("w.pth") is None for n in ("moco", "rotation", "exemplar"))
-    build_encoder(RandomInit.depth_encoder(), "resnet18")
-    build_encoder(ImageNetInit.depth_encoder(str(imagenet_file[0])), "resnet18")
+    assert views["random"].depth_encoder() == views["random"].depth_encoder("w.pth") == "random"
+    assert views["imagenet"].depth_encoder(str(imagenet_file[0])) == f"imagenet:{imagenet_file[0]}"
+    assert views["imagenet"].depth_encoder(None) is None
+    assert all(views[n].depth_encoder("w.pth") is None for n in ("moco", "rotation", "exemplar"))
+    build_encoder(views["random"].depth_encoder(), "resnet18")
+    build_encoder(views["imagenet"].depth_encoder(str(imagenet_file[0])), "resnet18")
+    # the method base carries no benchmark protocol
+    from grmc_plugin.methods.base import PretrainMethod
+
+    assert not any(hasattr(PretrainMethod, a) for a in ("uses_queue", "images_per_epoch", "dataset_arguments",
+                                                        "depth_encoder"))
 
 
 @pytest.mark.parametrize("name", sorted(CLASSES))
@@ -97,6 +106,7 @@ def test_constructor_arguments_are_yaml_config_keys_and_hparams(name, imagenet_f
 
 
 @pytest.mark.parametrize("name", ["moco", "rotation", "exemplar"])
+@pytest.mark.slow
 def test_trainable_baselines_take_real_steps(name, photos):
     pl.seed_everything(0)
     model = tiny(name)
@@ -331,6 +341,7 @@ def test_imagenet_loads_the_local_file_and_errors_are_clear(imagenet_file, tmp_p
 
 
 @pytest.mark.parametrize("name", sorted(CLASSES))
+@pytest.mark.slow
 def test_export_loads_in_depth_fine_tuning_with_exactly_the_weights(name, imagenet_file, grmc_export, tmp_path):
     torch.manual_seed(0)
     model = tiny(name, imagenet_file)
@@ -349,6 +360,7 @@ def test_export_loads_in_depth_fine_tuning_with_exactly_the_weights(name, imagen
 
 
 @pytest.mark.parametrize("name", sorted(CLASSES))
+@pytest.mark.slow
 def test_pretrain_end_to_end(name, image_folder, imagenet_file, tmp_path):
     model_args = dict(TINY, **EXTRA[name])
     if name == "imagenet":

@@ -36,6 +36,7 @@ def test_written_file_has_the_nyu_data_zip_layout(tmp_path):
     assert sample["name"].startswith("data/nyu2_train/") and test[2]["depth"].max() > 1.0  # 16-bit mm test split
 
 
+@pytest.mark.slow
 def test_tiny_run_reports_every_setting(tmp_path):
     env = dict(os.environ, OMP_NUM_THREADS="1", CUDA_VISIBLE_DEVICES="")
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH", "")) if p)

@@ -6,9 +6,12 @@ import importlib.util
 import re
 from pathlib import Path
 
+import pytest
+
 SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_optimizer.py"
 
 
+@pytest.mark.slow
 def test_two_steps_time_every_adam_variant():
     spec = importlib.util.spec_from_file_location("bench_optimizer", SCRIPT)
     module = importlib.util.module_from_spec(spec)

@@ -22,6 +22,7 @@ def nyu(tmp_path):
     return data_zip, test_zip, written
 
 
+@pytest.mark.slow
 def test_finetune_then_evaluate_end_to_end(nyu, tmp_path, capsys):
     data_zip, test_zip, _ = nyu
     import timm
@@ -68,6 +69,7 @@ def test_finetune_then_evaluate_end_to_end(nyu, tmp_path, capsys):
     assert (run / "labeled_subset.txt").read_text().split() == subset
 
 
+@pytest.mark.slow
 def test_fcrn_random_init_and_predict(nyu, tmp_path, capsys, monkeypatch):
     data_zip, _, written = nyu
     run = tmp_path / "fcrn"
@@ -98,6 +100,7 @@ def test_fcrn_random_init_and_predict(nyu, tmp_path, capsys, monkeypatch):
     assert cv2.imread(str(tmp_path / "far" / "photo_depth.png"), cv2.IMREAD_UNCHANGED).max() == 10000
 
 
+@pytest.mark.slow
 def test_evaluate_make3d_and_synthetic_defaults(tmp_path, capsys):
     run = tmp_path / "syn"
     assert main(["finetune", "--arch", "resnet18", "--head", "fcrn", "--num-labels", "4", "--max-steps", "1",

@@ -17,6 +17,7 @@ from grmc_plugin.export import read_export_metadata
 FAST = ["--input-size", "64", "64", "--batch-size", "4", "--queue-size", "16", "--num-workers", "0", "--no-progress"]
 
 
+@pytest.mark.slow
 def test_pretrain_on_a_folder_writes_checkpoint_and_timm_loadable_encoder(image_folder, tmp_path, capsys):
     run = tmp_path / "run"
     rc = main(["pretrain", "--data", str(image_folder), "--arch", "resnet18", "--max-steps", "2", "--device", "cpu",
@@ -132,6 +133,7 @@ def test_too_few_images_for_a_batch(image_folder, tmp_path, capsys):
     assert rc == 2 and "16 images, but one step needs batch_size x devices x num_nodes = 32" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_console_script_is_installed():
     exe = shutil.which("grmc") or shutil.which("grmc", path=str(__import__("pathlib").Path(sys.executable).parent))
     assert exe, "the grmc console script is not on PATH"
@@ -140,6 +142,7 @@ def test_console_script_is_installed():
 
 
 @pytest.mark.parametrize("kind", ["nyu_data_zip", "nyu_test_zip", "nyu_labeled_mat"])
+@pytest.mark.slow
 def test_pretrain_on_the_rgb_of_every_nyu_file(kind, tmp_path):
     from depth_fixtures import make_nyu_data_zip, make_nyu_labeled_mat, make_nyu_splits_mat, make_nyu_test_zip
 
@@ -159,6 +162,7 @@ def test_pretrain_on_the_rgb_of_every_nyu_file(kind, tmp_path):
     assert str(path) in read_export_metadata(run / "encoder.safetensors")["dataset"]
 
 
+@pytest.mark.slow
 def test_pretrain_with_the_online_depth_probe_logs_probe_metrics(image_folder, tmp_path):
     import csv
 
@@ -184,6 +188,7 @@ def test_bad_probe_values_are_one_line_errors(override, key, capsys):
     assert key in err and "Traceback" not in err
 
 
+@pytest.mark.slow
 def test_trainer_logger_option(image_folder, tmp_path, capsys):
     import importlib.util
 
@@ -225,6 +230,7 @@ def test_global_batch_size_is_split_over_the_devices(capsys):
     assert "multiple of --devices x --num-nodes (2)" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_pretrain_takes_a_dataset_object_as_it_is(image_folder, tmp_path):
     """``pretrain(cfg, dataset=...)``: lightly's own dataset of a folder, no path in the config at all."""
     from lightly.data import LightlyDataset

@@ -194,6 +194,7 @@ def test_every_numeric_key_has_an_upper_bound_or_a_reason_for_none():
 
 
 @pytest.mark.parametrize("command, method, section, key, value", list(_cases()))
+@pytest.mark.slow
 def test_bad_value_is_one_line_naming_the_key(command, method, section, key, value, tmp_path, capsys, resnet18_weights):
     if command == "pretrain":
         argv = ["pretrain", "--method", method, *SMALL, "--run-dir", str(tmp_path / "run"),
@@ -323,6 +324,7 @@ def _started(*args, **kwargs):
 
 
 @pytest.mark.parametrize("argv, names", [pytest.param(a, n, id=i) for i, a, n in BAD_FLAGS])
+@pytest.mark.slow
 def test_bad_flag_is_one_line_naming_it(argv, names, cli_files, tmp_path, capsys, monkeypatch):
     import grmc_plugin.experiments.benchmark as benchmark
     import grmc_plugin.experiments.demo as demo
@@ -411,10 +413,15 @@ def _demo_settings(*flags):
 
 
 def test_demo_tiny_keeps_explicit_values_and_fills_the_rest():
-    from grmc_plugin.experiments.demo_settings import _TINY, DemoSettings
+    from grmc_plugin.experiments.demo_settings import DemoSettings
+    from grmc_plugin.experiments.presets import load_preset
 
+    preset = {k: tuple(v) if isinstance(v, list) else v for k, v in load_preset("demo", "tiny").items()}
     tiny = _demo_settings("--tiny").resolved()
-    assert {k: getattr(tiny, k) for k in _TINY} == _TINY  # nothing given: the whole preset
+    assert {k: getattr(tiny, k) for k in preset} == preset  # nothing given: the whole preset
+    # a value equal to the default is the caller's too (it used to be replaced by the preset's (0, 1))
+    assert _demo_settings("--tiny", "--seeds", "0", "1", "2").resolved().seeds == (0, 1, 2)
+    assert DemoSettings(tiny=True, seeds=(0, 1, 2)).resolved().seeds == (0, 1, 2)
     s = _demo_settings("--tiny", "--labels", "3", "5", "--seeds", "7", "--pretrain-steps", "3",
                        "--pretrain-lr", "0.06").resolved()
     assert (s.labels, s.seeds, s.pretrain_steps, s.pretrain_lr) == ((3, 5), (7,), 3, 0.06)
@@ -512,3 +519,86 @@ def test_print_config_shows_the_resolved_benchmark_and_demo_settings_without_run
     assert not (tmp_path / "run").exists()  # nothing ran
     assert main(["demo", "--labels", "0", "--print-config"]) == 2  # validated first: one line, exit 2
     assert "labels must be counts" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------------------
+# every flag of grmc benchmark / grmc demo, given at its default under every preset, survives
+# --------------------------------------------------------------------------------------
+def _flag_actions(command):
+    import argparse
+
+    from grmc_plugin.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    return [a for a in sub.choices[command]._actions if a.option_strings and a.dest not in (
+        "help", "config", "set", "print_config", "plugins")]
+
+
+def _as_flags(action, value):
+    """The command-line words that give ``value`` to ``action``'s setting, or None if no flag can say it."""
+    import argparse
+
+    flag = action.option_strings[0]
+    if value is None:
+        return None
+    if isinstance(action, argparse._StoreConstAction) or action.nargs == 0:
+        if isinstance(action, argparse.BooleanOptionalAction):
+            return [flag if value else f"--no-{flag[2:]}"]
+        return [flag] if value == action.const else None
+    values = list(value) if isinstance(value, (list, tuple)) else [value]
+    return [flag, *(str(v) for v in values)]
+
+
+_PRESETS = {"benchmark": [[], ["--quick"], ["--profile", "cpu"]], "demo": [[], ["--tiny"]]}
+_RENAMED = {"methods": None, "tiny": None, "quick": None, "profile": None, "nyu": None, "nyu_test": None,
+            "make3d": None, "imagenet_weights": None}  # preset switches and paths: not a value to survive
+
+
+@pytest.mark.parametrize("command", ["benchmark", "demo"])
+@pytest.mark.slow
+def test_every_flag_given_at_its_default_survives_every_preset(command):
+    from grmc_plugin.experiments.benchmark import BenchmarkSettings
+    from grmc_plugin.experiments.demo_settings import DemoSettings
+
+    cls = BenchmarkSettings if command == "benchmark" else DemoSettings
+    # a field's value where no other preset applies: the dataclass default, or the synthetic preset's
+    defaults = cls().resolved()
+    checked = 0
+    for action in _flag_actions(command):
+        if action.dest in _RENAMED:
+            continue
+        default = getattr(defaults, action.dest)
+        words = _as_flags(action, default)
+        if words is None:  # a None default (the preset's or the head's) cannot be given on the command line
+            continue
+        for preset in _PRESETS[command]:
+            # the preset layer alone: a value of one preset need not fit another's (the default labels
+            # do not fit --tiny's 20 training scenes); test_print_config_... resolves whole runs
+            s = benchmark_settings(*preset, *words) if command == "benchmark" else _demo_settings(*preset, *words)
+            got = getattr(s, action.dest)
+            want = tuple(default) if isinstance(default, (list, tuple)) else default
+            got = tuple(got) if isinstance(got, (list, tuple)) else got
+            assert got == want, (command, preset, words)
+            checked += 1
+    assert checked >= 15 * len(_PRESETS[command])  # the walk reached the flags
+
+
+def benchmark_settings(*flags):
+    from grmc_plugin.cli import benchmark_settings_from_args, build_parser
+
+    return benchmark_settings_from_args(build_parser().parse_args(["benchmark", *flags]))
+
+
+def test_config_file_and_set_layer_under_and_over_the_flags(tmp_path):
+    import yaml
+
+    config = tmp_path / "demo.yaml"
+    config.write_text(yaml.safe_dump({"seeds": [5, 6], "pretrain_steps": 7, "labels": [3, 5]}))
+    s = _demo_settings("--tiny", "--config", str(config), "--seeds", "8", "--set", "pretrain_steps=9").resolved()
+    # preset < --config < flags < --set
+    assert (s.labels, s.seeds, s.pretrain_steps, s.input_size) == ((3, 5), (8,), 9, (32, 32))
+    with pytest.raises(ConfigError, match=r"unknown demo setting\(s\) \['seed'\]"):
+        _demo_settings("--set", "seed=1")
+    config.write_text(yaml.safe_dump({"pretrain_steps": "many"}))
+    with pytest.raises(ConfigError, match="demo.pretrain_steps must be an integer"):
+        _demo_settings("--config", str(config))

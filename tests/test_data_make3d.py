@@ -13,7 +13,8 @@ import scipy.io
 sys.path.insert(0, str(Path(__file__).parent))
 from depth_fixtures import make_make3d_dir  # noqa: E402
 
-from grmc_plugin.data.depth_datasets import detect_depth_format, open_depth_dataset  # noqa: E402
+from grmc_plugin.data import open_dataset
+from grmc_plugin.data.depth_datasets import detect_depth_format  # noqa: E402
 from grmc_plugin.data.make3d import Make3DDataset  # noqa: E402
 from grmc_plugin.errors import DataFormatError  # noqa: E402
 
@@ -29,7 +30,7 @@ def make3d(tmp_path):
 def test_make3d_pairs_values_native_sizes(make3d, split, n):
     root, written = make3d
     assert detect_depth_format(root) == "make3d"
-    ds = open_depth_dataset(root, split=split)
+    ds = open_dataset(root, split=split)
     assert isinstance(ds, Make3DDataset) and len(ds) == n
     assert ds.image_dir.name == ("Test134" if split == "test" else "Train400Img")
     by_stem = {w["stem"]: w for w in written[split]}
@@ -53,7 +54,7 @@ def test_make3d_nested_and_image_dir_paths(make3d, tmp_path):
     outer = tmp_path / "outer"
     outer.mkdir()
     shutil.move(str(root), str(outer / "make3d"))  # archives extracted one level deeper
-    assert len(open_depth_dataset(outer, split="test")) == 3
+    assert len(open_dataset(outer, split="test")) == 3
 
 
 def test_make3d_mismatched_pairs_listed(make3d):

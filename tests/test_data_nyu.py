@@ -22,7 +22,8 @@ from depth_fixtures import (  # noqa: E402
 )
 
 from grmc_plugin.data import nyu as nyu_mod  # noqa: E402
-from grmc_plugin.data.depth_datasets import detect_depth_format, open_depth_dataset  # noqa: E402
+from grmc_plugin.data import open_dataset
+from grmc_plugin.data.depth_datasets import detect_depth_format  # noqa: E402
 from grmc_plugin.data.nyu import EIGEN_CROP, NYUDataZip, NYULabeledMat, NYUTestZip, eigen_crop_slices  # noqa: E402
 from grmc_plugin.data.transforms_depth import DepthEvalTransform, DepthTrainTransform  # noqa: E402
 from grmc_plugin.errors import DataFormatError  # noqa: E402
@@ -49,7 +50,7 @@ def labeled(tmp_path_factory):
 @pytest.mark.parametrize("split,n", [("train", 8), ("test", 4)])
 def test_data_zip_values_in_metres(data_zip, split, n):
     path, written = data_zip
-    ds = open_depth_dataset(path, split=split)
+    ds = open_dataset(path, split=split)
     assert isinstance(ds, NYUDataZip) and len(ds) == n
     assert f"[{split}]: {n} samples; the complete file has " in ds.describe()
     for i in (0, n - 1):
@@ -75,12 +76,12 @@ def test_data_zip_rgb_only_never_reads_depth(data_zip, tmp_path):
     src, written = data_zip
     depth_members = {w["depth_member"]: b"not a png" for w in written["train"]}
     broken = rewrite_zip(src, tmp_path / "nyu_data.zip", replace=depth_members)
-    ds = open_depth_dataset(broken, split="train", load_depth=False)
+    ds = open_dataset(broken, split="train", load_depth=False)
     s = ds[3]
     assert set(s) == {"rgb", "name"} and s["rgb"].shape == (*SIZE, 3)
     # ... while the labeled view names the unreadable member
     with pytest.raises(DataFormatError, match=r"nyu_data\.zip member 'data/nyu2_train/.*\.png'.*cannot decode"):
-        open_depth_dataset(broken, split="train")[0]
+        open_dataset(broken, split="train")[0]
 
 
 def test_data_zip_reopens_per_process_and_pickles(data_zip, monkeypatch):
@@ -171,7 +172,7 @@ def test_data_zip_errors(data_zip, tmp_path):
     with pytest.raises(DataFormatError, match=r"truncated\.zip: not a readable zip archive"):
         NYUDataZip(trunc)
     with pytest.raises(DataFormatError, match=r"truncated\.zip: not a readable zip"):
-        open_depth_dataset(trunc)
+        open_dataset(trunc)
 
     no_csv = rewrite_zip(src, tmp_path / "no_csv.zip", drop=["data/nyu2_train.csv"])
     with pytest.raises(DataFormatError, match=r"no_csv\.zip: expected member 'data/nyu2_train\.csv'"):
@@ -219,7 +220,7 @@ def test_data_zip_nested_folder_and_header(data_zip, tmp_path):
             if info.filename == "data/nyu2_test.csv":
                 data = b"rgb,depth\n" + data
             zout.writestr("nyu_data/" + info.filename, data)
-    ds = open_depth_dataset(out, split="test")
+    ds = open_dataset(out, split="test")
     assert len(ds) == 4 and ds.names[0] == "nyu_data/" + written["test"][0]["rgb_member"]
     np.testing.assert_allclose(ds[3]["depth"], written["test"][3]["depth"], atol=1e-6)
 
@@ -230,8 +231,8 @@ def test_data_zip_nested_folder_and_header(data_zip, tmp_path):
 def test_labeled_mat_splits_and_layout(labeled):
     path, written = labeled
     assert detect_depth_format(path) == "nyu_labeled_mat"
-    train = open_depth_dataset(path, split="train")
-    test = open_depth_dataset(path, split="test")
+    train = open_dataset(path, split="train")
+    test = open_dataset(path, split="test")
     assert isinstance(train, NYULabeledMat) and (len(train), len(test)) == (6, 4)
     assert len(NYULabeledMat(path, split="all")) == 10
     assert list(test.indices) == [2, 4, 5, 8]  # 1-based testNdxs [3, 5, 6, 9]
@@ -292,7 +293,7 @@ def test_labeled_mat_errors(tmp_path):
     trunc = d / "trunc.mat"
     trunc.write_bytes(ok.read_bytes()[:1500])  # an interrupted download: signature there, data not
     with pytest.raises(DataFormatError, match=r"trunc\.mat: cannot open as HDF5 / MATLAB v7\.3 \(truncated or corrupt"):
-        open_depth_dataset(trunc, split="all")
+        open_dataset(trunc, split="all")
 
     mm, _ = make_nyu_labeled_mat(d / "mm.mat", n=2, depth_scale=1000.0)
     with pytest.raises(DataFormatError, match=r"mm\.mat 'depths'\[0\]: depth values reach \d+.*looks like millimetres"):
@@ -316,7 +317,7 @@ def test_labeled_mat_nonfinite_depth_masked_and_counted(tmp_path):
 def test_test_zip_values_and_crop(tmp_path, compression):
     path, written = make_nyu_test_zip(tmp_path / "nyu_test.zip", n=4, size=SIZE, compression=compression)
     assert detect_depth_format(path) == "nyu_test_zip"
-    ds = open_depth_dataset(path, split="test")
+    ds = open_dataset(path, split="test")
     assert isinstance(ds, NYUTestZip) and len(ds) == 4
     assert ds.eigen_crop == written["crop"] and ds.eigen_crop != EIGEN_CROP
     for i in range(4):
@@ -348,7 +349,7 @@ def test_test_zip_errors(tmp_path):
     assert len(NYUTestZip(nodepth, load_depth=False)) == 4
     ok, _ = make_nyu_test_zip(tmp_path / "ok.zip")
     with pytest.raises(DataFormatError, match=r"ok\.zip: nyu_test\.zip holds only the 654 Eigen test images"):
-        open_depth_dataset(ok, split="train")
+        open_dataset(ok, split="train")
     badcrop, _ = make_nyu_test_zip(tmp_path / "badcrop.zip", crop=EIGEN_CROP)  # 480x640 crop on 48x64 images
     with pytest.raises(DataFormatError, match=r"badcrop\.zip member 'eigen_test_crop\.npy': crop .* does not fit 48x64"):
         NYUTestZip(badcrop)
@@ -385,20 +386,20 @@ def test_detection_errors_name_file_and_expectation(tmp_path):
     txt = tmp_path / "notes.txt"
     txt.write_text("hello")
     with pytest.raises(DataFormatError, match=r"notes\.txt: unrecognised file.*expected a DenseDepth nyu_data\.zip"):
-        open_depth_dataset(txt)
+        open_dataset(txt)
     other = tmp_path / "other.zip"
     with zipfile.ZipFile(other, "w") as zf:
         zf.writestr("readme.md", "x")
     with pytest.raises(DataFormatError, match=r"other\.zip: zip with an unknown layout.*'readme\.md'.*expected"):
-        open_depth_dataset(other)
+        open_dataset(other)
     with pytest.raises(DataFormatError, match=r"missing\.zip: no such file"):
-        open_depth_dataset(tmp_path / "missing.zip")
+        open_dataset(tmp_path / "missing.zip")
     (tmp_path / "empty_dir").mkdir()
     with pytest.raises(DataFormatError, match=r"empty_dir: directory is not a Make3D folder"):
-        open_depth_dataset(tmp_path / "empty_dir")
+        open_dataset(tmp_path / "empty_dir")
     ok, _ = make_nyu_test_zip(tmp_path / "ok.zip")
     with pytest.raises(DataFormatError, match=r"nyu_test_zip format does not take option\(s\) \['splits'\]"):
-        open_depth_dataset(ok, split="test", splits="x.mat")
+        open_dataset(ok, split="test", splits="x.mat")
 
 
 # ----------------------------------------------------------------------------- transforms

@@ -132,6 +132,7 @@ def ddp_run(module_tmp_path):
     return ranks
 
 
+@pytest.mark.slow
 def test_both_ranks_ran_distributed(ddp_run):
     for r, rec in enumerate(ddp_run):
         assert (rec["rank"], rec["world"], rec["local_rank"], rec["global_step"]) == (r, WORLD, r, STEPS)
@@ -140,6 +141,7 @@ def test_both_ranks_ran_distributed(ddp_run):
     assert not torch.allclose(ddp_run[0]["keys"][0], ddp_run[1]["keys"][0])
 
 
+@pytest.mark.slow
 def test_queue_holds_the_keys_of_both_ranks_in_rank_order(ddp_run):
     expected = F.normalize(
         torch.cat([torch.cat([rec["keys"][t] for rec in ddp_run]) for t in range(STEPS)]), dim=1
@@ -152,6 +154,7 @@ def test_queue_holds_the_keys_of_both_ranks_in_rank_order(ddp_run):
     assert torch.equal(ddp_run[0]["queue"], ddp_run[1]["queue"])  # the untouched tail too
 
 
+@pytest.mark.slow
 def test_shuffle_bn_used_the_distributed_shuffle(ddp_run):
     # lightly's batch_shuffle_distributed ran once per step on every rank
     assert [len(rec["shuffles"]) for rec in ddp_run] == [STEPS] * WORLD
@@ -172,6 +175,7 @@ def test_shuffle_bn_used_the_distributed_shuffle(ddp_run):
     assert crossed > 0  # images really moved between the ranks' BatchNorm batches
 
 
+@pytest.mark.slow
 def test_both_ranks_end_with_identical_encoders(ddp_run):
     r0, r1 = ddp_run
     # the ranks were seeded differently, so they started apart ...
@@ -185,6 +189,7 @@ def test_both_ranks_end_with_identical_encoders(ddp_run):
     assert any(not torch.equal(r0["key"][n], r0["initial"][n]) for n in r0["key"])
 
 
+@pytest.mark.slow
 def test_cli_pretrain_on_two_cpu_processes(tmp_path):
     """``grmc pretrain --devices 2`` through the installed console script (Lightning re-runs it for rank 1)."""
     grmc = Path(sys.executable).with_name("grmc")

@@ -30,10 +30,11 @@ ARCHS = ["densenet161", "resnet50", "convnext_atto", "efficientnet_b0", "mobilen
 @lru_cache(maxsize=None)
 def _encoder(arch):
     torch.manual_seed(0)
-    return build_encoder("random", arch)[0]
+    return build_encoder("random", arch, features_only=True)[0]
 
 
 @pytest.mark.parametrize("arch", ARCHS)
+@pytest.mark.slow
 def test_heads_shape_and_derived_channels(arch):
     enc = _encoder(arch)
     channels = enc.feature_info.channels()
@@ -133,6 +134,7 @@ def _batch(seed=0, n=2, size=64):
 
 
 @pytest.mark.parametrize("head", ["densedepth", "fcrn"])
+@pytest.mark.slow
 def test_both_heads_train(head):
     torch.manual_seed(0)
     model = DepthModel(encoder="random", arch="resnet18", head=head, lr=1e-3)
@@ -159,9 +161,10 @@ def _export(tmp_path, arch="resnet18", name="enc.safetensors"):
 
 
 @pytest.mark.parametrize("layout", ["enc.safetensors", "enc_dir"])
+@pytest.mark.slow
 def test_build_encoder_from_export(tmp_path, layout):
     src, path = _export(tmp_path, name=layout)
-    enc, arch, info = build_encoder(str(path))
+    enc, arch, info = build_encoder(str(path), features_only=True)
     assert arch == "resnet18" and info["init"] == "export" and info["metadata"]["method"] == "grmc"
     ref = src.state_dict()
     got = enc.state_dict()
@@ -174,6 +177,7 @@ def test_build_encoder_from_export(tmp_path, layout):
         build_encoder(str(tmp_path / "missing.safetensors"))
 
 
+@pytest.mark.slow
 def test_build_encoder_imagenet_file(tmp_path):
     from safetensors.torch import save_file
 
@@ -181,7 +185,7 @@ def test_build_encoder_imagenet_file(tmp_path):
     full = timm.create_model("resnet18")  # with its classifier, like timm's own files
     file = tmp_path / "resnet18_in1k.safetensors"
     save_file({k: v.contiguous() for k, v in full.state_dict().items()}, str(file))
-    enc, arch, info = build_encoder(f"imagenet:{file}", "resnet18")
+    enc, arch, info = build_encoder(f"imagenet:{file}", "resnet18", features_only=True)
     assert info["init"] == "imagenet" and arch == "resnet18"
     ref = full.state_dict()
     for k, v in enc.state_dict().items():
@@ -189,7 +193,7 @@ def test_build_encoder_imagenet_file(tmp_path):
     # a .pth state dict goes through torch.load(weights_only=True)
     pth = tmp_path / "resnet18.pth"
     torch.save(full.state_dict(), pth)
-    enc2, _, _ = build_encoder(f"imagenet:{pth}", "resnet18")
+    enc2, _, _ = build_encoder(f"imagenet:{pth}", "resnet18", features_only=True)
     assert torch.equal(enc2.state_dict()["conv1.weight"], ref["conv1.weight"])
     with pytest.raises(EncoderLoadError, match="nowhere.safetensors"):
         build_encoder(f"imagenet:{tmp_path / 'nowhere.safetensors'}", "resnet18")
@@ -201,11 +205,11 @@ def test_build_encoder_imagenet_file(tmp_path):
     part = tmp_path / "part.safetensors"
     save_file({k: v.contiguous() for k, v in full.state_dict().items() if not k.startswith("layer4")}, str(part))
     with pytest.raises(EncoderLoadError, match="layer4"):
-        build_encoder(f"imagenet:{part}", "resnet18")
+        build_encoder(f"imagenet:{part}", "resnet18", features_only=True)
 
 
 def test_random_init_is_he():
-    enc, arch, info = build_encoder("random", "resnet18")
+    enc, arch, info = build_encoder("random", "resnet18", features_only=True)
     w = enc.layer1[0].conv1.weight
     expected = (2.0 / (w.shape[0] * 9)) ** 0.5
     assert info == {"init": "random", "source": None, "arch": "resnet18", "taps": "timm"}
@@ -214,6 +218,7 @@ def test_random_init_is_he():
         build_encoder("random", "not_a_model")
 
 
+@pytest.mark.slow
 def test_checkpoint_round_trip(tmp_path):
     import pytorch_lightning as pl
 
@@ -279,6 +284,7 @@ def test_frozen_encoder_protocol_trains_only_the_head_and_adapts_bn_statistics()
     ("densenet121", {}),
 ])
 @pytest.mark.parametrize("head", ["densedepth", "fcrn"])
+@pytest.mark.slow
 def test_heads_on_every_encoder_family(arch, kwargs, head):
     import timm
 
@@ -293,6 +299,7 @@ def test_heads_on_every_encoder_family(arch, kwargs, head):
     assert all(p.grad is not None for p in net.head.parameters())
 
 
+@pytest.mark.slow
 def test_validation_batches_without_ground_truth_are_counted_and_reported_once():
     import pytorch_lightning as pl
 
@@ -309,6 +316,7 @@ def test_validation_batches_without_ground_truth_are_counted_and_reported_once()
     assert 0.0 <= float(trainer.callback_metrics["val/d1"]) <= 1.0  # the scorable batch is still scored
 
 
+@pytest.mark.slow
 def test_densenets_get_densedepths_taps_by_default(tmp_path):
     # The paper's network: DenseDepth's relu0 / pool0 / transition1 / transition2 skips and norm5,
     # about 15.9 M decoder parameters on densenet161; every other encoder keeps timm's feature_info.
@@ -330,7 +338,7 @@ def test_densenets_get_densedepths_taps_by_default(tmp_path):
     src = timm.create_model("densenet121", num_classes=0)
     file = tmp_path / "densenet121.safetensors"
     save_file({k: v.contiguous() for k, v in src.state_dict().items()}, str(file))
-    enc, _, _ = build_encoder(f"imagenet:{file}", "densenet121")
+    enc, _, _ = build_encoder(f"imagenet:{file}", "densenet121", features_only=True)
     assert enc.feature_info.channels() == [64, 64, 128, 256, 1024]
     own = src.state_dict()
     assert all(torch.equal(v, own[k.replace("features_", "features.", 1)]) for k, v in enc.state_dict().items())
@@ -339,6 +347,7 @@ def test_densenets_get_densedepths_taps_by_default(tmp_path):
     assert torch.allclose(enc(x)[-1], src.forward_features(x), atol=1e-5)  # norm5 is the same map
 
 
+@pytest.mark.slow
 def test_fused_adam_is_the_same_update_in_one_kernel():
     torch.manual_seed(0)
     fused = DepthModel(encoder="random", arch="resnet18", head="fcrn", fused_adam=True)
@@ -394,6 +403,7 @@ def test_encoder_lr_scale_gives_the_encoder_its_share_of_the_lr():
         DepthModel(encoder="random", arch="resnet18", head="fcrn", encoder_lr_scale=0.5, freeze_encoder=True)
 
 
+@pytest.mark.slow
 def test_cosine_lr_schedule_decays_to_near_zero_at_the_last_step():
     import pytorch_lightning as pl
 

@@ -141,6 +141,7 @@ PLUGIN = '''
 '''
 
 
+@pytest.mark.slow
 def test_third_party_head_from_the_cli(tmp_path, capsys, monkeypatch):
     (tmp_path / "grmc_cli_plugin_head.py").write_text(textwrap.dedent(PLUGIN))
     monkeypatch.syspath_prepend(str(tmp_path))
@@ -161,16 +162,6 @@ def test_third_party_head_from_the_cli(tmp_path, capsys, monkeypatch):
 
 
 # ------------------------------------------------------------------------------ load_timm_weights
-@pytest.fixture(scope="module")
-def resnet18_file(tmp_path_factory):
-    """A timm resnet18 state dict with its 1000-way classifier, as timm's own files are."""
-    torch.manual_seed(3)
-    full = timm.create_model("resnet18")
-    path = tmp_path_factory.mktemp("weights") / "resnet18.safetensors"
-    save_file({k: v.contiguous() for k, v in full.state_dict().items()}, str(path))
-    return path, full.state_dict()
-
-
 def test_load_timm_weights_by_name_and_into_a_model(resnet18_file):
     path, ref = resnet18_file
     backbone = load_timm_weights("resnet18", path, num_classes=0)  # classifier in the file, none in the model
@@ -185,6 +176,7 @@ def test_load_timm_weights_by_name_and_into_a_model(resnet18_file):
         load_timm_weights(features, path)
 
 
+@pytest.mark.slow
 def test_load_timm_weights_errors_name_file_arch_and_keys(resnet18_file, tmp_path):
     path, ref = resnet18_file
     with pytest.raises(EncoderLoadError, match="nowhere.safetensors.*'resnet18'.*not found"):
@@ -201,7 +193,7 @@ def test_load_timm_weights_errors_name_file_arch_and_keys(resnet18_file, tmp_pat
     with pytest.raises(EncoderLoadError, match="not a timm 'resnet18' state dict: .* unexpected tensors"):
         load_timm_weights("resnet18", deeper, num_classes=0)
     with pytest.raises(EncoderLoadError, match="unexpected tensors"):
-        build_encoder(f"imagenet:{deeper}", "resnet18")
+        build_encoder(f"imagenet:{deeper}", "resnet18", features_only=True)
     garbage = tmp_path / "garbage.safetensors"
     garbage.write_bytes(b"not weights")
     with pytest.raises(EncoderLoadError, match="garbage.safetensors: cannot load 'resnet18' weights"):

@@ -5,6 +5,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 import timm
 import torch
 from PIL import Image
@@ -20,6 +21,7 @@ def _load(name: str):
     return module
 
 
+@pytest.mark.slow
 def test_lightning_example_fits_gradmoco_on_a_lightly_dataset(tmp_path):
     rng = np.random.default_rng(1)
     for i in range(8):
@@ -38,6 +40,7 @@ def test_lightning_example_fits_gradmoco_on_a_lightly_dataset(tmp_path):
     assert meta["method"] == "grmc" and meta["architecture"] == "resnet18" and meta["global_step"] == 2
 
 
+@pytest.mark.slow
 def test_lightly_style_example_trains_and_saves_a_timm_loadable_encoder(tmp_path, capsys):
     rng = np.random.default_rng(0)
     for i in range(8):  # a folder, read through lightly's own LightlyDataset

@@ -127,6 +127,7 @@ def quick_run(module_tmp_path, imagenet_weights):
     return out, settings, run_benchmark(settings)
 
 
+@pytest.mark.slow
 def test_quick_benchmark_fills_every_cell_of_all_three_tables(quick_run):
     out, _, result = quick_run
     rows = result["rows"]
@@ -165,6 +166,7 @@ def test_quick_benchmark_fills_every_cell_of_all_three_tables(quick_run):
         assert one["run_dir"] == three["run_dir"] and one["rel"] != three["rel"]
 
 
+@pytest.mark.slow
 def test_quick_benchmark_writes_results_md_and_csv(quick_run):
     out, _, result = quick_run
     md = (out / "results.md").read_text()
@@ -214,7 +216,7 @@ def test_cpu_profile_plans_table2_with_five_seeds_on_two_pretraining_seeds():
     assert cfg["model"]["proj_batch_norm"] is True
     assert cfg["probe"]["data"] == "synthetic"
     # on NYU the probe reads the training file's train split, never the test file the tables score
-    nyu = dataclasses.replace(s, nyu="nyu_data.zip", nyu_test="nyu_test.zip")
+    nyu = dataclasses.replace(s, profile=None, nyu="nyu_data.zip", nyu_test="nyu_test.zip")
     assert benchmark_pretrain_config(nyu, "grmc", "resnet18", 0, Path("r"), "data", 2400)["probe"] == {
         "data": "nyu_data.zip", "split": "train", "every_n_steps": s.probe_every}
     from grmc_plugin.experiments.grid import benchmark_finetune_config
@@ -248,6 +250,7 @@ def test_cpu_profile_plans_table2_with_five_seeds_on_two_pretraining_seeds():
         BenchmarkSettings(profile="cpu", quick=True).resolved()
 
 
+@pytest.mark.slow
 def test_table2_markdown_gives_paired_intervals_and_the_factor_only_for_a_significant_win():
     from grmc_plugin.experiments.tables import benchmark_markdown
 
@@ -297,6 +300,7 @@ def test_table2_markdown_gives_paired_intervals_and_the_factor_only_for_a_signif
     assert "The paper's claim cannot be decided at 1 % of the labels" in md and "is reproduced" not in md
 
 
+@pytest.mark.slow
 def test_rerun_skips_finished_cells_and_redoes_only_unfinished_ones(quick_run, monkeypatch):
     out, settings, first = quick_run
     import grmc_plugin.finetuning
@@ -337,6 +341,7 @@ class FailingPretext(RotNet):
 """
 
 
+@pytest.mark.slow
 def test_jobs_run_cells_in_one_thread_workers_with_the_same_numbers(quick_run, tmp_path, monkeypatch):
     import grmc_plugin.registry as registry
 
@@ -422,6 +427,7 @@ def test_benchmark_markdown_shows_the_paper_only_on_nyu():
 # --------------------------------------------------------------------------------------
 # the demo
 # --------------------------------------------------------------------------------------
+@pytest.mark.slow
 def test_demo_runs_end_to_end_and_writes_every_figure(tmp_path, monkeypatch):
     import grmc_plugin.registry as registry
 
@@ -716,6 +722,7 @@ def test_every_pretraining_method_gets_the_same_step_budget(tmp_path):
     assert configs["exemplar"]["model"]["num_exemplars"] == 8000
 
 
+@pytest.mark.slow
 def test_benchmark_draws_table2_and_the_pretraining_curves(tmp_path):
     pytest.importorskip("matplotlib")
     from grmc_plugin.experiments.benchmark import write_benchmark_figures

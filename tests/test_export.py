@@ -4,7 +4,7 @@ import pytest
 import timm
 import torch
 
-from grmc_plugin import GradMoCo, create_encoder, load_encoder_into, register_grmc_models, timm_overlay
+from grmc_plugin import GradMoCo, build_encoder, load_encoder_into, register_grmc_models, timm_overlay
 from grmc_plugin.errors import EncoderLoadError
 from grmc_plugin.export import export_encoder, load_encoder_state_dict, read_export_metadata
 
@@ -37,6 +37,7 @@ def exported(request, tmp_path_factory):
     return arch, method.backbone.state_dict(), file, directory
 
 
+@pytest.mark.slow
 def test_timm_loads_the_file_with_every_documented_call(exported):
     arch, sd, file, _ = exported
     for kwargs in ({}, {"num_classes": 7}, {"num_classes": 0}):
@@ -52,6 +53,7 @@ def test_timm_loads_the_file_with_every_documented_call(exported):
     assert torch.equal(next(iter(model.state_dict().values())), next(iter(sd.values())))
 
 
+@pytest.mark.slow
 def test_timm_loads_the_local_dir(exported):
     arch, sd, _, directory = exported
     for kwargs in ({}, {"num_classes": 5}):
@@ -65,12 +67,14 @@ def test_timm_loads_the_local_dir(exported):
     assert config["grmc"]["method"] == "grmc" and config["grmc"]["architecture"] == arch
 
 
+@pytest.mark.slow
 def test_checkpoint_path_works_headless(exported):
     arch, sd, file, _ = exported
     model = timm.create_model(arch, num_classes=0, checkpoint_path=str(file))
     assert all(torch.equal(model.state_dict()[k], v) for k, v in sd.items())
 
 
+@pytest.mark.slow
 def test_metadata_and_our_loaders(exported):
     arch, sd, file, directory = exported
     meta = read_export_metadata(file)
@@ -80,7 +84,7 @@ def test_metadata_and_our_loaders(exported):
     assert read_export_metadata(directory)["architecture"] == arch
     state, _ = load_encoder_state_dict(file)
     assert state.keys() == sd.keys()
-    enc = create_encoder(directory)
+    enc = build_encoder(directory).encoder
     assert all(torch.equal(enc.state_dict()[k], v) for k, v in sd.items())
     model = load_encoder_into(timm.create_model(arch, num_classes=3), file)
     assert all(torch.equal(model.state_dict()[k], v) for k, v in sd.items())
@@ -92,9 +96,10 @@ def test_other_architecture_gets_a_clear_error(exported):
     with pytest.raises(EncoderLoadError, match=f"exported for architecture '{arch}'.*'{other}'"):
         load_encoder_into(timm.create_model(other, num_classes=0), file)
     with pytest.raises(EncoderLoadError, match=f"'{arch}', not '{other}'"):
-        create_encoder(directory, arch=other)
+        build_encoder(directory, arch=other)
 
 
+@pytest.mark.slow
 def test_registered_timm_names(exported):
     arch, sd, file, _ = exported
     names = register_grmc_models()
@@ -137,7 +142,7 @@ def test_features_encoder_from_an_export_loads_quietly_and_exactly(arch, tmp_pat
     torch.nn.init.normal_(next(iter(src.parameters())))  # not timm's default init: the copy must be real
     export_encoder(src, tmp_path / "enc.safetensors", arch=arch)
     with caplog.at_level(logging.INFO, logger="timm"):
-        encoder, resolved, info = build_encoder(str(tmp_path / "enc.safetensors"))
+        encoder, resolved, info = build_encoder(str(tmp_path / "enc.safetensors"), features_only=True)
     assert resolved == arch and not [r for r in caplog.records if "Unexpected" in r.getMessage()]
     own = src.state_dict()
     feats = encoder.state_dict()

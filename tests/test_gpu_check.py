@@ -54,6 +54,7 @@ def tiny_report(tmp_path_factory) -> tuple[str, str]:
     return proc.stdout, out.read_text()
 
 
+@pytest.mark.slow
 def test_tiny_run_has_every_section(tiny_report):
     stdout, written = tiny_report
     assert written == stdout  # --out holds exactly the printed report
@@ -63,6 +64,7 @@ def test_tiny_run_has_every_section(tiny_report):
     assert "| n/a |" in written  # no GPU memory on the CPU
 
 
+@pytest.mark.slow
 def test_tiny_run_has_finite_gpu_hours(tiny_report):
     hours = [float(h) for h in re.findall(r"= \*\*([0-9.eE+-]+) GPU-hours\*\*", tiny_report[1])]
     assert len(hours) == 2  # one per encoder
@@ -75,6 +77,7 @@ def test_gpu_hours_arithmetic(gpu_check):
     assert steps == 200 * math.ceil(50_688 / 48)
 
 
+@pytest.mark.slow
 def test_fit_batch_halves_on_out_of_memory(gpu_check):
     tried = []
 

@@ -78,6 +78,7 @@ def test_queue_fills_with_real_keys_after_k_over_batch_steps(photos):
     assert float(dist_to_init.min()) > 1e-3
 
 
+@pytest.mark.slow
 def test_checkpoint_restores_queue_optimizer_and_step(photos, tmp_path):
     pl.seed_everything(0)
     model = tiny_model()
@@ -124,6 +125,7 @@ def test_loading_a_checkpoint_with_another_queue_size_is_clear(photos, tmp_path)
         other.on_load_checkpoint(ckpt)
 
 
+@pytest.mark.slow
 def test_cosine_momentum_schedule_rises_from_key_momentum_to_one_over_the_run(photos):
     # the momentum each step *used* (training_step logs the m it passes to update_momentum), not the
     # schedule's value after the run, which is 1 whatever the steps did
@@ -196,6 +198,7 @@ def test_bn_splits_must_divide_the_batch():
         tiny_model(bn_splits=0)
 
 
+@pytest.mark.slow
 def test_projection_head_batch_norm_centres_the_batch_of_query_embeddings(photos):
     pl.seed_everything(0)
     plain, with_bn = tiny_model(batch_size=8, proj_batch_norm=False), tiny_model(batch_size=8, bn_splits=2)
@@ -234,6 +237,7 @@ def test_forward_is_the_query_embedding():
 
 
 @pytest.mark.parametrize("views", [tuple, list])
+@pytest.mark.slow
 def test_lightly_batch_layout_gives_the_native_loss(views):
     # lightly's LightlyDataset + two-view transform yield ((query, key), targets, filenames)
     torch.manual_seed(3)

@@ -219,7 +219,7 @@ def test_evaluate_flip_tta_with_real_net():
     from grmc_plugin.depth import DepthNet, build_encoder
 
     torch.manual_seed(0)
-    net = DepthNet(build_encoder("random", "resnet18")[0], head="fcrn").eval()
+    net = DepthNet(build_encoder("random", "resnet18", features_only=True)[0], head="fcrn").eval()
     rng = np.random.default_rng(2)
     rgb = rng.integers(0, 255, size=(32, 48, 3), dtype=np.uint8)
     depth = rng.uniform(0.5, 9.0, size=(32, 48)).astype(np.float32)

@@ -126,6 +126,7 @@ def two_node_run(module_tmp_path):
     return tmp, run, procs, [torch.load(tmp / f"rank{r}.pt", weights_only=True) for r in (0, 1)]
 
 
+@pytest.mark.slow
 def test_two_nodes_train_one_model_with_one_queue(two_node_run):
     _, run, procs, (r0, r1) = two_node_run
     assert [(r["rank"], r["node_rank"], r["world"], r["num_nodes"], r["global_step"]) for r in (r0, r1)] == \
@@ -147,6 +148,7 @@ def test_two_nodes_train_one_model_with_one_queue(two_node_run):
     assert saved["callbacks"]["RunStateCallback"]["world_size"] == 2 and saved["global_step"] == 2
 
 
+@pytest.mark.slow
 def test_resume_on_the_same_two_nodes_continues_the_run(two_node_run):
     tmp, run, _, (r0, _) = two_node_run
     grmc = Path(sys.executable).with_name("grmc")
@@ -164,6 +166,7 @@ def test_resume_on_the_same_two_nodes_continues_the_run(two_node_run):
     assert (run / "config.resume-1.yaml").is_file()
 
 
+@pytest.mark.slow
 def test_resume_with_another_world_size_is_refused_in_one_line(two_node_run):
     tmp, run, _, _ = two_node_run
     records = {p.name: p.read_bytes() for p in run.glob("config*.yaml")}
@@ -179,6 +182,7 @@ def test_resume_with_another_world_size_is_refused_in_one_line(two_node_run):
     assert {p.name: p.read_bytes() for p in run.glob("config*.yaml")} == records
 
 
+@pytest.mark.slow
 def test_slurm_launch_two_nodes(tmp_path):
     """What ``srun --nodes 2 --ntasks-per-node 1 grmc pretrain --num-nodes 2 ...`` sets up, without srun itself.
 

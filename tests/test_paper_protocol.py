@@ -20,6 +20,7 @@ def test_densedepth_loss_without_the_gradient_term():
     assert fn(pred, depth, mask) < densedepth_loss(pred, depth, mask)  # the gradient term is > 0 here
 
 
+@pytest.mark.slow
 def test_query_in_0_1_from_pretraining_to_fine_tuning(tmp_path):
     import numpy as np
 

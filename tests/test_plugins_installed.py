@@ -15,6 +15,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+import pytest
 import yaml
 
 from depth_fixtures import make_nyu_data_zip
@@ -104,6 +105,7 @@ sys.exit(main(pretrain) or main(finetune))
 """
 
 
+@pytest.mark.slow
 def test_an_installed_package_registers_a_method_a_head_and_a_loss_through_entry_points(tmp_path):
     site = tmp_path / "site"
     _install(site)

@@ -61,6 +61,7 @@ def test_probe_leaves_the_encoder_as_it_found_it():
     assert all(torch.equal(before[k], after[k]) for k in before)  # BN running stats included
 
 
+@pytest.mark.slow
 def test_probe_runs_as_a_callback_and_logs_at_step_0_every_n_and_the_end(tmp_path, photos):
     from pytorch_lightning.loggers import CSVLogger
 

@@ -17,6 +17,7 @@ def test_unknown_method_lists_the_known_ones():
         get_method("nope")
 
 
+@pytest.mark.slow
 def test_third_party_method_plugs_into_config_and_base():
     @register_method("test_linear_probe")
     class TinyMethod(PretrainMethod):

@@ -170,6 +170,7 @@ def _predictions(scenes, rng):
     }
 
 
+@pytest.mark.slow
 def test_predictions_figure_handles_resolutions_and_invalid_pixels(tmp_path, scenes):
     rng = np.random.default_rng(0)
     rgbs = [np.kron(scenes[0]["rgb"], np.ones((2, 2, 1), np.uint8)), scenes[1]["rgb"]]  # 96x128 and 48x64

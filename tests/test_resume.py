@@ -35,6 +35,7 @@ def _assert_identical(a, b):
     assert not different, f"{len(different)} tensors differ, e.g. {different[:3]}"
 
 
+@pytest.mark.slow
 def test_same_seed_gives_bit_identical_weights_with_any_worker_count(image_folder, tmp_path):
     # bn_splits 2 and the head's BatchNorm: the key shuffle decides which images share BatchNorm
     # statistics, so it must not depend on the global generator that the augmentations advance
@@ -49,6 +50,7 @@ def test_same_seed_gives_bit_identical_weights_with_any_worker_count(image_folde
     assert not torch.equal(_weights(tmp_path / "a")["conv1.weight"], _weights(tmp_path / "d")["conv1.weight"])
 
 
+@pytest.mark.slow
 def test_resume_mid_epoch_matches_uninterrupted_run(image_folder, tmp_path):
     # 16 images / batch 4 = 4 steps per epoch: stopping at step 6 is mid-epoch. A constant
     # schedule, because a cosine schedule over 6 steps is not the first 6 steps of one over 10.
@@ -69,6 +71,7 @@ def _global_step(path):
 
 
 @pytest.mark.timeout(300)
+@pytest.mark.slow
 def test_sigkill_then_resume_equals_uninterrupted(image_folder, tmp_path):
     steps = 20
     args = ["--data", str(image_folder), "--arch", "resnet18", "--input-size", "48", "48", "--batch-size", "4",
@@ -113,6 +116,7 @@ def _ft_cfg(run_dir, steps, **model):
     })
 
 
+@pytest.mark.slow
 def test_finetune_resume_mid_epoch_matches_uninterrupted_run(tmp_path):
     from grmc_plugin.finetuning import finetune
 
@@ -126,6 +130,7 @@ def test_finetune_resume_mid_epoch_matches_uninterrupted_run(tmp_path):
     assert (tmp_path / "full" / "labeled_subset.txt").read_text() == (tmp_path / "split" / "labeled_subset.txt").read_text()
 
 
+@pytest.mark.slow
 def test_finetune_resume_keeps_the_encoder_lr_scale_and_refuses_another(tmp_path):
     from grmc_plugin.errors import CheckpointError
     from grmc_plugin.finetuning import finetune
@@ -160,6 +165,7 @@ def test_finetune_resume_keeps_the_encoder_lr_scale_and_refuses_another(tmp_path
     _assert_identical(full["state_dict"], split["state_dict"])
 
 
+@pytest.mark.slow
 def test_last_checkpoint_is_the_final_step_even_off_the_save_interval(image_folder, tmp_path):
     pretrain(_cfg(image_folder, tmp_path / "r", steps=5, every=2))
     assert torch.load(tmp_path / "r" / "checkpoints" / "last.ckpt", weights_only=True)["global_step"] == 5

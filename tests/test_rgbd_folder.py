@@ -192,6 +192,7 @@ def test_detected_through_open_dataset(tmp_path):
     assert isinstance(rgb_only, RGBDFolder) and len(rgb_only) == 4 and sorted(rgb_only[0]) == ["name", "rgb"]
 
 
+@pytest.mark.slow
 def test_finetune_evaluate_predict_round_trip(tmp_path, capsys):
     root, _ = make_folder(tmp_path / "cam", n=4, scale=256.0)
     (root / "test.txt").write_text("0003\n")

@@ -238,6 +238,7 @@ def test_camera_outside_room_is_rejected():
         render(Scene(room=Room(3.0, 3.0, 2.5), camera=Camera((4.0, 1.0, 1.0))), (24, 32))
 
 
+@pytest.mark.slow
 def test_throughput_is_reasonable():
     # Lenient on purpose (about 10x slack on a quiet 2-core machine) so a loaded CI box does not flake.
     ds = SyntheticRGBD(num_images=200, size=(96, 128), split="unlabeled", seed=123)

@@ -136,6 +136,7 @@ _NO_JITTER = {
 
 @pytest.mark.parametrize("method", sorted(_NO_JITTER))
 @pytest.mark.parametrize("arch", ["vit_tiny_patch16_224", "inception_v3", "resnet18"])
+@pytest.mark.slow
 def test_pretraining_normalizes_with_the_backbone_statistics(method, arch):
     # Fine-tuning normalizes with the encoder's timm pretrained_cfg; pretraining must too,
     # or a ViT / Inception encoder (mean = std = 0.5) sees differently scaled inputs.

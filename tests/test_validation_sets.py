@@ -9,7 +9,8 @@ import pytest
 
 from depth_fixtures import make_nyu_data_zip, make_nyu_test_zip
 from grmc_plugin.config import FinetuneConfig, ProbeConfig
-from grmc_plugin.data.depth_datasets import open_depth_dataset, open_validation_set
+from grmc_plugin.data import open_dataset
+from grmc_plugin.data.depth_datasets import open_validation_set
 from grmc_plugin.errors import ConfigError, DataFormatError
 
 
@@ -25,7 +26,7 @@ def _names(dataset):
 
 def test_samples_are_spread_over_the_file_and_skip_the_excluded_ones(nyu_zip):
     path, members = nyu_zip
-    names = _names(open_depth_dataset(path, split="train"))
+    names = _names(open_dataset(path, split="train"))
     assert _names(open_validation_set(str(path), num_images=4)) == [names[i] for i in (0, 2, 4, 6)]
     # 6 left after excluding 0 and 2: picks 0, 1, 3, 4 of them
     assert _names(open_validation_set(str(path), num_images=4, exclude={0, 2})) == [names[i] for i in (1, 3, 5, 6)]
@@ -55,7 +56,7 @@ def test_validation_on_the_training_file_leaves_out_the_labeled_subset(nyu_zip):
     path, _ = nyu_zip
     cfg = FinetuneConfig.from_dict({"data": {"path": str(path), "val_data": str(path), "val_images": 8,
                                              "num_workers": 0}, "trainer": {"val_every_n_steps": 1}})
-    base = open_depth_dataset(path, split="train")
+    base = open_dataset(path, split="train")
     labeled = labeled_subset(base, num_labels=3, seed=0)
     val = _validation_loader(cfg, None, labeled).dataset.dataset
     assert len(val) == 5 and not set(_names(val)) & set(labeled.names)

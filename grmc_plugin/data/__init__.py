@@ -10,6 +10,6 @@ detection), :mod:`~grmc_plugin.data.nyu` and :mod:`~grmc_plugin.data.make3d`
 a sample to tensors).
 """
 
-from grmc_plugin.data.sources import open_dataset
+from grmc_plugin.data.sources import SYNTHETIC, open_dataset
 
-__all__ = ["open_dataset"]
+__all__ = ["open_dataset", "SYNTHETIC"]

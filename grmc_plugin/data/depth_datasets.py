@@ -13,8 +13,8 @@ for a labeled path it comes here.
 
 Example::
 
-    >>> from grmc_plugin.data.depth_datasets import open_depth_dataset
-    >>> ds = open_depth_dataset("nyu_data.zip", split="train", load_depth=False)  # doctest: +SKIP
+    >>> from grmc_plugin.data import open_dataset
+    >>> ds = open_dataset("nyu_data.zip", split="train", labeled=False)  # doctest: +SKIP
     >>> ds.describe()                                                             # doctest: +SKIP
     'nyu_data_zip nyu_data.zip [train]: 50,688 samples'
 """
@@ -32,10 +32,11 @@ from torch.utils.data import Dataset
 from grmc_plugin.data.make3d import Make3DDataset, is_make3d_root
 from grmc_plugin.data.nyu import NYUDataZip, NYULabeledMat, NYUTestZip
 from grmc_plugin.data.rgbd_folder import RGBDFolder, is_rgbd_folder
+from grmc_plugin.data.sources import SYNTHETIC, open_dataset
 from grmc_plugin.errors import DataFormatError
 from grmc_plugin.registry import Registry, UnknownNameError
 
-__all__ = ["DEPTH_FORMATS", "list_depth_formats", "register_depth_format", "detect_depth_format", "open_format", "open_depth_dataset", "open_validation_set",
+__all__ = ["DEPTH_FORMATS", "list_depth_formats", "register_depth_format", "detect_depth_format", "open_format", "open_validation_set",
            "SYNTHETIC_VALIDATION_SEED"]
 
 #: format name -> dataset class; each class takes ``(path, split=..., load_depth=..., **kwargs)``.
@@ -145,29 +146,6 @@ def open_format(path: str | os.PathLike, split: str, load_depth: bool, *, format
     return cls(path, split=split, load_depth=load_depth, **kwargs)
 
 
-def open_depth_dataset(
-    path: str | os.PathLike,
-    split: str = "train",
-    load_depth: bool = True,
-    *,
-    format: str | None = None,  # noqa: A002 - mirrors the CLI flag
-    **kwargs: Any,
-) -> Dataset:
-    """Open ``path`` as a depth dataset of sample dicts (see ``sample.md``); :func:`grmc_plugin.data.open_dataset` with ``labeled=True``.
-
-    Args:
-        path: an NYU file or a Make3D folder (see the module table).
-        split: ``"train"`` or ``"test"`` (``"all"`` too for the labeled .mat).
-            ``nyu_test.zip`` only has ``"test"``.
-        load_depth: ``False`` returns RGB-only samples for pretraining.
-        format: skip detection and use this registered format.
-        **kwargs: passed to the dataset class (e.g. ``splits=`` for the
-            labeled .mat, ``max_depth=``).
-    """
-    # open_dataset's labeled-file step itself (a path is required: None means the synthetic scenes there)
-    return open_format(os.fspath(path), split, load_depth, format=format, **kwargs)
-
-
 #: Base seed of the synthetic *validation* scenes: the training distribution
 #: (``split="train"``), disjoint from the demo's and benchmark's training
 #: scenes (base seed 0) and from the test split. Settings are chosen on these.
@@ -191,15 +169,13 @@ def open_validation_set(data: str, *, split: str = "train", num_images: int | No
     is an ``rgb/`` + ``depth/`` folder, the one format that stores depth at a
     scale; other formats know their own units.
     """
-    if data == "synthetic":
+    if data == SYNTHETIC:
         if num_images is None:
             raise DataFormatError("the synthetic validation scenes need a number of images")
-        from grmc_plugin.data.synthetic import SyntheticRGBD
-
-        return SyntheticRGBD(split="train", num_images=num_images, size=tuple(size), seed=SYNTHETIC_VALIDATION_SEED,
-                             cache=True)
+        return open_dataset(SYNTHETIC, "train", num_images=num_images, size=size, seed=SYNTHETIC_VALIDATION_SEED,
+                            cache=True)
     options = dict(depth_options or {}) if is_rgbd_folder(Path(data)) else {}
-    dataset = open_depth_dataset(data, split=split, **options)
+    dataset = open_dataset(data, split=split, **options)
     skip = set(exclude)
     if not skip and (num_images is None or num_images >= len(dataset)):
         return dataset

@@ -8,22 +8,30 @@ their data here, so a path means the same dataset everywhere:
   :data:`~grmc_plugin.data.depth_datasets.DEPTH_FORMATS`;
 * ``labeled=False`` (pretraining): an image folder, or any of those depth
   formats read RGB only (depth is never decoded);
-* ``path=None``: the embedded synthetic scenes
+* ``"synthetic"`` (or ``None``): the embedded synthetic scenes
   (:class:`~grmc_plugin.data.synthetic.SyntheticRGBD`), labeled or the
   ``unlabeled`` pretraining split.
+
+:func:`~grmc_plugin.data.depth_datasets.open_validation_set` builds on it to
+pick a held-out validation subset.
 
 Example::
 
     >>> from grmc_plugin.data import open_dataset
-    >>> ds = open_dataset(None, "test", num_images=2, size=(24, 32))
+    >>> ds = open_dataset("synthetic", "test", num_images=2, size=(24, 32))
     >>> len(ds), sorted(ds[0])
     (2, ['depth', 'mask', 'name', 'rgb'])
-    >>> sorted(open_dataset(None, labeled=False, num_images=2, size=(24, 32))[0])
+    >>> sorted(open_dataset("synthetic", labeled=False, num_images=2, size=(24, 32))[0])
     ['name', 'rgb']
+    >>> open_dataset("synthetic", "test", depth_scale=256)
+    Traceback (most recent call last):
+    ...
+    grmc_plugin.errors.ConfigError: option(s) ['depth_scale'] need a data path; the synthetic scenes are in metres
 """
 
 from __future__ import annotations
 
+import inspect
 import os
 import warnings
 from pathlib import Path
@@ -31,9 +39,12 @@ from typing import Any
 
 from torch.utils.data import Dataset
 
-from grmc_plugin.errors import DataFormatError
+from grmc_plugin.errors import ConfigError, DataFormatError
 
-__all__ = ["open_dataset", "FOLDER_OPTIONS"]
+__all__ = ["open_dataset", "FOLDER_OPTIONS", "SYNTHETIC"]
+
+#: The name of the embedded synthetic scenes wherever a data path is asked for.
+SYNTHETIC = "synthetic"
 
 #: Options only an image folder takes (:class:`~grmc_plugin.data.folder.ImageFolder`);
 #: an unlabeled depth file ignores them (its images are checked when it is opened).
@@ -41,7 +52,7 @@ FOLDER_OPTIONS = ("on_bad_image", "bad_file_log")
 
 
 def open_dataset(
-    path: str | os.PathLike | None,
+    source: str | os.PathLike | None,
     split: str = "train",
     labeled: bool = True,
     *,
@@ -51,10 +62,10 @@ def open_dataset(
     """Open ``path`` as a dataset of sample dicts (``rgb`` uint8 HxWx3, ``name``; labeled: ``depth``, ``mask``).
 
     Args:
-        path: a depth file or folder (NYU ``nyu_data.zip`` / ``nyu_test.zip`` /
+        source: a depth file or folder (NYU ``nyu_data.zip`` / ``nyu_test.zip`` /
             labeled ``.mat``, a Make3D folder, an ``rgb/`` + ``depth/`` folder,
-            a registered format), an image
-            folder (``labeled=False`` only), or ``None`` for the synthetic scenes.
+            a registered format), an image folder (``labeled=False`` only), or
+            ``"synthetic"`` / ``None`` for the embedded synthetic scenes.
         split: ``"train"`` / ``"test"`` (``"all"`` for the labeled .mat). For
             ``labeled=False``, ``nyu_test.zip`` is read as ``"test"`` (with a
             warning: those are the evaluation images) and the synthetic scenes'
@@ -65,20 +76,28 @@ def open_dataset(
         **kwargs: passed on: to the depth format's class (``splits=``,
             ``max_depth=``, ``load_depth=``), to ``ImageFolder``
             (``on_bad_image=``, ``bad_file_log=``) or to ``SyntheticRGBD``
-            (``num_images=``, ``size=``, ``seed=``, ``cache=``, ...).
+            (``num_images=``, ``size=``, ``seed=``, ``cache=``, ...). The synthetic
+            scenes ignore the image-folder options and refuse depth-encoding
+            ones (``depth_scale=``).
     """
-    if path is None:
+    if source is None or (isinstance(source, str) and source == SYNTHETIC):
         return _synthetic(split, labeled, kwargs)
     from grmc_plugin.data.depth_datasets import open_format
 
     if labeled:
-        return open_format(path, split, kwargs.pop("load_depth", True), format=format, **kwargs)
-    return _unlabeled(Path(path), split, format, kwargs)
+        return open_format(source, split, kwargs.pop("load_depth", True), format=format, **kwargs)
+    return _unlabeled(Path(source), split, format, kwargs)
 
 
 def _synthetic(split: str, labeled: bool, kwargs: dict[str, Any]) -> Dataset:
     from grmc_plugin.data.synthetic import SyntheticRGBD
 
+    kwargs = {k: v for k, v in kwargs.items() if k not in FOLDER_OPTIONS}
+    unknown = sorted(set(kwargs) - set(inspect.signature(SyntheticRGBD).parameters))
+    if unknown:
+        raise ConfigError(f"option(s) {unknown} need a data path; the synthetic scenes are in metres")
+    if "size" in kwargs:
+        kwargs["size"] = tuple(kwargs["size"])
     if not labeled:
         split = "unlabeled" if split == "train" else split
         kwargs.setdefault("load_depth", False)

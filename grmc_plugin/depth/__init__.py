@@ -13,7 +13,9 @@ Where things live:
 * :mod:`grmc_plugin.depth.heads` -- the head registry, ``DepthHead`` and the
   defaults a head declares (``output_kind``, ``default_loss``, ``default_arch``);
   ``heads.densedepth`` / ``heads.fcrn`` -- the two built-in heads;
-* :mod:`grmc_plugin.depth.encoders` -- ``build_encoder``, ``he_init_`` and
+* :mod:`grmc_plugin.depth.encoders` -- the encoder's input ``normalization``; it
+  re-exports :func:`grmc_plugin.encoders.build_encoder` (the one encoder factory:
+  ``features_only=True`` gives the depth network's encoder), ``he_init_`` and
   ``load_timm_weights`` (checked local timm weights);
 * :mod:`grmc_plugin.depth.model` -- ``DepthNet``, the ``DepthModel`` Lightning
   module, ``predict_depth``.
@@ -29,7 +31,7 @@ Example::
 
 from __future__ import annotations
 
-from grmc_plugin.depth.encoders import IMAGENET_PREFIX, build_encoder, he_init_, load_timm_weights
+from grmc_plugin.depth.encoders import IMAGENET_PREFIX, BuiltEncoder, build_encoder, he_init_, load_timm_weights
 from grmc_plugin.depth.heads import (
     DEFAULT_ARCH,
     DEFAULT_LOSS,
@@ -61,6 +63,7 @@ __all__ = [
     "FCRNHead",
     "he_init_",
     "build_encoder",
+    "BuiltEncoder",
     "load_timm_weights",
     "DepthNet",
     "DepthModel",

@@ -6,7 +6,7 @@ that into metres. ``DepthModel`` is the Lightning module used for fine-tuning;
 
     >>> import torch
     >>> from grmc_plugin.depth import DepthNet, build_encoder
-    >>> encoder, arch, info = build_encoder("random", "resnet18")
+    >>> encoder, arch, info = build_encoder("random", "resnet18", features_only=True)
     >>> net = DepthNet(encoder, head="fcrn").eval()
     >>> net(torch.rand(1, 3, 64, 96)).shape
     torch.Size([1, 1, 32, 48])
@@ -57,7 +57,7 @@ class DepthNet(nn.Module):
     target for ``densedepth``), ``to_metres`` converts it.
 
         >>> from grmc_plugin.depth import DepthNet, build_encoder
-        >>> net = DepthNet(build_encoder("random", "resnet18")[0], head="densedepth").eval()
+        >>> net = DepthNet(build_encoder("random", "resnet18", features_only=True).encoder, head="densedepth").eval()
         >>> net.predict(torch.rand(2, 3, 64, 64), flip_tta=True).shape
         torch.Size([2, 1, 32, 32])
     """
@@ -219,9 +219,9 @@ class DepthModel(pl.LightningModule):
 
     Arguments (all plain values, so a YAML config maps onto them):
 
-    * ``encoder``: ``"random"``, ``"imagenet:<file>"`` or a path to an exported
-      encoder (see ``build_encoder``);
-    * ``arch``: timm architecture; ``None`` means the export's own architecture,
+    * ``encoder``: ``"random"``, ``"imagenet:<file>"``, a path to an exported
+      encoder or to a pretraining checkpoint (``.ckpt``; see ``build_encoder``);
+    * ``arch``: timm architecture; ``None`` means the export's (checkpoint's) own architecture,
       else the head's ``default_arch`` (the paper's pairing: densedepth ->
       densenet161, fcrn -> resnet50; resnet50 for a head that names none);
     * ``head``: registered head name; ``loss``: a registered depth loss
@@ -316,7 +316,7 @@ class DepthModel(pl.LightningModule):
         self.loss_fn, self.loss_domain = get_loss(loss if loss is not None else default_loss_for(head))
         self.save_hyperparameters()
 
-        enc, resolved_arch, info = build_encoder(encoder, arch, taps=encoder_taps)
+        enc, resolved_arch, info = build_encoder(encoder, arch, features_only=True, taps=encoder_taps)
         self.arch = resolved_arch
         self.encoder_info = info
         # None: as the encoder was pretrained (its export says), standardized otherwise

@@ -7,7 +7,9 @@ stand-in) and writes ``results.md`` (:func:`~grmc_plugin.experiments.tables.benc
 ``results.csv`` and ``results.json`` under ``out``. The settings come in three
 presets (``nyu``: the paper's; ``synthetic``: CPU-sized; ``quick``: every cell
 in minutes, a smoke run) and one profile (``cpu``: Table 2 on the embedded
-scenes on the calibrated protocol, 5 seeds; the README gives its wall time).
+scenes on the calibrated protocol, 5 seeds; the README gives its wall time),
+each a YAML file in ``grmc_plugin/configs/presets/`` (see
+:mod:`~grmc_plugin.experiments.presets` for the order in which settings apply).
 """
 
 from __future__ import annotations
@@ -20,10 +22,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
+from grmc_plugin.checks import check_int, check_seeds, check_size, check_timm_arch
 from grmc_plugin.errors import ConfigError
 from grmc_plugin.experiments.cells import Cells
 from grmc_plugin.experiments.grid import (
     BenchmarkRun,
+    check_pretraining,
     evaluation_sets,
     finetune_rows,
     plan_cells,
@@ -31,56 +35,13 @@ from grmc_plugin.experiments.grid import (
     prior_rows,
 )
 from grmc_plugin.experiments.paper import HEADS, LABEL_FRACTIONS, TABLE1_METHODS
+from grmc_plugin.experiments.presets import load_preset, with_preset
 from grmc_plugin.experiments.parallel import fill_cells, job_count, torch_threads, usable_cores
 from grmc_plugin.experiments.tables import benchmark_markdown
 from grmc_plugin.io import atomic_write, atomic_write_json, write_csv
-from grmc_plugin.registry import get_method
 from grmc_plugin.runtime import numerics_environment, progress_bar
 
 __all__ = ["BenchmarkSettings", "run_benchmark"]
-
-_PRESETS: dict[str, dict[str, Any]] = {
-    # The paper's Implementation Details (NYU Depth v2): 480x640, batch 64, K 16384;
-    # fine-tuning Adam 1e-4, batch 4 at the native resolution (epochs: DenseDepth's 20).
-    "nyu": dict(input_size=None, pretrain_batch_size=64, queue_size=16384, key_momentum=0.999,
-                pretrain_steps=None, pretrain_epochs=200, finetune_batch_size=4, finetune_steps=None,
-                finetune_epochs=20, finetune_lr=1e-4, num_workers=8, checkpoint_every=2000,
-                bn_splits=8),  # one device: shuffle-BN as 8 groups of 8 (ignored under DDP)
-    # CPU-sized, on the embedded synthetic scenes: hours on a laptop for the full grid.
-    "synthetic": dict(input_size=(96, 128), pretrain_batch_size=32, queue_size=1024, key_momentum=0.99,
-                      pretrain_steps=1000, pretrain_epochs=None, finetune_batch_size=8, finetune_steps=500,
-                      finetune_epochs=None, finetune_lr=1e-4, synthetic_unlabeled=2000, synthetic_train=1000,
-                      synthetic_test=200, num_workers=2, checkpoint_every=500, bn_splits=4),
-    # --profile cpu: Table 2 on the embedded scenes, on the protocol calibrated with random init and the
-    # prior alone on the validation scenes (benchmarks/calibrate.py): 1 / 10 / 100 % of a 1000-scene pool,
-    # 48x64, each budget 20 epochs of its labels (at least 150 steps), Adam 1e-3 with cosine decay; random,
-    # rotation, moco, grmc at 1 and 10 %, 5 fine-tuning seeds on 2 pretraining seeds, the frozen-encoder
-    # readout beside. 100 % (2500 steps a cell) is random init's alone: the top of the curve that the
-    # calibration and the label-efficiency factor read, within ~90 min on 2 cores.
-    "cpu": dict(arch="resnet18", tables=(2,), table2_methods=("random", "rotation", "moco", "grmc"),
-                methods=("random", "rotation", "moco", "grmc"), seeds=(0, 1, 2, 3, 4), pretrain_seeds=(0, 1),
-                label_fractions=(0.01, 0.1, 1.0), input_size=(48, 64), pretrain_batch_size=32, queue_size=512,
-                key_momentum=0.99, pretrain_lr_schedule="constant", bn_splits=4, proj_batch_norm=True,
-                probe_every=50, pretrain_steps=300, pretrain_epochs=None, finetune_batch_size=8,
-                whole_pool_methods=("random",), finetune_steps=None, finetune_epochs=20, finetune_min_steps=150,
-                finetune_lr=1e-3,
-                finetune_lr_schedule="cosine", frozen_readout=True, fused_adam=True, synthetic_unlabeled=2400,
-                synthetic_train=1000, synthetic_test=100, num_workers=0, checkpoint_every=500, jobs=0, threads=1),
-    # Every cell of every table in a few CPU minutes; the numbers mean nothing. 200
-    # training scenes make 1 % two labels: at 32x32 the deepest features are 1x1, and
-    # BatchNorm cannot train on a batch of one such map.
-    "quick": dict(arch="resnet18", input_size=(32, 32), pretrain_batch_size=8, queue_size=16, key_momentum=0.99,
-                  pretrain_steps=3, pretrain_epochs=None, finetune_batch_size=4, finetune_steps=3,
-                  finetune_epochs=None, finetune_lr=1e-4, synthetic_unlabeled=16, synthetic_train=200, synthetic_test=8,
-                  num_workers=0, checkpoint_every=500, share_pretraining=True, keep_checkpoints=False, threads=1,
-                  bn_splits=2),
-}
-
-
-#: what a field left at None takes when its preset does not set it either
-_UNSET: dict[str, Any] = dict(tables=(1, 2, 3), methods=TABLE1_METHODS, seeds=(0,), label_fractions=LABEL_FRACTIONS,
-                              finetune_lr=1e-4)
-
 
 #: ``--protocol``: ours (the defaults), or the paper's and its authors' code where they differ: the RGB
 #: query in [0, 1], lr x0.1 every 30 epochs, no BatchNorm in the MoCo projection head (set in
@@ -96,16 +57,18 @@ _PROTOCOLS: dict[str, dict[str, Any]] = {
 # ======================================================================================
 # settings
 # ======================================================================================
+@with_preset
 @dataclass
 class BenchmarkSettings:
-    """What ``grmc benchmark`` runs; ``None`` fields take the preset's value.
+    """What ``grmc benchmark`` runs: every field the caller did not pass takes the preset's value.
 
-    The preset is ``"nyu"`` when ``nyu`` is given (the paper's settings),
+    The preset (``benchmark_<name>.yaml`` in ``grmc_plugin/configs/presets/``) is ``"nyu"`` when ``nyu`` is given (the paper's settings),
     ``"quick"`` with ``quick=True`` (tiny settings on synthetic data, every
     cell filled in minutes: a smoke run that decides nothing),
     ``"cpu"`` with ``profile="cpu"`` (the label-efficiency study on the
-    embedded scenes; its preset also sets the tables, methods and seeds a
-    caller left unset) and ``"synthetic"`` otherwise (CPU-sized).
+    embedded scenes; it also sets the tables, methods and seeds) and
+    ``"synthetic"`` otherwise (CPU-sized). A value passed explicitly wins,
+    even one equal to the default: ``profile="cpu", seeds=(0,)`` runs one seed.
     ``pretrain_seeds``: fine-tuning seed ``seeds[i]`` starts from the encoder
     of ``pretrain_seeds[i % n]`` (``None``: one pretraining per fine-tuning
     seed, or the first seed's with ``share_pretraining``).
@@ -115,6 +78,8 @@ class BenchmarkSettings:
         >>> s = BenchmarkSettings(quick=True).resolved()
         >>> s.arch, s.input_size, s.finetune_steps
         ('resnet18', (32, 32), 3)
+        >>> BenchmarkSettings(profile="cpu", seeds=(0,)).resolved().seeds
+        (0,)
     """
 
     out: str = "runs/benchmark"
@@ -124,14 +89,14 @@ class BenchmarkSettings:
     imagenet_weights: Mapping[str, str] | str | None = None
     quick: bool = False
     profile: str | None = None
-    tables: Sequence[int] | None = None  # None: the preset's, else 1 2 3 (see _UNSET)
-    methods: Sequence[str] | None = None
+    tables: Sequence[int] = (1, 2, 3)
+    methods: Sequence[str] = TABLE1_METHODS
     heads: Sequence[str] = HEADS
     arch: str | None = None
-    seeds: Sequence[int] | None = None
+    seeds: Sequence[int] = (0,)
     pretrain_seeds: Sequence[int] | None = None
     table2_methods: Sequence[str] | None = None
-    label_fractions: Sequence[float] | None = None
+    label_fractions: Sequence[float] = LABEL_FRACTIONS
     # the inits Table 2 fine-tunes on the whole labeled pool, fraction 1 (None: every init of table2_methods)
     whole_pool_methods: Sequence[str] | None = None
     share_pretraining: bool | None = None
@@ -149,7 +114,7 @@ class BenchmarkSettings:
     finetune_batch_size: int | None = None
     finetune_steps: int | None = None
     finetune_epochs: int | None = None
-    finetune_lr: float | None = None
+    finetune_lr: float = 1e-4
     finetune_lr_schedule: str | None = None  # "constant" (None) or "cosine" decay over each cell's steps
     # with finetune_epochs: the fewest steps of any budget (a tiny budget's epochs are a few steps)
     finetune_min_steps: int | None = None
@@ -190,41 +155,40 @@ class BenchmarkSettings:
         """A run whose numbers mean nothing (``--quick``): no verdict, no label-efficiency factor."""
         return self.preset == "quick"
 
-    def resolved(self) -> "BenchmarkSettings":
+    def preset_values(self, given: frozenset[str]) -> dict[str, Any]:
+        """What the preset sets for the fields not in ``given`` (called when the settings are built)."""
         if self.profile not in (None, "cpu"):
             raise ConfigError(f"--profile must be 'cpu', got {self.profile!r}")
         if self.profile and (self.nyu or self.quick):
             raise ConfigError("--profile cpu runs on the embedded scenes; it cannot be combined with --nyu or --quick")
-        values = dataclasses.asdict(self)
-        values["imagenet_weights"] = self.imagenet_weights  # asdict would copy a Mapping into a dict anyway
-        defaults = {f.name: f.default for f in dataclasses.fields(BenchmarkSettings)}
-        given = {k for k, v in values.items() if v is not None and v != defaults[k]}
-        # only what the caller left unset (None) takes the preset's value, then the common default: an
-        # explicit value equal to the common default (--seeds 0) is the caller's choice, not the preset's
-        for source in (_PRESETS[self.preset], _UNSET):
-            for key, value in source.items():
-                if values.get(key) is None:
-                    values[key] = value
+        if self.nyu and self.quick:
+            raise ConfigError("--quick runs on synthetic data; it cannot be combined with --nyu")
+        for stage in ("pretrain", "finetune"):
+            if getattr(self, f"{stage}_steps") and getattr(self, f"{stage}_epochs"):
+                raise ConfigError(f"give --{stage}-steps or --{stage}-epochs, not both")
+        values = load_preset("benchmark", self.preset)
         if "finetune_min_steps" in given and "finetune_epochs" not in given and (
-                "finetune_steps" in given or (values["finetune_steps"] and not values["finetune_epochs"])):
+                "finetune_steps" in given or (values.get("finetune_steps") and not values.get("finetune_epochs"))):
             raise ConfigError("--finetune-min-steps is the floor of a length in epochs: give --finetune-epochs with it")
         # a length the caller gave in epochs (steps) replaces the preset's in steps (epochs)
         for stage in ("pretrain", "finetune"):
             for ours, theirs in (("epochs", "steps"), ("steps", "epochs")):
                 if f"{stage}_{ours}" in given and f"{stage}_{theirs}" not in given:
                     values[f"{stage}_{theirs}"] = None
-        if self.nyu and self.quick:
-            raise ConfigError("--quick runs on synthetic data; it cannot be combined with --nyu")
-        for key in ("tables", "methods", "seeds", "pretrain_seeds", "table2_methods", "whole_pool_methods"):
-            if values[key] is not None:
-                values[key] = tuple(values[key])
+        if self.protocol == "paper":
+            values["proj_batch_norm"] = False  # the paper's head: two FC layers with ReLU, no BatchNorm
+        return values
+
+    def resolved(self) -> "BenchmarkSettings":
+        """A copy with sequences as tuples and switches as booleans, validated (the preset is already in)."""
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        for key, value in values.items():  # YAML and the command line give lists
+            if isinstance(value, list):
+                values[key] = tuple(value)
         values["share_pretraining"] = bool(values["share_pretraining"])
         values["frozen_readout"] = bool(values["frozen_readout"])
         values["keep_checkpoints"] = True if values["keep_checkpoints"] is None else bool(values["keep_checkpoints"])
-        values["input_size"] = tuple(values["input_size"]) if values["input_size"] is not None else None
         values["jobs"] = 1 if values["jobs"] is None else values["jobs"]
-        if self.protocol == "paper" and "proj_batch_norm" not in given:
-            values["proj_batch_norm"] = False  # the paper's head: two FC layers with ReLU, no BatchNorm
         out = BenchmarkSettings(**values)
         out.validate()
         return out
@@ -244,10 +208,8 @@ class BenchmarkSettings:
         if bad:
             raise ConfigError(f"--tables: the paper has tables 1, 2 and 3, got {bad}")
         for name, seeds in (("--seeds", self.seeds), ("--pretrain-seeds", self.pretrain_seeds)):
-            # the upper bound is numpy's: Lightning's seed_everything raises a ValueError beyond it
-            if seeds is not None and (not seeds or len(set(seeds)) != len(seeds)
-                                      or any(not 0 <= s <= 2**32 - 1 for s in seeds)):
-                raise ConfigError(f"{name} must be distinct integers in [0, {2**32 - 1}], got {list(seeds)}")
+            if seeds is not None:
+                check_seeds(name, seeds)
         bad = [m for m in (*(self.table2_methods or ()), *(self.whole_pool_methods or ())) if m not in known]
         if bad:
             raise ConfigError(f"table2_methods / whole_pool_methods: unknown method(s) {bad}; "
@@ -257,10 +219,7 @@ class BenchmarkSettings:
             hint = " (give fractions: 0.01 for 1 %)" if any(1 < f <= 100 for f in bad) else ""
             raise ConfigError(f"--label-fractions must lie in (0, 1], got {bad}{hint}")
         if self.arch is not None:
-            import timm
-
-            if not timm.is_model(self.arch):
-                raise ConfigError(f"--arch {self.arch!r} is not a timm model name")
+            check_timm_arch("--arch", self.arch)
         for path, flag in ((self.nyu, "--nyu"), (self.nyu_test, "--nyu-test"), (self.make3d, "--make3d")):
             if path is not None and not Path(path).exists():
                 raise ConfigError(f"{flag} {path}: no such file or directory")
@@ -272,19 +231,11 @@ class BenchmarkSettings:
                             ("--finetune-batch-size", self.finetune_batch_size), ("--queue-size", self.queue_size),
                             ("--pretrain-steps", self.pretrain_steps), ("--pretrain-epochs", self.pretrain_epochs),
                             ("--finetune-steps", self.finetune_steps), ("--finetune-epochs", self.finetune_epochs),
-                            ("--finetune-min-steps", self.finetune_min_steps)):
-            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
-                raise ConfigError(f"{flag} must be a positive integer, got {value!r}")
-        if self.num_workers is not None and (isinstance(self.num_workers, bool) or not isinstance(self.num_workers, int)
-                                             or self.num_workers < 0):
-            raise ConfigError(f"--num-workers must be an integer >= 0, got {self.num_workers!r}")
-        if self.input_size is not None and (len(self.input_size) != 2 or not all(
-                isinstance(v, int) and not isinstance(v, bool) and v >= 16 for v in self.input_size)):
-            raise ConfigError(f"--input-size must be H W with H, W >= 16, got {list(self.input_size)}")
-        if any(get_method(m).uses_queue for m in self.methods) and self.queue_size and self.pretrain_batch_size and (
-                self.queue_size % self.pretrain_batch_size):
-            raise ConfigError(f"--queue-size ({self.queue_size}) must be a multiple of the pretraining batch "
-                              f"({self.pretrain_batch_size})")
+                            ("--finetune-min-steps", self.finetune_min_steps), ("--num-workers", self.num_workers)):
+            if value is not None:
+                check_int(flag, value, 0 if flag == "--num-workers" else 1)
+        if self.input_size is not None:
+            check_size(self.input_size, "--input-size", minimum=16)
         if isinstance(self.finetune_lr, bool) or not isinstance(self.finetune_lr, (int, float)) or not (
                 0 < self.finetune_lr < float("inf")):
             raise ConfigError(f"--finetune-lr must be a positive number, got {self.finetune_lr!r}")
@@ -300,13 +251,13 @@ class BenchmarkSettings:
                               f"{self.pretrain_lr_schedule!r} (the cpu profile's constant lr): use one or the other")
         if self.fused_adam is not None and not isinstance(self.fused_adam, bool):
             raise ConfigError(f"fused_adam must be true or false, got {self.fused_adam!r}")
-        if not isinstance(self.jobs, int) or self.jobs < 0:
-            raise ConfigError(f"--jobs must be an integer >= 0 (0: one per CPU core), got {self.jobs!r}")
-        if self.threads is not None and (not isinstance(self.threads, int) or self.threads < 1):
-            raise ConfigError(f"--threads must be an integer >= 1, got {self.threads!r}")
+        check_int("--jobs", self.jobs, 0)
+        if self.threads is not None:
+            check_int("--threads", self.threads, 1)
         for arch, file in self.imagenet_files().items():
             if not Path(file).is_file():
                 raise ConfigError(f"--imagenet-weights {file}: no such file (a local timm weights file for {arch})")
+        check_pretraining(self)  # last: the method rules read settings checked above
 
     def imagenet_files(self) -> dict[str, str]:
         """``{arch or "*": weights file}`` from ``imagenet_weights`` (a path, or a mapping)."""

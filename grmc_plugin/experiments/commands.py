@@ -23,11 +23,11 @@ import sys
 from pathlib import Path
 from typing import Any, Sequence
 
-from grmc_plugin.errors import ConfigError
 from grmc_plugin.experiments.benchmark import BenchmarkSettings, run_benchmark
 from grmc_plugin.experiments.demo import run_demo
 from grmc_plugin.experiments.demo_settings import PRECISIONS, DemoSettings
 from grmc_plugin.experiments.paper import HEADS, LABEL_FRACTIONS, TABLE1_METHODS
+from grmc_plugin.experiments.presets import layered_values
 
 __all__ = ["add_benchmark_parser", "add_demo_parser", "benchmark_settings_from_args", "demo_settings_from_args"]
 
@@ -46,7 +46,7 @@ def _imagenet_arg(values: Sequence[str] | None) -> dict[str, str] | None:
 
 
 def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", default="runs/benchmark", help="results and run directories (default runs/benchmark)")
+    p.add_argument("--out", help="results and run directories (default runs/benchmark)")
     p.add_argument("--nyu", help="NYU Depth v2 training data (nyu_data.zip / nyu_depth_v2_labeled.mat): pretraining "
                    "+ fine-tuning with the paper's settings; default: the embedded synthetic scenes")
     p.add_argument("--nyu-test", help="NYU test file (nyu_test.zip); default: the test split of --nyu")
@@ -56,16 +56,16 @@ def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
                    help="local timm ImageNet weights for the imagenet row (one file, or ARCH=FILE per architecture)")
     p.add_argument("--quick", action="store_true",
                    help="smoke run: tiny settings on synthetic data, every cell in minutes, no verdict")
-    p.add_argument("--profile", choices=["cpu"], default=None,
+    p.add_argument("--profile", choices=["cpu"],
                    help="cpu: Table 2 on the embedded scenes with the calibrated protocol (1/10/100 %% of 1000 "
                         "labels, 20 epochs each, cosine lr; random, rotation, moco, grmc, random alone at 100 %%; "
                         "5 fine-tuning seeds on 2 pretraining seeds; frozen readout), resumable")
-    p.add_argument("--protocol", choices=["ours", "paper"], default="ours", help="paper: the paper's and its "
+    p.add_argument("--protocol", choices=["ours", "paper"], help="paper: the paper's and its "
                    "authors' choices where ours differ, for every method (README, The paper's protocol)")
     p.add_argument("--tables", nargs="+", type=int, choices=[1, 2, 3], help="default: 1 2 3 (--profile cpu: 2)")
     p.add_argument("--methods", nargs="+", help=f"default: {' '.join(TABLE1_METHODS)} (--profile cpu: random "
                    "rotation moco grmc)")
-    p.add_argument("--heads", nargs="+", default=list(HEADS))
+    p.add_argument("--heads", nargs="+", help=f"depth heads (default: {' '.join(HEADS)})")
     p.add_argument("--arch", help="one timm encoder for every head (default: densenet161 / resnet50)")
     p.add_argument("--seeds", nargs="+", type=int, help="fine-tuning seeds (default: 0; --profile cpu: 0 1 2 3 4)")
     p.add_argument("--pretrain-seeds", nargs="+", type=int,
@@ -75,7 +75,7 @@ def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--whole-pool-methods", nargs="+",
                    help="the inits Table 2 fine-tunes on the whole pool, fraction 1 (default: all; --profile cpu: "
                         "random)")
-    p.add_argument("--share-pretraining", action="store_true", default=None,
+    p.add_argument("--share-pretraining", action="store_true",
                    help="pretrain once (first seed) and fine-tune every seed from it")
     p.add_argument("--input-size", nargs=2, type=int, metavar=("H", "W"))
     p.add_argument("--pretrain-batch-size", "--batch-size", type=int, dest="pretrain_batch_size",
@@ -93,13 +93,13 @@ def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
                    help="constant (default) or cosine decay over each cell's steps (--profile cpu: cosine)")
     p.add_argument("--decoder-width", type=float,
                    help="depth head channels / deepest encoder channels (default 0.5)")
-    p.add_argument("--frozen-readout", action=argparse.BooleanOptionalAction, default=None,
+    p.add_argument("--frozen-readout", action=argparse.BooleanOptionalAction,
                    help="also train the head alone on every frozen encoder at the smallest budget (--profile cpu: on)")
-    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="default: auto")
     p.add_argument("--num-workers", type=int)
     _add_jobs_flags(p, "--profile cpu: 0", "--profile cpu: 1")
-    _add_print_config(p)
-    p.add_argument("--no-progress", action="store_true")
+    _add_layer_flags(p, "benchmark")
+    p.add_argument("--no-progress", dest="progress", action="store_false")
 
 
 def _add_jobs_flags(p: argparse.ArgumentParser, jobs_default: str, threads_default: str) -> None:
@@ -108,9 +108,28 @@ def _add_jobs_flags(p: argparse.ArgumentParser, jobs_default: str, threads_defau
                    "depend on the machine's core count)")
 
 
-def _add_print_config(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--print-config", action="store_true",
+def _add_layer_flags(p: argparse.ArgumentParser, command: str) -> None:
+    """``--config``, ``--set`` and ``--print-config``: the settings layers every command shares."""
+    p.add_argument("--config", metavar="FILE", help=f"YAML file of {command} settings (the keys --print-config "
+                   "shows); flags given with it win over it")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="set any setting, over the flags and --config (repeatable; VALUE is YAML: seeds=[0,1])")
+    p.add_argument("--print-config", action="store_true", default=False,
                    help="print the resolved settings (preset and defaults filled in) as YAML and exit")
+
+
+#: parsed arguments that choose what the command does, not settings
+_COMMAND_ONLY = ("func", "command", "config", "set", "print_config", "plugins")
+
+
+def _settings_from_args(cls: type, args: argparse.Namespace, flags: dict[str, Any], command: str) -> Any:
+    """``cls`` from the layers: ``--config`` < the flags given < ``--set`` (the preset comes below, in ``resolved``)."""
+    return cls(**layered_values(cls, getattr(args, "config", None), flags, getattr(args, "set", []), command))
+
+
+def _given_flags(args: argparse.Namespace) -> dict[str, Any]:
+    """The flags the user gave (the parsers leave the others out of ``args``)."""
+    return {k: v for k, v in vars(args).items() if k not in _COMMAND_ONLY}
 
 
 def _print_settings(settings: BenchmarkSettings | DemoSettings) -> None:
@@ -121,33 +140,11 @@ def _print_settings(settings: BenchmarkSettings | DemoSettings) -> None:
     print(yaml.safe_dump(plain, sort_keys=False), end="")
 
 
-def _tuple_or_none(values: Sequence[Any] | None) -> tuple | None:
-    return tuple(values) if values is not None else None
-
-
 def benchmark_settings_from_args(args: argparse.Namespace) -> BenchmarkSettings:
-    if args.pretrain_steps and args.pretrain_epochs:
-        raise ConfigError("give --pretrain-steps or --pretrain-epochs, not both")
-    if args.finetune_steps and args.finetune_epochs:
-        raise ConfigError("give --finetune-steps or --finetune-epochs, not both")
-    return BenchmarkSettings(
-        out=args.out, nyu=args.nyu, nyu_test=args.nyu_test, make3d=args.make3d,
-        imagenet_weights=_imagenet_arg(args.imagenet_weights), quick=args.quick, profile=args.profile,
-        tables=_tuple_or_none(args.tables), pretrain_seeds=tuple(args.pretrain_seeds) if args.pretrain_seeds else None,
-        methods=_tuple_or_none(args.methods), heads=tuple(args.heads), arch=args.arch, seeds=_tuple_or_none(args.seeds),
-        label_fractions=_tuple_or_none(args.label_fractions),
-        whole_pool_methods=tuple(args.whole_pool_methods) if args.whole_pool_methods else None,
-        share_pretraining=args.share_pretraining,
-        input_size=tuple(args.input_size) if args.input_size else None,
-        pretrain_batch_size=args.pretrain_batch_size, queue_size=args.queue_size,
-        pretrain_steps=args.pretrain_steps, pretrain_epochs=args.pretrain_epochs,
-        finetune_batch_size=args.finetune_batch_size, finetune_steps=args.finetune_steps,
-        finetune_epochs=args.finetune_epochs, finetune_min_steps=args.finetune_min_steps,
-        finetune_lr_schedule=args.finetune_lr_schedule, decoder_width=args.decoder_width,
-        frozen_readout=args.frozen_readout, finetune_lr=args.finetune_lr,
-        device=args.device, num_workers=args.num_workers,
-        progress=not args.no_progress, jobs=args.jobs, threads=args.threads, protocol=args.protocol,
-    )
+    flags = _given_flags(args)
+    if "imagenet_weights" in flags:
+        flags["imagenet_weights"] = _imagenet_arg(flags["imagenet_weights"])
+    return _settings_from_args(BenchmarkSettings, args, flags, "benchmark")
 
 
 def cmd_benchmark(args: argparse.Namespace) -> int:
@@ -167,6 +164,7 @@ def add_benchmark_parser(subparsers: argparse._SubParsersAction) -> argparse.Arg
     """Add ``grmc benchmark`` (the paper's Tables 1-3 as a resumable grid)."""
     p = subparsers.add_parser(
         "benchmark", help="run the paper's Tables 1-3 (pretrain x fine-tune x evaluate), resumable",
+        argument_default=argparse.SUPPRESS,
         description="Pretrain every method, fine-tune every head, evaluate, and write results.md / results.csv. "
                     "A rerun skips finished cells. Default data: the embedded synthetic scenes.")
     _benchmark_arguments(p)
@@ -176,72 +174,64 @@ def add_benchmark_parser(subparsers: argparse._SubParsersAction) -> argparse.Arg
 
 def _demo_arguments(p: argparse.ArgumentParser) -> None:
     d = DemoSettings()
-    p.add_argument("--out", default=d.out, help=f"run directory; the report goes to OUT/report (default {d.out})")
-    p.add_argument("--seeds", nargs="+", type=int, default=list(d.seeds), help="fine-tuning seeds")
-    p.add_argument("--pretrain-seeds", nargs="+", type=int, default=list(d.pretrain_seeds),
+    p.add_argument("--out", help=f"run directory; the report goes to OUT/report (default {d.out})")
+    p.add_argument("--seeds", nargs="+", type=int, help="fine-tuning seeds")
+    p.add_argument("--pretrain-seeds", nargs="+", type=int,
                    help="pretraining seeds (fine-tuning seed i starts from pretraining seed i mod their number)")
-    p.add_argument("--arch", default=d.arch)
-    p.add_argument("--input-size", nargs=2, type=int, default=list(d.input_size), metavar=("H", "W"))
-    p.add_argument("--pretrain-steps", type=int, default=d.pretrain_steps)
-    p.add_argument("--pretrain-lr", type=float, default=d.pretrain_lr, help="SGD lr of every pretraining method")
-    p.add_argument("--finetune-steps", type=int, default=d.finetune_steps)
-    p.add_argument("--finetune-lr", type=float, default=d.finetune_lr, help="Adam lr of every init's fine-tuning")
-    p.add_argument("--finetune-lr-schedule", choices=["constant", "cosine"], default=d.finetune_lr_schedule)
-    p.add_argument("--encoder-lr-scale", type=float, default=d.encoder_lr_scale,
+    p.add_argument("--arch")
+    p.add_argument("--input-size", nargs=2, type=int, metavar=("H", "W"))
+    p.add_argument("--pretrain-steps", type=int)
+    p.add_argument("--pretrain-lr", type=float, help="SGD lr of every pretraining method")
+    p.add_argument("--finetune-steps", type=int)
+    p.add_argument("--finetune-lr", type=float, help="Adam lr of every init's fine-tuning")
+    p.add_argument("--finetune-lr-schedule", choices=["constant", "cosine"])
+    p.add_argument("--encoder-lr-scale", type=float,
                    help="fine-tuning: the encoder's lr is --finetune-lr x this, the head's --finetune-lr "
                         "(every init; not the frozen readout)")
-    p.add_argument("--finetune-epochs", type=int, default=d.finetune_epochs,
+    p.add_argument("--finetune-epochs", type=int,
                    help="train each budget this many epochs of its labels, at least --finetune-steps steps "
                         "(default: --finetune-steps for every budget)")
-    p.add_argument("--labels", nargs="+", type=int, default=list(d.labels), help="label budgets (counts)")
-    p.add_argument("--precision", choices=PRECISIONS, default=d.precision,
+    p.add_argument("--labels", nargs="+", type=int, help="label budgets (counts)")
+    p.add_argument("--precision", choices=PRECISIONS,
                    help="Lightning precision of every pretraining and fine-tuning run (scoring stays float32; "
                         "32-true is faster on a CPU without bfloat16 instructions)")
-    p.add_argument("--whole-pool-methods", nargs="+", default=None, metavar="METHOD",
+    p.add_argument("--whole-pool-methods", nargs="+", metavar="METHOD",
                    help="at a budget of the whole pool (--labels N with N = --train-images) fine-tune only these "
                         f"inits (default: {' '.join(d.whole_pool_methods or ())}; 'all': every one)")
-    p.add_argument("--whole-pool-seeds", type=int, default=d.whole_pool_seeds,
+    p.add_argument("--whole-pool-seeds", type=int,
                    help="at that budget fine-tune only the first N --seeds")
-    p.add_argument("--train-images", type=int, default=d.train_images,
+    p.add_argument("--train-images", type=int,
                    help="the pool of labeled training scenes the budgets are drawn from")
-    p.add_argument("--methods", nargs="+", default=None, metavar="METHOD",
+    p.add_argument("--methods", nargs="+", metavar="METHOD",
                    help="initialisations to fine-tune at every budget (default: "
                         f"{' '.join(d.methods)}); the MoCo-family ones are pretrained")
-    p.add_argument("--validation", action="store_true",
+    p.add_argument("--validation", dest="eval_split", action="store_const", const="validation",
                    help="score on a validation split of training-distribution scenes instead of the test split")
     p.add_argument("--frozen-readout", action="store_true",
                    help="also train the head alone on every frozen encoder (the frozen-encoder protocol)")
-    p.add_argument("--num-workers", type=int, default=d.num_workers, help="pretraining DataLoader workers")
-    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default=d.device)
+    p.add_argument("--num-workers", type=int, help="pretraining DataLoader workers")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"])
     p.add_argument("--tiny", action="store_true", help="seconds-long smoke run (tests); the numbers mean nothing")
     _add_jobs_flags(p, "default 0 on the CPU, 1 on a GPU", "default 1 on the CPU")
-    _add_print_config(p)
-    p.add_argument("--no-progress", action="store_true")
+    _add_layer_flags(p, "demo")
+    p.add_argument("--no-progress", dest="progress", action="store_false")
 
 
 def demo_settings_from_args(args: argparse.Namespace) -> DemoSettings:
-    methods: dict[str, Any] = {}
-    if args.methods:
+    flags = _given_flags(args)
+    chosen = flags.pop("methods", None)
+    if chosen:
         from grmc_plugin.registry import get_method, list_methods
 
         import grmc_plugin.methods  # noqa: F401 - the built-in methods register on import
 
-        chosen = tuple(dict.fromkeys(args.methods))
-        known = [m for m in chosen if m in list_methods()]
-        methods = dict(curve_methods=chosen, smallest_only_methods=(),
-                       pretrain_methods=tuple(m for m in known if get_method(m).requires_training))
-    if args.whole_pool_methods:
-        methods["whole_pool_methods"] = None if args.whole_pool_methods == ["all"] else tuple(args.whole_pool_methods)
-    return DemoSettings(**methods, whole_pool_seeds=args.whole_pool_seeds, finetune_epochs=args.finetune_epochs,
-                        train_images=args.train_images, out=args.out, seeds=tuple(args.seeds), pretrain_seeds=tuple(args.pretrain_seeds),
-                        frozen_readout=args.frozen_readout, arch=args.arch, input_size=tuple(args.input_size),
-                        pretrain_steps=args.pretrain_steps, pretrain_lr=args.pretrain_lr,
-                        finetune_steps=args.finetune_steps, finetune_lr=args.finetune_lr,
-                        finetune_lr_schedule=args.finetune_lr_schedule, encoder_lr_scale=args.encoder_lr_scale,
-                        labels=tuple(args.labels), precision=args.precision,
-                        eval_split="validation" if args.validation else "test",
-                        num_workers=args.num_workers, device=args.device, tiny=args.tiny, jobs=args.jobs,
-                        threads=args.threads, progress=not args.no_progress)
+        chosen = tuple(dict.fromkeys(chosen))
+        known = [m for m in chosen if m in list_methods()]  # an unknown one is named when the settings are checked
+        flags.update(curve_methods=chosen, smallest_only_methods=(),
+                     pretrain_methods=tuple(m for m in known if get_method(m).requires_training))
+    if flags.get("whole_pool_methods") == ["all"]:
+        flags["whole_pool_methods"] = None
+    return _settings_from_args(DemoSettings, args, flags, "demo")
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -261,7 +251,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def add_demo_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add ``grmc demo`` (the main job on the embedded synthetic scenes, CPU-sized, with a report)."""
     p = subparsers.add_parser(
-        "demo", help="pretrain grmc and moco, fine-tune with few labels, evaluate and write a report (CPU, minutes)",
+        "demo", argument_default=argparse.SUPPRESS, help="pretrain grmc and moco, fine-tune with few labels, evaluate and write a report (CPU, minutes)",
         description="The main job on the embedded synthetic scenes, sized for 2 CPU cores: "
                     "grmc vs moco vs random initialisation at two label budgets, over several seeds, next to "
                     "the image-blind prior, with the instrument's calibration and the claim check.")

@@ -37,13 +37,13 @@ from grmc_plugin.experiments.claim import claim_check
 from grmc_plugin.experiments.demo_report import demo_figures, write_demo_index
 from grmc_plugin.experiments.demo_settings import DemoSettings
 from grmc_plugin.experiments.calibration import run_calibration
+from grmc_plugin.experiments.method_view import method_view
 from grmc_plugin.experiments.efficiency import EfficiencyInterval, efficiency_per_budget
 from grmc_plugin.experiments.parallel import job_count, run_in_workers, torch_threads, worker_state
 from grmc_plugin.experiments.stats import PairedDifference, paired_difference
 from grmc_plugin.experiments.paper import VALIDATION_SPLIT
 from grmc_plugin.experiments.tables import demo_markdown, demo_notes, demo_table
 from grmc_plugin.io import atomic_write_json, write_csv
-from grmc_plugin.registry import get_method
 from grmc_plugin.runtime import numerics_environment, progress_bar
 
 __all__ = ["DemoSettings", "run_demo", "demo_markdown", "demo_table", "demo_verdict"]
@@ -151,10 +151,7 @@ def demo_pretrain_config(s: DemoSettings, method: str, seed: int, run_dir: Path,
     steps, every = steps_multiple(s.pretrain_steps, s.pretrain_steps)
     return {
         "method": method,
-        "model": {"arch": s.arch, "input_size": list(s.input_size), "batch_size": s.pretrain_batch_size,
-                  "queue_size": s.queue_size, "key_momentum": s.key_momentum, "lr": s.pretrain_lr,
-                  "lr_schedule": s.pretrain_lr_schedule, "bn_splits": s.bn_splits,
-                  "proj_batch_norm": s.proj_batch_norm},
+        "model": s.pretrain_model(),
         "data": {"path": str(folder), "num_workers": s.num_workers},
         "trainer": {"run_dir": str(run_dir), "max_steps": steps, "max_epochs": 10**6, "seed": seed,
                     "device": s.device, "progress_bar": False, "checkpoint_every_n_steps": every,
@@ -217,7 +214,7 @@ def demo_finetune_config(s: DemoSettings, protocol: str, encoder: str, labels: i
 
 def _encoder_key(s: DemoSettings, method: str, seed: int) -> tuple[str, int] | None:
     """The pretraining ``(method, seed)`` a fine-tuning run starts from (``None``: e.g. random, none)."""
-    return None if get_method(method).depth_encoder() is not None else (method, s.pretrain_seed_for(seed))
+    return None if method_view(method).depth_encoder() is not None else (method, s.pretrain_seed_for(seed))
 
 
 def _finetune_run(s: DemoSettings, cells: Cells, run: tuple[str, str, int, int],
@@ -227,7 +224,7 @@ def _finetune_run(s: DemoSettings, cells: Cells, run: tuple[str, str, int, int],
     cells.note(f"{protocol} {method}, {labels} labels, seed {seed}")
     run_dir = Path(s.out) / protocol / method / f"labels{labels}" / f"seed{seed}"
     key = _encoder_key(s, method, seed)
-    encoder = get_method(method).depth_encoder() if key is None else encoders[key]
+    encoder = method_view(method).depth_encoder() if key is None else encoders[key]
     cfg = demo_finetune_config(s, protocol, encoder, labels, seed, run_dir)
     # the report's figures use the first seed at the figure budget
     keep = s.keep_checkpoints == "all" or (seed == s.seeds[0] and protocol == "finetune"

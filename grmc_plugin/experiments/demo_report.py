@@ -30,7 +30,7 @@ def demo_figures(s: DemoSettings, report: Path, encoders: Mapping[tuple[str, int
                  pretrain_dirs: Mapping[tuple[str, int], Path], results: Sequence[Mapping[str, Any]], eval_set: Any,
                  out: Path) -> dict[str, Path]:
     from grmc_plugin.depth import predict_depth
-    from grmc_plugin.export import create_encoder
+    from grmc_plugin.encoders import build_encoder
     from grmc_plugin.finetuning import load_depth_model
     from grmc_plugin.report import plot_first_layer_kernels, plot_gradient_field, plot_predictions
 
@@ -49,7 +49,7 @@ def demo_figures(s: DemoSettings, report: Path, encoders: Mapping[tuple[str, int
 
     kernels: dict[str, Any] = {}
     for method in s.pretrain_methods:
-        kernels[f"{method}: after pretraining"] = create_encoder(encoders[method, pseed0])
+        kernels[f"{method}: after pretraining"] = build_encoder(encoders[method, pseed0]).encoder
         if method in models:
             kernels[f"{method}: after fine-tuning ({budgets[method]} labels)"] = models[method].net
     if "random" in models:

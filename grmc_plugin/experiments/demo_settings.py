@@ -12,35 +12,22 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from grmc_plugin.checks import check_positive
+from grmc_plugin.checks import check_int, check_positive, check_seeds, check_timm_arch
 from grmc_plugin.errors import ConfigError
 from grmc_plugin.experiments.cells import epoch_steps, paired_pretrain_seed
+from grmc_plugin.experiments.presets import load_preset, with_preset
+from grmc_plugin.methods.base import method_arguments
+from grmc_plugin.registry import get_method, list_methods
 
 __all__ = ["PRECISIONS", "DemoSettings"]
 
 
-#: ``--tiny``: a seconds-long smoke run (its numbers mean nothing); explicit values win (``resolved``)
-_TINY: dict[str, Any] = dict(
-    input_size=(32, 32), unlabeled_images=8, pretrain_steps=2, pretrain_batch_size=4, queue_size=8, bn_splits=2,
-    probe_every=1, train_images=20, labels=(2, 4), finetune_steps=2, finetune_batch_size=2, val_every=1,
-    val_images=4, seeds=(0, 1), pretrain_seeds=(0,), test_images=4, finetune_epochs=1)
 #: counts that must be >= 1 (checked before the modulo checks that would divide by them)
 _POSITIVE_INTS = ("unlabeled_images", "pretrain_steps", "pretrain_batch_size", "queue_size", "bn_splits",
                   "probe_every", "train_images", "finetune_steps", "finetune_batch_size", "val_every", "val_images",
                   "test_images")
-_MAX_SEED = 2**32 - 1
 #: what every run may train in (the half-precision ones keep float32 weights; "-true" ones would not)
 PRECISIONS = ("32-true", "bf16-mixed", "16-mixed")
-
-
-def _same(value: Any, default: Any) -> bool:
-    """Whether a field still holds its default (lists and tuples compare by their items)."""
-    return tuple(value) == tuple(default) if isinstance(value, (list, tuple)) else value == default
-
-
-def _check_int(name: str, value: Any, low: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int) or value < low:
-        raise ConfigError(f"{name} must be an integer >= {low}, got {value!r}")
 
 
 def _int_tuple(name: str, values: Any) -> tuple[int, ...]:
@@ -52,11 +39,7 @@ def _int_tuple(name: str, values: Any) -> tuple[int, ...]:
 
 
 def _check_methods(s: "DemoSettings") -> None:
-    """Every fine-tuned init is registered, and what the demo pretrains is a MoCo-family method it can configure."""
-    from grmc_plugin.registry import get_method, list_methods
-
-    import grmc_plugin.methods  # noqa: F401 - the built-in methods register on import
-
+    """Every fine-tuned init is registered, and what the demo pretrains takes every setting it pretrains with."""
     known = list_methods()
     bad = [m for m in (*s.methods, *s.pretrain_methods) if m not in known]
     if bad or not s.methods:
@@ -66,7 +49,7 @@ def _check_methods(s: "DemoSettings") -> None:
         raise ConfigError(f"whole_pool_methods must be a list of registered methods or null, got "
                           f"{s.whole_pool_methods!r}; registered: {', '.join(known)}")
     # the demo pretrains with one set of MoCo settings (queue, key momentum, shuffle-BN groups)
-    bad = [m for m in s.pretrain_methods if not get_method(m).uses_queue]
+    bad = [m for m in s.pretrain_methods if not set(s.pretrain_model()) <= set(method_arguments(get_method(m)))]
     if bad:
         raise ConfigError(f"grmc demo pretrains MoCo-family methods only (queue, key momentum); {bad} is not one: "
                           "use grmc benchmark for it")
@@ -75,6 +58,7 @@ def _check_methods(s: "DemoSettings") -> None:
         raise ConfigError(f"methods {missing} are fine-tuned but not in pretrain_methods")
 
 
+@with_preset
 @dataclass
 class DemoSettings:
     """``grmc demo``: GRMC vs MoCo vs random initialisation on the embedded synthetic scenes.
@@ -196,21 +180,22 @@ class DemoSettings:
     progress: bool = True
     tiny: bool = False
 
-    def resolved(self) -> "DemoSettings":
-        """The settings to run: ``tiny``'s preset filled in, integer sequences as tuples, validated.
+    def preset_values(self, given: frozenset[str]) -> dict[str, Any]:
+        """With ``tiny``: ``grmc_plugin/configs/presets/demo_tiny.yaml``, for every field the caller did not pass.
 
-        A field the caller set to a value other than its default wins over the
-        ``tiny`` preset (``--tiny --labels 0`` is refused, not silently run with
-        the preset's labels); a field left at its default takes the preset's value.
+        A value the caller passed wins, even one equal to the default
+        (``--tiny --seeds 0 1 2`` runs three seeds, ``--tiny --labels 0`` is refused).
         """
-        values = dataclasses.asdict(self)
-        if self.tiny:
-            defaults = DemoSettings()
-            values.update({k: v for k, v in _TINY.items() if _same(values[k], getattr(defaults, k))})
+        return load_preset("demo", "tiny") if self.tiny else {}
+
+    def resolved(self) -> "DemoSettings":
+        """A copy with integer sequences as tuples (labels sorted), validated (the preset is already in)."""
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         for key in ("input_size", "labels", "seeds", "pretrain_seeds"):
             values[key] = _int_tuple(key, values[key])
-        if values["whole_pool_methods"] is not None:
-            values["whole_pool_methods"] = tuple(values["whole_pool_methods"])
+        for key, value in values.items():  # YAML and the command line give lists
+            if isinstance(value, list):
+                values[key] = tuple(value)
         values["labels"] = tuple(sorted(values["labels"]))
         out = DemoSettings(**values)
         out.validate()
@@ -219,35 +204,29 @@ class DemoSettings:
     def validate(self) -> None:
         """A one-line :class:`ConfigError` for the first bad value, before anything is rendered or trained."""
         for name in _POSITIVE_INTS:
-            _check_int(name, getattr(self, name), 1)
-        _check_int("num_workers", self.num_workers, 0)
+            check_int(name, getattr(self, name), 1)
+        check_int("num_workers", self.num_workers, 0)
         for name in ("pretrain_lr", "finetune_lr", "encoder_lr_scale", "decoder_width"):
             check_positive(name, getattr(self, name))
         if len(self.input_size) != 2 or min(self.input_size) < 16:
             raise ConfigError(f"input_size must be H W with H, W >= 16, got {list(self.input_size)}")
-        import timm
-
-        if not isinstance(self.arch, str) or not timm.is_model(self.arch):
-            raise ConfigError(f"arch {self.arch!r} is not a timm model name")
+        check_timm_arch("arch", self.arch)
         if self.eval_split not in ("test", "validation"):
             raise ConfigError(f"eval_split must be 'test' or 'validation', got {self.eval_split!r}")
         if not self.labels or self.labels[0] < 1 or self.labels[-1] > self.train_images:
             raise ConfigError(f"labels must be counts in [1, train_images={self.train_images}], "
                               f"got {list(self.labels)}")
         for name in ("seeds", "pretrain_seeds"):
-            seeds = getattr(self, name)
-            # the upper bound is numpy's, which Lightning's seed_everything enforces with a traceback
-            if not seeds or len(set(seeds)) != len(seeds) or not all(0 <= v <= _MAX_SEED for v in seeds):
-                raise ConfigError(f"{name} must be distinct integers in [0, {_MAX_SEED}], got {list(seeds)}")
+            check_seeds(name, getattr(self, name))
         _check_methods(self)
         if self.finetune_epochs is not None:
-            _check_int("finetune_epochs", self.finetune_epochs, 1)
+            check_int("finetune_epochs", self.finetune_epochs, 1)
         if self.whole_pool_seeds is not None:
-            _check_int("whole_pool_seeds", self.whole_pool_seeds, 1)
+            check_int("whole_pool_seeds", self.whole_pool_seeds, 1)
         for name in ("jobs", "threads"):
             value = getattr(self, name)
             if value is not None:
-                _check_int(name, value, 0 if name == "jobs" else 1)
+                check_int(name, value, 0 if name == "jobs" else 1)
         if not isinstance(self.fused_adam, bool):
             raise ConfigError(f"fused_adam must be true or false, got {self.fused_adam!r}")
         if self.finetune_lr_schedule not in ("constant", "cosine"):
@@ -256,15 +235,22 @@ class DemoSettings:
             raise ConfigError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
         if self.keep_checkpoints not in ("all", "figures"):
             raise ConfigError(f"keep_checkpoints must be 'all' or 'figures', got {self.keep_checkpoints!r}")
-        if self.queue_size % self.pretrain_batch_size:
-            raise ConfigError(f"queue_size ({self.queue_size}) must be a multiple of the pretraining batch "
-                              f"({self.pretrain_batch_size})")
         if self.unlabeled_images < self.pretrain_batch_size:
             raise ConfigError(f"unlabeled_images ({self.unlabeled_images}) must be >= the pretraining batch "
                               f"({self.pretrain_batch_size})")
-        if self.pretrain_batch_size % self.bn_splits:
-            raise ConfigError(f"bn_splits ({self.bn_splits}) must divide the pretraining batch "
-                              f"({self.pretrain_batch_size})")
+        for method in self.pretrain_methods:  # the rules live with the method (check_arguments)
+            cls = get_method(method)
+            try:
+                cls.check_arguments({**method_arguments(cls), **self.pretrain_model()})
+            except ConfigError as err:
+                raise ConfigError(f"pretraining {method}: {err}") from None
+
+    def pretrain_model(self) -> dict[str, Any]:
+        """The constructor arguments every pretrained method gets (the same MoCo settings for each)."""
+        return {"arch": self.arch, "input_size": list(self.input_size), "batch_size": self.pretrain_batch_size,
+                "queue_size": self.queue_size, "key_momentum": self.key_momentum, "lr": self.pretrain_lr,
+                "lr_schedule": self.pretrain_lr_schedule, "bn_splits": self.bn_splits,
+                "proj_batch_norm": self.proj_batch_norm}
 
     @property
     def protocols(self) -> tuple[str, ...]:

@@ -14,7 +14,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Mapping, NamedTuple
 
-from grmc_plugin.errors import GrmcError
+from grmc_plugin.data import open_dataset
+from grmc_plugin.errors import ConfigError, GrmcError
 from grmc_plugin.experiments.cells import (
     CellSettingsError,
     Cells,
@@ -34,6 +35,8 @@ from grmc_plugin.experiments.cells import (
 )
 from grmc_plugin.experiments.efficiency import fraction_key
 from grmc_plugin.experiments.paper import SHIFT_DESCRIPTION, SHIFT_SPLIT, TABLE2_METHODS, TABLE3_METHODS, arch_for
+from grmc_plugin.experiments.method_view import MethodView, method_view
+from grmc_plugin.methods.base import method_arguments
 from grmc_plugin.registry import get_method
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -44,20 +47,20 @@ if TYPE_CHECKING:  # pragma: no cover
 # ======================================================================================
 def benchmark_pretrain_config(s: BenchmarkSettings, method: str, arch: str, seed: int, run_dir: Path,
                               data_path: str | None, num_unlabeled: int | None) -> dict:
-    cls = get_method(method)
+    view = method_view(method)
     model: dict[str, Any] = {"arch": arch, "batch_size": s.pretrain_batch_size}
     model["input_size"] = list(s.input_size) if s.input_size is not None else [480, 640]
-    if cls.uses_queue:
-        model.update(queue_size=s.queue_size, key_momentum=s.key_momentum)
-        if s.bn_splits:
-            model["bn_splits"] = int(s.bn_splits)
-        if s.proj_batch_norm is not None:
-            model["proj_batch_norm"] = bool(s.proj_batch_norm)
+    # the MoCo settings go to every method whose constructor takes them (grmc, moco, a plug-in's)
+    shared = {"queue_size": s.queue_size, "key_momentum": s.key_momentum,
+              "bn_splits": int(s.bn_splits) if s.bn_splits else None,
+              "proj_batch_norm": bool(s.proj_batch_norm) if s.proj_batch_norm is not None else None}
+    model.update({k: v for k, v in shared.items()
+                  if view.takes(k) and (v is not None or k in ("queue_size", "key_momentum"))})
     if s.pretrain_lr_schedule:
         model["lr_schedule"] = s.pretrain_lr_schedule
-    model.update(_protocol_pretrain(s, cls, model, num_unlabeled))  # the same for every method
+    model.update(_protocol_pretrain(s, view, model, num_unlabeled))  # the same for every method
     if num_unlabeled is not None:
-        model.update(cls.dataset_arguments(int(num_unlabeled)))
+        model.update(view.dataset_arguments(int(num_unlabeled)))
     trainer: dict[str, Any] = {"run_dir": str(run_dir), "seed": int(seed), "device": s.device, "progress_bar": False}
     if s.pretrain_steps:
         steps, every = steps_multiple(s.pretrain_steps, s.checkpoint_every)
@@ -81,7 +84,25 @@ def benchmark_pretrain_config(s: BenchmarkSettings, method: str, arch: str, seed
     return cfg
 
 
-def _protocol_pretrain(s: BenchmarkSettings, cls: type, model: Mapping[str, Any],
+def check_pretraining(s: BenchmarkSettings) -> None:
+    """Every method the grid pretrains checks the arguments the grid gives it, before any cell runs.
+
+    The rules live with the method (:meth:`~grmc_plugin.methods.base.PretrainMethod.check_arguments`),
+    so the benchmark does not restate them; a bad combination (a queue that
+    is not a multiple of the batch) is one line naming the method.
+    """
+    methods = {*s.methods, *(s.table2_methods or ()), *(TABLE3_METHODS if 3 in s.tables else ())}
+    for method in sorted(m for m in methods if method_view(m).requires_training):
+        cls = get_method(method)
+        for arch in sorted({arch_for(head, s.arch) for head in s.heads}):
+            cfg = benchmark_pretrain_config(s, method, arch, 0, Path("."), None, s.synthetic_unlabeled)
+            try:
+                cls.check_arguments({**method_arguments(cls), **cfg["model"]})
+            except ConfigError as err:
+                raise ConfigError(f"pretraining {method}: {err}") from None
+
+
+def _protocol_pretrain(s: BenchmarkSettings, view: MethodView, model: Mapping[str, Any],
                        num_unlabeled: int | None) -> dict[str, Any]:
     """The protocol's pretraining switches; its lr step every N epochs of the *whole* pool, for every method.
 
@@ -91,7 +112,7 @@ def _protocol_pretrain(s: BenchmarkSettings, cls: type, model: Mapping[str, Any]
     """
     switches = dict(s.protocol_switches["pretrain"])
     if "lr_step_epochs" in switches and num_unlabeled:
-        per_epoch = max(1, cls.images_per_epoch(int(num_unlabeled), model))
+        per_epoch = max(1, view.images_per_epoch(int(num_unlabeled), model))
         switches["lr_step_epochs"] = max(1, round(switches["lr_step_epochs"] * int(num_unlabeled) / per_epoch))
     return switches
 
@@ -129,9 +150,7 @@ def benchmark_finetune_config(s: BenchmarkSettings, encoder: str, arch: str, hea
 def train_pool_size(s: BenchmarkSettings) -> int:
     if not s.nyu:
         return int(s.synthetic_train)
-    from grmc_plugin.data.depth_datasets import open_depth_dataset
-
-    return len(open_depth_dataset(s.nyu, split="train", load_depth=False))
+    return len(open_dataset(s.nyu, split="train", load_depth=False))
 
 
 # ======================================================================================
@@ -175,7 +194,7 @@ def plan_cells(s: BenchmarkSettings) -> _Plan:
                         ft_cells.append(dict(head="densedepth", method=method, fraction=fraction, seed=seed,
                                              tables=[2], protocol="frozen"))
     archs = {head: arch_for(head, s.arch) for head in s.heads}
-    pre_methods = sorted({c["method"] for c in ft_cells if get_method(c["method"]).requires_training})
+    pre_methods = sorted({c["method"] for c in ft_cells if method_view(c["method"]).requires_training})
     if s.pretrain_seeds:
         pre_seeds = list(s.pretrain_seeds)
     else:
@@ -240,9 +259,7 @@ def unlabeled_source(run: BenchmarkRun) -> tuple[str | None, int | None]:
         path = materialize_unlabeled(run.out / "data" / "unlabeled", s.synthetic_unlabeled, s.input_size,
                                      num_workers=min(2, int(s.num_workers)))
         return str(path), int(s.synthetic_unlabeled)
-    from grmc_plugin.training import open_unlabeled
-
-    return s.nyu, len(open_unlabeled(s.nyu))
+    return s.nyu, len(open_dataset(s.nyu, labeled=False))
 
 
 def pretraining_keys(plan: _Plan) -> list[tuple[str, str, int]]:
@@ -328,7 +345,7 @@ def pretrain_seed_for(s: BenchmarkSettings, plan: _Plan, seed: int) -> int:
 
 def pretraining_key(run: BenchmarkRun, method: str, arch: str, seed: int) -> tuple[str, str, int] | None:
     """The pretraining ``(method, arch, seed)`` that fine-tuning seed ``seed`` starts from (``None``: none)."""
-    if not get_method(method).requires_training:  # built by the depth fine-tuner itself (random, imagenet:<file>)
+    if not method_view(method).requires_training:  # built by the depth fine-tuner itself (random, imagenet:<file>)
         return None
     return method, arch, pretrain_seed_for(run.s, run.plan, seed)
 
@@ -338,7 +355,7 @@ def _cell_encoder(run: BenchmarkRun, encoders: Mapping[tuple[str, str, int], str
     """``(encoder, status)`` of a fine-tuning cell; ``encoder`` is ``None`` when the cell cannot run."""
     key = pretraining_key(run, method, arch, seed)
     if key is None:
-        spec = get_method(method).depth_encoder(run.s.imagenet_file(arch))
+        spec = method_view(method).depth_encoder(run.s.imagenet_file(arch))
         return (spec, "ok") if spec else (None, "not run (no --imagenet-weights)")
     encoder = encoders.get(key)
     return (encoder, "ok") if encoder is not None else (None, "not run (pretraining failed)")

@@ -16,13 +16,12 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import pytorch_lightning as pl
-import timm
 import torch
 from lightly.utils.scheduler import cosine_schedule
 from torch import nn
 
 from grmc_plugin.errors import CheckpointError, ConfigError
-from grmc_plugin.checks import check_size
+from grmc_plugin.checks import check_int, check_size, check_timm_arch
 from grmc_plugin.transforms import backbone_normalization
 
 __all__ = ["PretrainMethod", "method_arguments"]
@@ -49,7 +48,8 @@ class PretrainMethod(pl.LightningModule):
     """Base class: a timm backbone (``num_classes=0``) trained by a pretext.
 
     Args:
-        arch: any timm model name; the backbone is ``timm.create_model(arch, num_classes=0)``.
+        arch: any timm model name; the backbone is ``timm.create_model(arch, num_classes=0)``
+            (built by :meth:`build_backbone`).
         input_size: training crop (H, W).
         batch_size: images per device and step.
         lr, momentum, weight_decay: SGD (paper: 0.015, 0.9, 1e-4).
@@ -83,21 +83,7 @@ class PretrainMethod(pl.LightningModule):
         # Called here, in the base, so Lightning collects the arguments of
         # every __init__ in the subclass chain, defaults included.
         self.save_hyperparameters()
-        if not isinstance(arch, str) or not timm.is_model(arch):
-            raise ConfigError(f"arch {arch!r} is not a timm model name (see timm.list_models())")
-        if not isinstance(batch_size, int) or isinstance(batch_size, bool) or batch_size < 1:
-            raise ConfigError(f"batch_size must be a positive integer, got {batch_size!r}")
-        for name, value in (("lr", lr), ("weight_decay", weight_decay)):
-            if not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
-                raise ConfigError(f"{name} must be a finite number >= 0, got {value!r}")
-        if not 0 <= momentum < 1:
-            raise ConfigError(f"momentum must be in [0, 1), got {momentum!r}")
-        if lr_schedule not in ("cosine", "step", "constant"):
-            raise ConfigError(f"lr_schedule must be 'cosine', 'step' or 'constant', got {lr_schedule!r}")
-        if isinstance(lr_step_epochs, bool) or not isinstance(lr_step_epochs, int) or lr_step_epochs < 1:
-            raise ConfigError(f"lr_step_epochs must be a positive integer, got {lr_step_epochs!r}")
-        if not isinstance(lr_step_gamma, (int, float)) or not 0 < lr_step_gamma <= 1:
-            raise ConfigError(f"lr_step_gamma must be in (0, 1], got {lr_step_gamma!r}")
+        self.check_arguments(dict(self.hparams))
         self.arch = arch
         self.input_size = _input_size(input_size)
         self.batch_size = batch_size
@@ -110,73 +96,69 @@ class PretrainMethod(pl.LightningModule):
         # every pretraining transform normalizes the RGB input with the backbone's own
         # statistics, the ones the depth network uses when it fine-tunes this encoder
         self.input_mean, self.input_std = backbone_normalization(self.backbone)
-        if not isinstance(input_standardize, bool):
-            raise ConfigError(f"input_standardize must be true or false, got {input_standardize!r}")
         if not input_standardize:  # the paper's protocol: RGB in [0, 1], like the gradient field
             self.input_mean, self.input_std = (0.0, 0.0, 0.0), (1.0, 1.0, 1.0)
+
+    @classmethod
+    def check_arguments(cls, args: Mapping[str, Any]) -> None:
+        """A one-line :class:`ConfigError` for the first bad constructor argument, before anything is built.
+
+        ``args`` holds every argument of the constructor chain, defaults
+        included (:func:`method_arguments`). The constructor calls it, and so
+        do ``grmc benchmark`` and ``grmc demo`` for the settings they will
+        pretrain each method with, so each rule is written once: here, and in
+        each subclass that adds arguments (``super().check_arguments(args)`` first).
+
+            >>> PretrainMethod.check_arguments({**method_arguments(PretrainMethod), "lr_step_gamma": 2})
+            Traceback (most recent call last):
+            ...
+            grmc_plugin.errors.ConfigError: lr_step_gamma must be in (0, 1], got 2
+        """
+        check_timm_arch("arch", args["arch"])
+        check_int("batch_size", args["batch_size"])
+        for name in ("lr", "weight_decay"):
+            value = args[name]
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+                raise ConfigError(f"{name} must be a finite number >= 0, got {value!r}")
+        if not 0 <= args["momentum"] < 1:
+            raise ConfigError(f"momentum must be in [0, 1), got {args['momentum']!r}")
+        if args["lr_schedule"] not in ("cosine", "step", "constant"):
+            raise ConfigError(f"lr_schedule must be 'cosine', 'step' or 'constant', got {args['lr_schedule']!r}")
+        check_int("lr_step_epochs", args["lr_step_epochs"])
+        gamma = args["lr_step_gamma"]
+        if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not 0 < gamma <= 1:
+            raise ConfigError(f"lr_step_gamma must be in (0, 1], got {gamma!r}")
+        if not isinstance(args["input_standardize"], bool):
+            raise ConfigError(f"input_standardize must be true or false, got {args['input_standardize']!r}")
 
     # ----------------------------------------------------------------- building
     @staticmethod
     def build_backbone(arch: str, weights: str | None = None) -> nn.Module:
-        if weights:
-            path = Path(weights)
-            if not path.is_file():
-                raise ConfigError(f"backbone_weights: {path} does not exist")
-            from grmc_plugin.backbones import load_timm_weights
+        """The headless backbone: timm's init (``"random"``), or a local timm file (``"imagenet:<weights>"``).
 
-            # checked: an incomplete or foreign file is an EncoderLoadError, never a silent partial start
-            return load_timm_weights(arch, path, num_classes=0)
-        return timm.create_model(arch, pretrained=False, num_classes=0)
+        Built by :func:`grmc_plugin.encoders.build_encoder`; a file that does
+        not fill it is an ``EncoderLoadError``, never a silent partial start.
+
+            >>> PretrainMethod.build_backbone("resnet18").num_classes
+            0
+        """
+        from grmc_plugin.encoders import IMAGENET_PREFIX, build_encoder
+
+        if not weights:
+            return build_encoder("random", arch).encoder
+        path = Path(weights)
+        if not path.is_file():
+            raise ConfigError(f"backbone_weights: {path} does not exist")
+        return build_encoder(f"{IMAGENET_PREFIX}{path}", arch).encoder
 
     @property
     def query_encoder(self) -> nn.Module:
         """The encoder that is exported and initializes the depth network."""
         return self.backbone
 
-    # What a caller (``grmc pretrain``, ``grmc benchmark``) needs to know about a
-    # method without building it lives here, so no caller keeps a list of names.
-
     #: False for initializations that need no training (``random``, ``imagenet``):
     #: ``grmc pretrain`` then exports the encoder without running the Trainer.
     requires_training: bool = True
-
-    #: True for MoCo-style methods (:class:`~grmc_plugin.methods.moco_base.MoCoBase`): they keep a
-    #: queue of ``queue_size`` negatives and take ``key_momentum``, ``bn_splits`` and ``proj_batch_norm``.
-    uses_queue: bool = False
-
-    @classmethod
-    def images_per_epoch(cls, num_images: int, model: Mapping[str, Any]) -> int:
-        """Images one training epoch reads from an unlabeled set of ``num_images`` (all of them by default).
-
-        A schedule given in epochs of the whole set (the paper's lr x0.1 every
-        30 epochs) converts through it for a method that trains on a subset.
-
-            >>> PretrainMethod.images_per_epoch(100, {})
-            100
-        """
-        return int(num_images)
-
-    @classmethod
-    def dataset_arguments(cls, num_images: int) -> dict[str, Any]:
-        """Constructor arguments that follow the size of the unlabeled set (none by default).
-
-            >>> PretrainMethod.dataset_arguments(100)
-            {}
-        """
-        return {}
-
-    @classmethod
-    def depth_encoder(cls, weights: str | None = None) -> str | None:
-        """The depth fine-tuner's ``encoder`` spec that builds this initialization without a pretraining run.
-
-        ``None`` for methods that must be pretrained and exported first
-        (``requires_training``), and for an initialization that needs a
-        ``weights`` file when none is given.
-
-            >>> PretrainMethod.depth_encoder() is None
-            True
-        """
-        return None
 
     def collate_fn(self) -> Callable[[list[Any]], Any]:
         """The DataLoader collate function that builds this method's batches from raw images."""

@@ -21,7 +21,7 @@ from grmc_plugin.methods.base import PretrainMethod
 from grmc_plugin.registry import register_method
 from grmc_plugin.transforms import IMAGENET_MEAN, IMAGENET_STD, first_image, size2, to_normalized_tensor, to_pil_rgb
 
-__all__ = ["RandomInit", "ImageNetInit", "RGBCollate", "load_timm_backbone"]
+__all__ = ["RandomInit", "ImageNetInit", "RGBCollate"]
 
 
 class RGBCollate:
@@ -72,7 +72,7 @@ class NoTraining:
 class RandomInit(NoTraining, PretrainMethod):
     """He et al. 2015 initialization, exported without training (``requires_training = False``).
 
-    ``grmc_plugin.depth.he_init_`` is applied explicitly to the backbone:
+    ``grmc_plugin.encoders.he_init_`` is applied explicitly to the backbone:
     Kaiming-normal ``fan_out``/ReLU for every conv and linear weight, zero
     biases, unit/zero norm affines. timm's families otherwise initialize
     differently (e.g. ResNet zero-inits the last BN of each block,
@@ -97,7 +97,7 @@ class RandomInit(NoTraining, PretrainMethod):
         if base.get("backbone_weights"):
             raise ConfigError("method 'random' starts from He initialization: remove model.backbone_weights")
         super().__init__(**base)
-        from grmc_plugin.depth import he_init_
+        from grmc_plugin.encoders import he_init_
 
         he_init_(self.backbone)
 
@@ -107,15 +107,8 @@ class RandomInit(NoTraining, PretrainMethod):
         return meta
 
 
-def load_timm_backbone(arch: str, weights: str | Path | None) -> nn.Module:
-    """``timm.create_model(arch, num_classes=0)`` with weights from a local timm file, checked.
-
-    The file is a timm state dict (``.safetensors``, or a ``.pth``/``.bin``
-    that ``torch.load(weights_only=True)`` reads), with or without its
-    classifier. Nothing is downloaded. Any encoder tensor that is missing
-    from, or extra in, the file is an :class:`EncoderLoadError`
-    (:func:`grmc_plugin.depth.encoders.load_timm_weights`).
-    """
+def _imagenet_weights(arch: str, weights: str | Path | None) -> Path:
+    """The local timm weights file of method ``imagenet``; a missing one is a ``ConfigError`` saying what to give."""
     if not weights:
         raise ConfigError(
             "method 'imagenet' needs model.backbone_weights: the path of a local timm weights file for "
@@ -124,9 +117,7 @@ def load_timm_backbone(arch: str, weights: str | Path | None) -> nn.Module:
     path = Path(weights).expanduser()
     if not path.is_file():
         raise ConfigError(f"model.backbone_weights: {path} does not exist (a local timm weights file for {arch!r})")
-    from grmc_plugin.backbones import load_timm_weights
-
-    return load_timm_weights(arch, path, num_classes=0)
+    return path
 
 
 def file_sha256(path: Path) -> str | None:
@@ -140,7 +131,9 @@ class ImageNetInit(NoTraining, PretrainMethod):
     """timm's supervised ImageNet weights from a local file, exported without training.
 
     ``backbone_weights`` (the base's argument) is required: a timm state dict
-    for ``arch`` on disk (see :func:`load_timm_backbone`); a missing file is a
+    for ``arch`` on disk, read by :func:`grmc_plugin.encoders.build_encoder`
+    (``"imagenet:<file>"``: a ``.safetensors`` file, or a ``.pth``/``.bin``
+    that ``torch.load(weights_only=True)`` reads); a missing file is a
     :class:`ConfigError`, a file for another architecture an
     :class:`EncoderLoadError`. The export's metadata records the file and its
     SHA-256.
@@ -159,18 +152,20 @@ class ImageNetInit(NoTraining, PretrainMethod):
             >>> ImageNetInit.depth_encoder("w.safetensors"), ImageNetInit.depth_encoder(None)
             ('imagenet:w.safetensors', None)
         """
-        from grmc_plugin.depth import IMAGENET_PREFIX
+        from grmc_plugin.encoders import IMAGENET_PREFIX
 
         return f"{IMAGENET_PREFIX}{weights}" if weights else None
 
     def __init__(self, **base: Any) -> None:
         if not base.get("backbone_weights"):
-            load_timm_backbone(base.get("arch", "resnet50"), None)  # raises the ConfigError
+            _imagenet_weights(base.get("arch", "resnet50"), None)  # raises the ConfigError
         super().__init__(**base)
 
     @staticmethod
     def build_backbone(arch: str, weights: str | None = None) -> nn.Module:
-        return load_timm_backbone(arch, weights)
+        from grmc_plugin.encoders import IMAGENET_PREFIX, build_encoder
+
+        return build_encoder(f"{IMAGENET_PREFIX}{_imagenet_weights(arch, weights)}", arch).encoder
 
     def export_metadata(self) -> dict[str, Any]:
         meta = super().export_metadata()

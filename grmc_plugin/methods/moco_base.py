@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import copy
 import warnings
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import torch
 from lightly.loss import NTXentLoss
@@ -34,6 +34,7 @@ from lightly.models.utils import batch_shuffle, batch_unshuffle, deactivate_requ
 from lightly.utils.scheduler import cosine_schedule
 from torch import nn
 
+from grmc_plugin.checks import check_int, check_multiple
 from grmc_plugin.errors import CheckpointError, ConfigError
 from grmc_plugin.methods.base import PretrainMethod
 
@@ -98,10 +99,31 @@ class MoCoBase(PretrainMethod):
             is already a group and this is ignored.
     """
 
-    #: MoCo-style: a queue of ``queue_size`` negatives (a multiple of the global batch) and a
-    #: momentum key encoder, so the method takes ``queue_size``, ``key_momentum``, ``bn_splits``
-    #: and ``proj_batch_norm`` (the benchmark passes its settings for these only to such methods).
-    uses_queue: bool = True
+    @classmethod
+    def check_arguments(cls, args: Mapping[str, Any]) -> None:
+        """The base's checks, then the queue's, the key encoder's and the head's (see the base)."""
+        super().check_arguments(args)
+        batch, bn_splits, queue_size = args["batch_size"], args["bn_splits"], args["queue_size"]
+        check_int("bn_splits", bn_splits)
+        check_multiple("batch_size", batch, "bn_splits", bn_splits)
+        check_int("queue_size", queue_size)
+        check_multiple("queue_size", queue_size, "batch_size", batch, "so that every queue slot is overwritten by "
+                       "a real key")
+        if isinstance(args["temperature"], bool) or not isinstance(args["temperature"], (int, float)) or not (
+                args["temperature"] > 0):
+            raise ConfigError(f"temperature must be > 0, got {args['temperature']!r}")
+        if not 0 <= args["key_momentum"] <= 1:
+            raise ConfigError(f"key_momentum must be in [0, 1], got {args['key_momentum']!r}")
+        if args["momentum_schedule"] not in ("constant", "cosine"):
+            raise ConfigError(f"momentum_schedule must be 'constant' or 'cosine', got {args['momentum_schedule']!r}")
+        for name in ("proj_hidden_dim", "proj_out_dim"):
+            check_int(name, args[name])
+        if not isinstance(args["proj_batch_norm"], bool):
+            raise ConfigError(f"proj_batch_norm must be true or false, got {args['proj_batch_norm']!r}")
+        if args["proj_batch_norm"] and batch // bn_splits < 2:
+            raise ConfigError(f"proj_batch_norm needs at least 2 images per BatchNorm group, got batch_size "
+                              f"{batch} in {bn_splits} group(s): raise batch_size, lower bn_splits "
+                              "or set proj_batch_norm false")
 
     def __init__(
         self,
@@ -116,34 +138,8 @@ class MoCoBase(PretrainMethod):
         bn_splits: int = 1,
         **base: Any,
     ) -> None:
-        super().__init__(**base)
-        if isinstance(bn_splits, bool) or not isinstance(bn_splits, int) or bn_splits < 1:
-            raise ConfigError(f"bn_splits must be a positive integer, got {bn_splits!r}")
-        if self.batch_size % bn_splits:
-            raise ConfigError(f"bn_splits ({bn_splits}) must divide batch_size ({self.batch_size})")
-        if not isinstance(queue_size, int) or queue_size < 1:
-            raise ConfigError(f"queue_size must be a positive integer, got {queue_size!r}")
-        if queue_size % self.batch_size != 0:
-            raise ConfigError(
-                f"queue_size ({queue_size}) must be a multiple of batch_size ({self.batch_size}) so that "
-                "every queue slot is overwritten by a real key"
-            )
-        if not temperature > 0:
-            raise ConfigError(f"temperature must be > 0, got {temperature!r}")
-        if not 0 <= key_momentum <= 1:
-            raise ConfigError(f"key_momentum must be in [0, 1], got {key_momentum!r}")
-        if momentum_schedule not in ("constant", "cosine"):
-            raise ConfigError(f"momentum_schedule must be 'constant' or 'cosine', got {momentum_schedule!r}")
+        super().__init__(**base)  # checks every argument first (check_arguments)
         self.queue_size = queue_size
-        for name, dim in (("proj_hidden_dim", proj_hidden_dim), ("proj_out_dim", proj_out_dim)):
-            if isinstance(dim, bool) or not isinstance(dim, int) or dim < 1:
-                raise ConfigError(f"{name} must be a positive integer, got {dim!r}")
-        if not isinstance(proj_batch_norm, bool):
-            raise ConfigError(f"proj_batch_norm must be true or false, got {proj_batch_norm!r}")
-        if proj_batch_norm and self.batch_size // bn_splits < 2:
-            raise ConfigError(f"proj_batch_norm needs at least 2 images per BatchNorm group, got batch_size "
-                              f"{self.batch_size} in {bn_splits} group(s): raise batch_size, lower bn_splits "
-                              "or set proj_batch_norm false")
         self.projection_head = MoCoProjectionHead(self.feature_dim, proj_hidden_dim, proj_out_dim,
                                                   batch_norm=proj_batch_norm)
         self.backbone_momentum = copy.deepcopy(self.backbone)
@@ -276,11 +272,8 @@ class MoCoBase(PretrainMethod):
             # one BatchNorm over the whole key batch sees the same statistics in any order
             warnings.warn("shuffle_bn on one device with bn_splits 1 does nothing: set model.bn_splits (e.g. 8 for "
                           "groups of 8) to emulate it, or train on several devices", UserWarning, stacklevel=2)
-        if self.queue_size % (self.batch_size * world) != 0:
-            raise ConfigError(
-                f"queue_size ({self.queue_size}) must be a multiple of the global batch "
-                f"({self.batch_size} x {world} processes = {self.batch_size * world})"
-            )
+        check_multiple("queue_size", self.queue_size, "the global batch", self.batch_size * world,
+                       f"({self.batch_size} x {world} processes)")
 
     # lightly's memory bank is a non-persistent buffer, so it is not in the
     # state_dict: carry it in the checkpoint ourselves so a resumed run

@@ -6,7 +6,7 @@ turns that into metres.
     >>> import torch
     >>> from grmc_plugin.depth import build_encoder
     >>> from grmc_plugin.depth.heads.densedepth import DenseDepthHead
-    >>> encoder = build_encoder("random", "resnet18")[0]
+    >>> encoder = build_encoder("random", "resnet18", features_only=True)[0]
     >>> head = DenseDepthHead(encoder.feature_info)
     >>> head(encoder(torch.rand(1, 3, 64, 64)), (32, 32)).shape
     torch.Size([1, 1, 32, 32])

@@ -1,0 +1,17 @@
+# grmc benchmark --nyu FILE: the paper's Implementation Details on NYU Depth v2.
+# Pretraining at the native 480x640 (input_size null), batch 64, a queue of 16384 keys,
+# key momentum 0.999, 200 epochs; fine-tuning Adam 1e-4, batch 4, 20 epochs (DenseDepth's).
+# One device emulates shuffle-BN with 8 groups of 8 (bn_splits; ignored under DDP).
+input_size: null
+pretrain_batch_size: 64
+queue_size: 16384
+key_momentum: 0.999
+pretrain_steps: null
+pretrain_epochs: 200
+finetune_batch_size: 4
+finetune_steps: null
+finetune_epochs: 20
+finetune_lr: 1.0e-4
+num_workers: 8
+checkpoint_every: 2000
+bn_splits: 8

@@ -1,0 +1,23 @@
+# grmc benchmark --quick: every cell of every table in a few CPU minutes; the numbers mean nothing.
+# 200 training scenes make 1 % two labels: at 32x32 the deepest features are 1x1, and BatchNorm
+# cannot train on a batch of one such map.
+arch: resnet18
+input_size: [32, 32]
+pretrain_batch_size: 8
+queue_size: 16
+key_momentum: 0.99
+pretrain_steps: 3
+pretrain_epochs: null
+finetune_batch_size: 4
+finetune_steps: 3
+finetune_epochs: null
+finetune_lr: 1.0e-4
+synthetic_unlabeled: 16
+synthetic_train: 200
+synthetic_test: 8
+num_workers: 0
+checkpoint_every: 500
+share_pretraining: true
+keep_checkpoints: false
+threads: 1
+bn_splits: 2

@@ -1,0 +1,122 @@
+"""Presets and layered settings of ``grmc benchmark`` and ``grmc demo``.
+
+A preset (``--profile cpu``, ``--quick``, ``--tiny``, the paper's NYU
+settings) is a YAML file of settings keys in ``grmc_plugin/configs/presets/``,
+named ``<command>_<preset>.yaml``. Every command resolves its settings in one
+order, lowest first::
+
+    the settings class's defaults < the preset < --config FILE < explicit flags < --set KEY=VALUE
+
+A value the caller gave wins over the preset even when it equals the default:
+the preset fills only the fields the caller did not pass (:func:`with_preset`),
+so ``--profile cpu --seeds 0`` runs one seed.
+
+Example::
+
+    >>> sorted(load_preset("demo", "tiny"))[:3]
+    ['bn_splits', 'finetune_batch_size', 'finetune_epochs']
+    >>> preset_names("benchmark")
+    ['cpu', 'nyu', 'quick', 'synthetic']
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from pathlib import Path
+from typing import Any, Mapping, Sequence, TypeVar
+
+import yaml
+
+from grmc_plugin.config import argument_types, check_types, load_yaml
+from grmc_plugin.errors import ConfigError
+
+__all__ = ["PRESET_DIR", "with_preset", "given_fields", "preset_names", "load_preset", "layered_values"]
+
+#: where the preset files live (shipped with the package)
+PRESET_DIR = Path(__file__).resolve().parents[1] / "configs" / "presets"
+
+T = TypeVar("T")
+
+
+def with_preset(cls: type[T]) -> type[T]:
+    """Fill in a preset when a settings dataclass is built (applied after ``@dataclass``).
+
+    The class's ``preset_values(given)`` returns the preset's values (plus any
+    value a rule derives from what was given); every field the caller did not
+    pass takes them, so the object holds the settings it will run with from
+    the start. ``dataclasses.replace`` passes every field: a copy keeps the
+    values it was made from, preset included.
+    """
+    init = cls.__init__
+
+    @functools.wraps(init)
+    def __init__(self: Any, *args: Any, **kwargs: Any) -> None:
+        init(self, *args, **kwargs)
+        names = [f.name for f in dataclasses.fields(cls)]
+        given = frozenset(names[:len(args)]) | frozenset(kwargs)
+        object.__setattr__(self, "_given", given)
+        preset = self.preset_values(given)
+        unknown = sorted(set(preset) - set(names))
+        if unknown:  # a preset file is ours: a stale key is a bug that must not pass silently
+            raise ConfigError(f"preset: unknown key(s) {unknown}; valid keys: {', '.join(names)}")
+        for key, value in preset.items():
+            if key not in given:
+                setattr(self, key, tuple(value) if isinstance(value, list) else value)
+
+    cls.__init__ = __init__  # type: ignore[method-assign]
+    return cls
+
+
+def given_fields(settings: Any) -> frozenset[str]:
+    """The fields the caller of ``settings``' constructor passed explicitly."""
+    return getattr(settings, "_given", frozenset())
+
+
+def preset_names(command: str) -> list[str]:
+    """The presets shipped for ``command`` (``benchmark`` or ``demo``)."""
+    return sorted(p.stem[len(command) + 1:] for p in PRESET_DIR.glob(f"{command}_*.yaml"))
+
+
+def load_preset(command: str, name: str) -> dict[str, Any]:
+    """The settings of preset ``name`` of ``command``, as written in its YAML file."""
+    path = PRESET_DIR / f"{command}_{name}.yaml"
+    if not path.is_file():
+        raise ConfigError(f"{command}: no preset {name!r} (presets: {', '.join(preset_names(command))})")
+    return load_yaml(path)
+
+
+def layered_values(cls: type, config: str | None, flags: Mapping[str, Any], sets: Sequence[str],
+                   command: str) -> dict[str, Any]:
+    """The keyword arguments of ``cls`` from ``--config FILE`` < explicit ``flags`` < ``--set KEY=VALUE``.
+
+    Every key is checked against ``cls``' fields and their annotations; the
+    preset comes below all of them when the settings are resolved.
+    """
+    names = [f.name for f in dataclasses.fields(cls)]
+    values: dict[str, Any] = {}
+    layers: list[tuple[str, Mapping[str, Any]]] = []
+    if config:
+        layers.append((str(config), load_yaml(config)))
+    layers.append(("command line", flags))
+    layers.append(("--set", dict(_parse_set(text, command) for text in sets)))
+    for source, layer in layers:
+        unknown = sorted(set(layer) - set(names))
+        if unknown:
+            raise ConfigError(f"{source}: unknown {command} setting(s) {unknown}; valid keys: {', '.join(names)}")
+        check_types(layer, argument_types(cls), command, source)
+        values.update(layer)
+    return values
+
+
+def _parse_set(text: str, command: str) -> tuple[str, Any]:
+    """``"seeds=[0, 1]"`` -> ``("seeds", [0, 1])`` (the value is read as YAML)."""
+    key, sep, raw = text.partition("=")
+    if not sep or not key.strip():
+        raise ConfigError(f"--set {text!r} must look like KEY=VALUE (e.g. seeds=[0,1]); keys: grmc {command} "
+                          "--print-config")
+    try:
+        value = yaml.safe_load(raw)
+    except yaml.YAMLError:
+        value = raw
+    return key.strip(), value
