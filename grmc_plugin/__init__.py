@@ -56,6 +56,7 @@ def __getattr__(name: str):
         "open_dataset": "grmc_plugin.data",
     }
     if name in lazy:
+        # lazy: `import grmc_plugin` stays light; the heavy modules load on first use
         import importlib
 
         return getattr(importlib.import_module(lazy[name]), name)

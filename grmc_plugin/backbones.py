@@ -20,6 +20,7 @@ from typing import Any, Mapping
 
 import timm
 import torch
+from timm.models import FeatureListNet
 from torch import nn
 
 from grmc_plugin.errors import ConfigError, EncoderLoadError
@@ -189,7 +190,6 @@ def densedepth_taps(model: nn.Module) -> nn.Module:
         >>> enc.feature_info.channels(), enc.feature_info.reduction()
         ([64, 64, 128, 256, 1024], [2, 4, 8, 16, 32])
     """
-    from timm.models import FeatureListNet
 
     f = model.features
     channels = (f.norm0.num_features, f.norm0.num_features, f.transition1.conv.out_channels,

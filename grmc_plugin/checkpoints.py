@@ -12,9 +12,11 @@
 from __future__ import annotations
 
 import os
+import random
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytorch_lightning as pl
 import torch
 import yaml
@@ -77,10 +79,6 @@ class RunStateCallback(pl.Callback):
         self._trainer = trainer
 
     def state_dict(self) -> dict[str, Any]:
-        import random
-
-        import numpy as np
-
         trainer = self._trainer
         np_state = np.random.get_state()
         state: dict[str, Any] = {
@@ -104,9 +102,6 @@ class RunStateCallback(pl.Callback):
     def on_train_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         if self._rng is None:
             return
-        import random
-
-        import numpy as np
 
         torch.set_rng_state(self._rng["torch_rng"])
         name, keys, *rest = self._rng["numpy_rng"]

@@ -20,6 +20,10 @@ import sys
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+import yaml
+
+from grmc_plugin._version import __version__
+from grmc_plugin.config import FinetuneConfig, PretrainConfig, apply_overrides, load_yaml
 from grmc_plugin.errors import ConfigError, GrmcError
 from grmc_plugin.experiments.commands import (
     add_benchmark_parser,
@@ -27,6 +31,12 @@ from grmc_plugin.experiments.commands import (
     benchmark_settings_from_args,
     demo_settings_from_args,
 )
+from grmc_plugin.export import export_checkpoint, read_export_metadata
+from grmc_plugin.finetuning import check_flag_paths, evaluate_checkpoint, finetune, write_metrics
+from grmc_plugin.inference import predict_images
+from grmc_plugin.metrics import MAKE3D_TABLE_ROW, PAPER_TABLE_ROW, format_table_row, scoring_note
+from grmc_plugin.registry import get_method, import_plugins, list_methods
+from grmc_plugin.training import pretrain
 
 __all__ = ["main", "build_parser", "add_benchmark_parser", "add_demo_parser", "benchmark_settings_from_args",
            "demo_settings_from_args", "benchmark_main", "demo_main"]
@@ -56,7 +66,6 @@ def _add_pretrain(sub: argparse._SubParsersAction) -> None:
 
 def _config_sections(args: argparse.Namespace) -> tuple[dict[str, Any], dict, dict, dict]:
     """The --config YAML (or nothing) with mutable model / data / trainer sections for the flags to fill."""
-    from grmc_plugin.config import load_yaml
 
     raw: dict[str, Any] = load_yaml(args.config) if args.config else {}
     raw = {k: (dict(v) if isinstance(v, dict) else v) for k, v in raw.items()}
@@ -69,8 +78,6 @@ def _config_sections(args: argparse.Namespace) -> tuple[dict[str, Any], dict, di
 
 
 def resolve_pretrain_config(args: argparse.Namespace):
-    from grmc_plugin.config import PretrainConfig, apply_overrides
-
     raw, model, data, trainer = _config_sections(args)
     if args.method:
         raw["method"] = args.method
@@ -110,18 +117,14 @@ def _per_device_batch(args: argparse.Namespace, raw: dict[str, Any]) -> int:
 def _printed(cfg: Any, args: argparse.Namespace) -> bool:
     """``--print-config``: the resolved config, every default included, instead of a run."""
     if args.print_config:
-        import yaml
-
         print(yaml.safe_dump(cfg.to_dict(), sort_keys=False), end="")
     return bool(args.print_config)
 
 
 def cmd_pretrain(args: argparse.Namespace) -> int:
-
     cfg = resolve_pretrain_config(args)
     if _printed(cfg, args):
         return 0
-    from grmc_plugin.training import pretrain
 
     result = pretrain(cfg, resume=args.resume)
     if "encoder" in result:
@@ -142,8 +145,6 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from grmc_plugin.export import export_checkpoint, read_export_metadata
-
     out = export_checkpoint(args.checkpoint, args.out)
     meta = read_export_metadata(out)
     print(f"exported {meta.get('method', '?')} / {meta.get('architecture', '?')} encoder to {out}")
@@ -216,8 +217,6 @@ def _apply_trainer_flags(args: argparse.Namespace, trainer: dict[str, Any]) -> N
 
 
 def resolve_finetune_config(args: argparse.Namespace):
-    from grmc_plugin.config import FinetuneConfig, apply_overrides
-
     raw, model, data, trainer = _config_sections(args)
     for flag in ("encoder", "arch", "head", "lr"):
         if getattr(args, flag) is not None:
@@ -238,11 +237,9 @@ def resolve_finetune_config(args: argparse.Namespace):
 
 
 def cmd_finetune(args: argparse.Namespace) -> int:
-
     cfg = resolve_finetune_config(args)
     if _printed(cfg, args):
         return 0
-    from grmc_plugin.finetuning import finetune
 
     result = finetune(cfg, resume=args.resume)
     print(f"fine-tuned {result['arch']} on {result['num_labeled']} of {result['num_train_available']} labeled samples")
@@ -278,9 +275,6 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from grmc_plugin.finetuning import check_flag_paths, evaluate_checkpoint, write_metrics
-    from grmc_plugin.metrics import MAKE3D_TABLE_ROW, PAPER_TABLE_ROW, format_table_row, scoring_note
-
     check_flag_paths(args.model, args.out, args.data)
     result = evaluate_checkpoint(
         args.model, args.data, protocol=args.protocol, flip_tta=not args.no_flip, eigen_crop=not args.no_eigen_crop,
@@ -312,9 +306,6 @@ def _add_predict(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_predict(args: argparse.Namespace) -> int:
-    from grmc_plugin.finetuning import check_flag_paths
-    from grmc_plugin.inference import predict_images
-
     check_flag_paths(args.model, args.out)
     for row in predict_images(args.model, args.images, args.out, flip_tta=not args.no_flip, device=args.device,
                               depth_scale=args.depth_scale):
@@ -333,8 +324,6 @@ def _add_methods(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_methods(args: argparse.Namespace) -> int:
-    from grmc_plugin.registry import get_method, list_methods
-
     names = list_methods(args.pattern)
     if args.json:
         print(json.dumps(names))
@@ -346,8 +335,6 @@ def cmd_methods(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from grmc_plugin._version import __version__
-
     parser = argparse.ArgumentParser(prog="grmc", description="Gradient-field momentum contrast for timm encoders.")
     parser.add_argument("--version", action="version", version=f"grmc_plugin {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -377,7 +364,6 @@ _CLI_IMPORTS: list[str] = []  # this command's --import modules
 
 def _import_plugins(argv: Sequence[str]) -> None:
     """Import every ``--import MODULE`` before parsing: the parsers and configs look names up."""
-    from grmc_plugin.registry import import_plugins
 
     modules: list[str] = _CLI_IMPORTS
     modules.clear()  # main() may run several commands in one process

@@ -33,7 +33,10 @@ from typing import Any, Mapping, Sequence
 import yaml
 
 from grmc_plugin.checks import check_int, check_seed, check_size, check_timm_arch
+from grmc_plugin.depth import DepthModel
 from grmc_plugin.errors import ConfigError
+from grmc_plugin.methods.base import method_arguments
+from grmc_plugin.registry import get_method, import_plugins, list_methods
 
 __all__ = ["DataConfig", "TrainerConfig", "ProbeConfig", "PretrainConfig", "load_yaml", "parse_override",
            "bundled_configs", "resolve_config_path"]
@@ -321,7 +324,6 @@ def read_imports(raw: Mapping[str, Any], source: str) -> list[str]:
     looked up (their decorators register those names) and written back into
     ``config.yaml``, so a run directory names the code it needs.
     """
-    from grmc_plugin.registry import import_plugins
 
     value = raw.get("imports") or []
     if isinstance(value, str):
@@ -360,8 +362,6 @@ class PretrainConfig:
     @classmethod
     def from_dict(cls, raw: Mapping[str, Any], source: str = "config") -> "PretrainConfig":
         imports = _top_level(raw, cls.SECTIONS, source)
-        from grmc_plugin.methods.base import method_arguments
-        from grmc_plugin.registry import get_method, list_methods
 
         method = raw.get("method", "grmc")
         try:
@@ -408,8 +408,6 @@ class PretrainConfig:
         hold, so a run directory describes its run completely and can be fed
         back with ``--config``.
         """
-        from grmc_plugin.methods.base import method_arguments
-        from grmc_plugin.registry import get_method
 
         return {
             "imports": list(self.imports),
@@ -514,7 +512,6 @@ class FinetuneDataConfig:
             if not 0 <= getattr(self, name) <= 1:
                 raise ConfigError(f"data.{name} must be in [0, 1], got {getattr(self, name)!r}")
 
-
     def depth_options(self) -> dict[str, float]:
         """The depth-encoding options that differ from the defaults (only an ``rgb/`` + ``depth/`` folder takes them)."""
         return _depth_options(self)
@@ -549,10 +546,7 @@ class FinetuneConfig:
 
     @classmethod
     def from_dict(cls, raw: Mapping[str, Any], source: str = "config") -> "FinetuneConfig":
-        import inspect
-
         imports = _top_level(raw, cls.SECTIONS, source)
-        from grmc_plugin.depth import DepthModel
 
         model = dict(raw.get("model") or {})
         valid = [n for n in inspect.signature(DepthModel.__init__).parameters if n != "self"]
@@ -571,9 +565,6 @@ class FinetuneConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """The full config, ``DepthModel``'s own defaults included (see :meth:`PretrainConfig.to_dict`)."""
-        import inspect
-
-        from grmc_plugin.depth import DepthModel
 
         defaults = {n: p.default for n, p in inspect.signature(DepthModel.__init__).parameters.items() if n != "self"}
         return {"imports": list(self.imports), "model": _with_defaults(defaults, self.model),

@@ -33,6 +33,8 @@ from torch import nn
 
 from grmc_plugin.backbones import features_model, load_timm_state_dict, load_timm_weights, resolve_taps
 from grmc_plugin.errors import CheckpointError, ConfigError, EncoderLoadError
+from grmc_plugin.export import checkpoint_encoder, export_weights_file, headless_state_dict, read_export_metadata
+from grmc_plugin.io import file_sha256
 
 __all__ = ["BuiltEncoder", "build_encoder", "he_init_", "IMAGENET_PREFIX", "CHECKPOINT_SUFFIX"]
 
@@ -158,7 +160,6 @@ def _imagenet(file: str, arch: str, features_only: bool, taps: str, kwargs: dict
         encoder = load_timm_weights(arch, path, features_only=True, taps=taps, **kwargs)
     else:
         encoder = load_timm_weights(arch, path, **{"num_classes": 0, **kwargs})
-    from grmc_plugin.io import file_sha256
 
     cfg = getattr(encoder, "pretrained_cfg", None) or {}
     # which weights exactly: the file's hash, and timm's tag when the arch names one (resnet50.tv_in1k)
@@ -177,8 +178,6 @@ def _check_arch(path: Path, what: str, found: str | None, arch: str | None) -> s
 
 
 def _export(path: Path, arch: str | None, features_only: bool, taps: str, kwargs: dict[str, Any]) -> BuiltEncoder:
-    from grmc_plugin.export import export_weights_file, read_export_metadata
-
     meta = read_export_metadata(path)
     resolved = _check_arch(path, "exported", meta.get("architecture"), arch)
     weights = export_weights_file(path)
@@ -195,8 +194,6 @@ def _export(path: Path, arch: str | None, features_only: bool, taps: str, kwargs
 
 
 def _checkpoint(path: Path, arch: str | None, features_only: bool, taps: str, kwargs: dict[str, Any]) -> BuiltEncoder:
-    from grmc_plugin.export import checkpoint_encoder, headless_state_dict
-
     try:
         query, found, meta = checkpoint_encoder(path)  # the same tensors and metadata `grmc export` writes
     except CheckpointError as exc:

@@ -33,13 +33,17 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 from pathlib import Path
 from typing import Any, Mapping
 
 import timm
 import torch
+from safetensors.torch import load_file, save_file
+from timm.models import generate_default_cfgs, get_pretrained_cfg, register_model
 from torch import nn
 
+from grmc_plugin._version import __version__
 from grmc_plugin.errors import EncoderLoadError
 from grmc_plugin.io import atomic_directory, atomic_write, atomic_write_json
 
@@ -65,8 +69,6 @@ HF_CONFIG = "config.json"
 
 
 def _version() -> str:
-    from grmc_plugin._version import __version__
-
     return __version__
 
 
@@ -127,7 +129,6 @@ def export_encoder(
     ``path`` ending in ``.safetensors`` gives a file plus a ``.json`` sidecar;
     any other path gives a timm ``local-dir:`` directory. Writes are atomic.
     """
-    from safetensors.torch import save_file
 
     tensors = headless_state_dict(encoder, arch)
     meta = _metadata(arch, metadata)
@@ -215,7 +216,6 @@ def read_export_metadata(path: str | os.PathLike) -> dict[str, Any]:
 
 def load_encoder_state_dict(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
     """Read an export: ``(state_dict, metadata)``. Never unpickles."""
-    from safetensors.torch import load_file
 
     weights, _, _ = _resolve(path)
     meta = read_export_metadata(path)
@@ -279,6 +279,7 @@ def checkpoint_encoder(checkpoint: str | os.PathLike) -> tuple[nn.Module, str, d
         Traceback (most recent call last):
         grmc_plugin.errors.CheckpointError: nowhere.ckpt: ...
     """
+    # imported here: training imports export (a cycle at the top)
     from grmc_plugin.checkpoints import load_checkpoint
     from grmc_plugin.training import method_from_checkpoint
 
@@ -316,8 +317,6 @@ _REGISTERED = False
 
 def _make_builder(arch: str):
     def builder(pretrained: bool = False, pretrained_cfg: Any = None, pretrained_cfg_overlay: Any = None, **kwargs: Any):
-        from timm.models import get_pretrained_cfg
-
         name = f"grmc_{arch}"
         if pretrained_cfg is None or isinstance(pretrained_cfg, str):
             cfg = get_pretrained_cfg(f"{name}.{pretrained_cfg or 'nyu'}")
@@ -350,7 +349,6 @@ def register_grmc_models() -> list[str]:
     names = [f"grmc_{a}" for a in GRMC_TIMM_ARCHS]
     if _REGISTERED:
         return names
-    from timm.models import generate_default_cfgs, get_pretrained_cfg, register_model
 
     cfgs = {}
     for arch in GRMC_TIMM_ARCHS:
@@ -359,7 +357,6 @@ def register_grmc_models() -> list[str]:
         keep = {k: base_dict[k] for k in ("input_size", "mean", "std", "first_conv", "classifier", "pool_size", "crop_pct", "interpolation") if k in base_dict}
         cfgs[f"grmc_{arch}.nyu"] = dict(keep, num_classes=0, license="mit", notes=("GRMC gradient-field MoCo on NYU Depth v2",))
     default_cfgs = generate_default_cfgs(cfgs)
-    import sys
 
     module = sys.modules[__name__]
     for arch in GRMC_TIMM_ARCHS:

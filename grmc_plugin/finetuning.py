@@ -17,11 +17,28 @@ from typing import Any, Sequence
 import pytorch_lightning as pl
 from torch.utils.data import DataLoader, Dataset
 
+from grmc_plugin.checkpoints import (
+    RunStateCallback,
+    check_resume_world,
+    fit_resuming,
+    load_checkpoint,
+    resolve_resume,
+    write_run_record,
+)
 from grmc_plugin.config import FinetuneConfig
 from grmc_plugin.data import open_dataset
+from grmc_plugin.data.depth_datasets import open_validation_set
+from grmc_plugin.data.labels import LabeledSubset, labeled_subset, read_subset_file, subset_from_names
+from grmc_plugin.data.make3d import MAKE3D_MAX_DEPTH, Make3DDataset
+from grmc_plugin.data.transforms_depth import DepthEvalTransform, DepthTrainTransform
+from grmc_plugin.depth import DepthModel
+from grmc_plugin.depth.model import optimizer_settings_changed
 from grmc_plugin.errors import CheckpointError, ConfigError
 from grmc_plugin.io import atomic_write_json, write_csv
+from grmc_plugin.metrics import METRIC_NAMES, evaluate
 from grmc_plugin.runtime import resolve_device
+from grmc_plugin.trainer import build_trainer, check_launcher, resumable_loader
+from grmc_plugin.training import build_checked
 
 __all__ = [
     "TransformedDataset",
@@ -69,18 +86,6 @@ def finetune(cfg: FinetuneConfig, resume: str | None = None, *, dataset: Any = N
     resumed run's ``labeled_subset.txt`` select from it as from an opened one.
     ``val_dataset``: likewise, the validation set instead of ``cfg.data.val_data``.
     """
-    from grmc_plugin.data.labels import labeled_subset, read_subset_file, subset_from_names
-    from grmc_plugin.data.transforms_depth import DepthTrainTransform
-    from grmc_plugin.depth import DepthModel
-    from grmc_plugin.checkpoints import (
-        RunStateCallback,
-        check_resume_world,
-        fit_resuming,
-        resolve_resume,
-        write_run_record,
-    )
-    from grmc_plugin.trainer import build_trainer, check_launcher, resumable_loader
-    from grmc_plugin.training import build_checked
 
     d = cfg.data
     run_dir = Path(cfg.trainer.run_dir)
@@ -136,9 +141,6 @@ def finetune(cfg: FinetuneConfig, resume: str | None = None, *, dataset: Any = N
 
 def _check_resume_optimizer(ckpt_path: str | None, model: dict[str, Any]) -> None:
     """Refuse, before the run record is rewritten, a resume whose optimizer would not be the checkpoint's."""
-    from grmc_plugin.depth.model import optimizer_settings_changed
-    from grmc_plugin.errors import CheckpointError
-    from grmc_plugin.checkpoints import load_checkpoint
 
     if ckpt_path:
         problem = optimizer_settings_changed(load_checkpoint(ckpt_path, mmap=True).get("hyper_parameters") or {}, model)
@@ -154,8 +156,6 @@ def _validation_loader(cfg: FinetuneConfig, dataset: Any = None, labeled: Any = 
     the validation samples are drawn from the rest of it, so the curve never
     scores an image the network trains on.
     """
-    from grmc_plugin.data.depth_datasets import open_validation_set
-    from grmc_plugin.data.transforms_depth import DepthEvalTransform
 
     d, every = cfg.data, cfg.trainer.val_every_n_steps
     if dataset is None and d.val_data is None:
@@ -187,8 +187,6 @@ def _trained_indices(d: Any, labeled: Any) -> list[int]:
 
 def load_depth_model(path: str | os.PathLike, map_location: str = "cpu"):
     """A fine-tuned ``DepthModel`` from its checkpoint (``weights_only=True``: nothing is unpickled)."""
-    from grmc_plugin.depth import DepthModel
-    from grmc_plugin.checkpoints import load_checkpoint
 
     ckpt = load_checkpoint(path, map_location=map_location)  # safe read + clear error for foreign files
     hp = ckpt.get("hyper_parameters")
@@ -242,7 +240,6 @@ def evaluate_checkpoint(
     the protocol's, 10 m NYU / 70 m Make3D). ``depth_scale`` / ``invalid_value``:
     how an ``rgb/`` + ``depth/`` folder stores depth (``None``: 1000 = mm, 0).
     """
-    from grmc_plugin.metrics import evaluate
 
     if max_depth is not None and (isinstance(max_depth, bool) or not isinstance(max_depth, (int, float))
                                   or not 1e-3 < max_depth < float("inf")):
@@ -253,18 +250,13 @@ def evaluate_checkpoint(
     options = {k: v for k, v in (("depth_scale", depth_scale), ("invalid_value", invalid_value)) if v is not None}
     dataset = open_dataset(data, "test", **_synthetic_options(data, synthetic_images, synthetic_size), **options)
     if protocol == "auto":
-        from grmc_plugin.data.make3d import Make3DDataset
-
         protocol = "make3d" if isinstance(dataset, Make3DDataset) else "nyu"
     if clip_min is not None:  # checked here, not in metrics' scoring loop, where it is a ValueError traceback
-        from grmc_plugin.data.make3d import MAKE3D_MAX_DEPTH
 
         top = max_depth if max_depth is not None else (MAKE3D_MAX_DEPTH if protocol == "make3d" else 10.0)
         if isinstance(clip_min, bool) or not isinstance(clip_min, (int, float)) or not 0 < clip_min < top:
             raise ConfigError(f"clip_min must be a depth in (0, {top:g}) m (below the max depth), got {clip_min!r}")
     if limit is not None:
-        from grmc_plugin.data.labels import LabeledSubset
-
         dataset = LabeledSubset(dataset, list(range(min(limit, len(dataset)))))
     result = evaluate(model, dataset, protocol=protocol, flip_tta=flip_tta, eigen_crop=eigen_crop, crop=crop,
                       clip_min=clip_min, mode=mode, device=resolve_device(device), progress=progress,
@@ -277,7 +269,6 @@ def evaluate_checkpoint(
 
 def write_metrics(result: dict[str, Any], out_dir: str | os.PathLike) -> dict[str, Path]:
     """``metrics.json`` (everything), ``metrics.csv`` (one row) and ``per_image.csv``."""
-    from grmc_plugin.metrics import METRIC_NAMES
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

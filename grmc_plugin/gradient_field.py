@@ -42,6 +42,7 @@ from typing import Any
 import cv2
 import numpy as np
 import torch
+from PIL import Image
 
 __all__ = [
     "gradient_field",
@@ -97,7 +98,6 @@ def to_luminance(image: Any) -> np.ndarray:
     Anything else raises ``ValueError`` saying what was received.
     """
     try:  # PIL is optional here; accept its images without importing it eagerly.
-        from PIL import Image
 
         if isinstance(image, Image.Image):
             image = np.asarray(image.convert("RGB"))

@@ -12,8 +12,12 @@ import os
 from pathlib import Path
 from typing import Sequence
 
+import cv2
 import numpy as np
 
+from grmc_plugin.data.folder import load_rgb
+from grmc_plugin.data.rgbd_folder import write_depth_png
+from grmc_plugin.depth import predict_depth
 from grmc_plugin.errors import ConfigError, DataFormatError
 from grmc_plugin.finetuning import load_depth_model
 from grmc_plugin.io import atomic_write_bytes
@@ -24,7 +28,6 @@ __all__ = ["colorize_depth", "predict_images"]
 
 def colorize_depth(depth: np.ndarray, vmin: float | None = None, vmax: float | None = None) -> np.ndarray:
     """A depth map as an RGB uint8 image (near = bright), using OpenCV's magma colormap."""
-    import cv2
 
     finite = np.isfinite(depth) & (depth > 0)
     lo = float(np.percentile(depth[finite], 1)) if vmin is None and finite.any() else (vmin or 0.0)
@@ -48,11 +51,6 @@ def predict_images(model_path: str | os.PathLike, images: Sequence[str], out_dir
     100 m on images unlike its training data); each row says which fraction
     of the pixels was clipped.
     """
-    import cv2
-
-    from grmc_plugin.data.folder import load_rgb
-    from grmc_plugin.data.rgbd_folder import write_depth_png
-    from grmc_plugin.depth import predict_depth
 
     if isinstance(depth_scale, bool) or not isinstance(depth_scale, (int, float)) or not depth_scale > 0:
         raise ConfigError(f"depth_scale must be > 0 (stored value / scale = metres; 1000 for mm), got {depth_scale!r}")
@@ -79,8 +77,6 @@ def predict_images(model_path: str | os.PathLike, images: Sequence[str], out_dir
 
 
 def _write_png(path: Path, array: np.ndarray) -> None:
-    import cv2
-
     ok, buf = cv2.imencode(".png", array)
     if not ok:  # pragma: no cover - OpenCV encodes uint8/uint16 PNGs
         raise RuntimeError(f"could not encode {path}")

@@ -13,6 +13,7 @@ colleague on a shared cluster can read a checkpoint, an encoder or a report.
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import os
 import shutil
@@ -46,7 +47,6 @@ def current_umask() -> int:
 
 def file_sha256(path: str | os.PathLike) -> str | None:
     """Hex sha256 of a file (``None`` if it cannot be read): which weights a run started from."""
-    import hashlib
 
     try:
         digest = hashlib.sha256()

@@ -38,7 +38,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from grmc_plugin.data.crops import eigen_crop_bounds, eigen_crop_mask, make3d_crop_rows
+from grmc_plugin.data.crops import CENTER_CROP, NYU_CROPS, eigen_crop_bounds, eigen_crop_mask, make3d_crop_rows
 from grmc_plugin.data.make3d import MAKE3D_MAX_DEPTH
 from grmc_plugin.data.transforms_depth import sample_to_tensors
 from grmc_plugin.errors import ConfigError, DataFormatError
@@ -462,7 +462,6 @@ NYU_CROP_CHOICES = ("densedepth", "eigen", "file", "center", "none")
 
 def _crop_box(dataset: Any, protocol: str, crop: str) -> tuple[str, tuple[int, ...] | None]:
     """The crop name and inclusive ``[top, bottom, left, right]`` box at 480 x 640 (``None``: no crop)."""
-    from grmc_plugin.data.crops import CENTER_CROP, NYU_CROPS
 
     if crop not in NYU_CROP_CHOICES:
         raise ValueError(f"evaluate: crop must be one of {', '.join(NYU_CROP_CHOICES)}, got {crop!r}")

@@ -36,7 +36,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from grmc_plugin.data.transforms_depth import sample_to_tensors
 from grmc_plugin.errors import ConfigError, DataFormatError
+from grmc_plugin.metrics import compute_depth_metrics
 from grmc_plugin.transforms import IMAGENET_MEAN, IMAGENET_STD
 
 __all__ = ["DepthProbe", "encoder_feature_maps"]
@@ -99,8 +101,6 @@ class DepthProbe(pl.Callback):
 
     @staticmethod
     def _load(dataset: Any, n: int, size: Sequence[int] | None) -> tuple[torch.Tensor, torch.Tensor]:
-        from grmc_plugin.data.transforms_depth import sample_to_tensors
-
         images, depths = [], []
         for i in range(n):
             t = sample_to_tensors(dataset[i], evaluation=True, index=i)
@@ -155,7 +155,6 @@ class DepthProbe(pl.Callback):
 
     def score(self, encoder: nn.Module) -> dict[str, float]:
         """Fit the readout on the probe's training images and score it on its held-out images."""
-        from grmc_plugin.metrics import compute_depth_metrics
 
         was_training = encoder.training
         encoder.eval()  # frozen: running BN statistics, no dropout

@@ -17,6 +17,7 @@ from typing import Any, Iterable
 
 import torch
 
+from grmc_plugin._version import __version__
 from grmc_plugin.errors import ConfigError
 
 __all__ = ["resolve_device", "accelerator_for", "progress_bar", "cpu_model", "cpu_record", "numerics_environment", "run_environment",
@@ -102,7 +103,6 @@ def numerics_environment() -> dict[str, Any]:
 def run_environment(seed: int) -> dict[str, Any]:
     """A run directory's ``environment.json``: :func:`numerics_environment` plus the version, the CUDA
     build torch runs on (None on CPU), the seed and the command line."""
-    from grmc_plugin._version import __version__
 
     return {"grmc_plugin": __version__, **numerics_environment(),
             "cuda": torch.version.cuda if torch.cuda.is_available() else None, "seed": seed, "argv": list(sys.argv)}

@@ -10,17 +10,24 @@ order that depends only on (seed, epoch, position).
 
 from __future__ import annotations
 
+import importlib.util
 import os
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import pytorch_lightning as pl
 import torch
+from lightning_fabric.plugins.environments import SLURMEnvironment
 from lightning_fabric.utilities.exceptions import MisconfigurationException
-from torch.utils.data import DataLoader, Dataset
+from pytorch_lightning import loggers
+from pytorch_lightning.callbacks import ModelCheckpoint
+from pytorch_lightning.strategies import DDPStrategy
+from torch.utils.data import DataLoader, Dataset, default_collate
 
 from grmc_plugin.checkpoints import AtomicCheckpointIO
-from grmc_plugin.config import TrainerConfig
+from grmc_plugin.config import LOGGERS, TrainerConfig
+from grmc_plugin.data.sampling import ResumableSampler, SeededCollate, SeededDataset
 from grmc_plugin.errors import ConfigError, GrmcError
 from grmc_plugin.runtime import accelerator_for
 
@@ -54,9 +61,6 @@ class FiniteLossGuard(pl.Callback):
 def resumable_loader(dataset: Dataset, *, batch_size: int, seed: int, num_workers: int, collate_fn: Any = None,
                      drop_last: bool) -> tuple[DataLoader, Any]:
     """A DataLoader whose order and augmentations depend only on (seed, epoch, position)."""
-    from torch.utils.data import default_collate
-
-    from grmc_plugin.data.sampling import ResumableSampler, SeededCollate, SeededDataset
 
     sampler = ResumableSampler(len(dataset), seed=seed, batch_size=batch_size)
     loader = DataLoader(
@@ -74,7 +78,6 @@ def resumable_loader(dataset: Dataset, *, batch_size: int, seed: int, num_worker
 
 def build_trainer(t: TrainerConfig, run_dir: Path, extra_callbacks: list[pl.Callback] | None = None) -> pl.Trainer:
     """The Lightning Trainer shared by pretraining and fine-tuning runs."""
-    from pytorch_lightning.callbacks import ModelCheckpoint
 
     checkpoint = ModelCheckpoint(
         dirpath=run_dir / "checkpoints",
@@ -123,8 +126,7 @@ def build_strategy(t: TrainerConfig) -> Any:
     Lightning's distributed sampler is off either way.
     """
     if t.strategy == "fsdp":
-        from functools import partial
-
+        # FSDP only for strategy fsdp: torch.distributed.fsdp is slow to import
         from pytorch_lightning.strategies import FSDPStrategy
         from torch.distributed.fsdp.wrap import size_based_auto_wrap_policy
 
@@ -133,8 +135,6 @@ def build_strategy(t: TrainerConfig) -> Any:
         # encoder stage and decoder level) are gathered one at a time.
         return FSDPStrategy(auto_wrap_policy=partial(size_based_auto_wrap_policy, min_num_params=1_000_000))
     if t.strategy == "ddp" or t.world_size > 1:
-        from pytorch_lightning.strategies import DDPStrategy
-
         return DDPStrategy(find_unused_parameters=False)
     return "auto"
 
@@ -148,7 +148,6 @@ def check_launcher(t: TrainerConfig) -> None:
     one run directory. ``--num-nodes`` > 1 without any launcher would wait in
     the rendezvous forever.
     """
-    from lightning_fabric.plugins.environments import SLURMEnvironment
 
     world = t.world_size
     wanted = f"--num-nodes {t.num_nodes} x --devices {t.devices}"
@@ -183,11 +182,6 @@ def build_loggers(names: str | list[str], run_dir: Path) -> list[Any] | bool:
     resumed run never overwrites earlier logs. A logger whose package is not
     installed is a one-line error saying what to install.
     """
-    import importlib.util
-
-    from pytorch_lightning import loggers
-
-    from grmc_plugin.config import LOGGERS
 
     names = [names] if isinstance(names, str) else list(names)
     if names == ["none"]:

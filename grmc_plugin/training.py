@@ -31,8 +31,11 @@ from grmc_plugin.checkpoints import (
 )
 from grmc_plugin.config import PretrainConfig, ProbeConfig
 from grmc_plugin.data import open_dataset
+from grmc_plugin.data.depth_datasets import open_validation_set
 from grmc_plugin.errors import CheckpointError, ConfigError, DataFormatError, GrmcError
 from grmc_plugin.io import atomic_write_json
+from grmc_plugin.probe import DepthProbe
+from grmc_plugin.registry import get_method
 from grmc_plugin.trainer import build_trainer, check_launcher, resumable_loader
 
 __all__ = ["build_checked", "build_probe", "pretrain", "method_from_checkpoint"]
@@ -56,8 +59,6 @@ def build_checked(cls: Any, kwargs: dict[str, Any]) -> Any:
 
 def build_probe(p: ProbeConfig, method: Any) -> pl.Callback:
     """The ``DepthProbe`` a ``probe:`` config section asks for, normalizing as ``method`` does."""
-    from grmc_plugin.data.depth_datasets import open_validation_set
-    from grmc_plugin.probe import DepthProbe
 
     size = tuple(p.input_size or method.input_size)
     dataset = open_validation_set(p.data, split=p.split, num_images=p.num_train + p.num_val, size=size,
@@ -75,7 +76,6 @@ def pretrain(cfg: PretrainConfig, resume: str | None = None, *, dataset: Any = N
     :func:`~grmc_plugin.data.open_dataset` returns (sample dicts with ``rgb``), PIL images, or
     lightly's ``(image, target, filename)`` triples.
     """
-    from grmc_plugin.registry import get_method
 
     run_dir = Path(cfg.trainer.run_dir)
     ckpt_path = resolve_resume(resume, run_dir)
@@ -135,7 +135,6 @@ def pretrain(cfg: PretrainConfig, resume: str | None = None, *, dataset: Any = N
 
 def method_from_checkpoint(path: str | os.PathLike):
     """Rebuild a pretraining method (weights, queue) from a Lightning checkpoint, safely."""
-    from grmc_plugin.registry import get_method
 
     ckpt = load_checkpoint(path)
     info = ckpt.get("grmc")

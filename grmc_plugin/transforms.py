@@ -31,7 +31,7 @@ from torchvision.transforms import v2 as T
 from torchvision.transforms.v2 import functional as TF
 
 from grmc_plugin.checks import check_size
-from grmc_plugin.gradient_field import DEFAULT_HIGH, DEFAULT_LOW, gradient_field
+from grmc_plugin.gradient_field import DEFAULT_HIGH, DEFAULT_LOW, gradient_field, to_uint8
 
 __all__ = [
     "IMAGENET_MEAN",
@@ -93,8 +93,6 @@ def to_pil_rgb(image: Any) -> Image.Image:
         if image.ndim == 3 and image.shape[0] in (1, 3, 4) and image.shape[-1] not in (1, 3, 4):
             image = np.transpose(image, (1, 2, 0))
     if isinstance(image, np.ndarray):
-        from grmc_plugin.gradient_field import to_uint8
-
         arr = image[:, :, 0] if image.ndim == 3 and image.shape[2] == 1 else image
         if arr.ndim not in (2, 3) or (arr.ndim == 3 and arr.shape[2] not in (3, 4)):
             raise ValueError(f"expected an H x W, H x W x 3 or H x W x 4 image, got shape {image.shape}")

@@ -29,6 +29,7 @@ from typing import Any, Callable, Collection, Mapping
 
 from torch.utils.data import Dataset
 
+from grmc_plugin.data.labels import LabeledSubset
 from grmc_plugin.data.make3d import Make3DDataset, is_make3d_root
 from grmc_plugin.data.nyu import NYUDataZip, NYULabeledMat, NYUTestZip
 from grmc_plugin.data.rgbd_folder import RGBDFolder, is_rgbd_folder
@@ -113,6 +114,7 @@ def detect_depth_format(path: str | os.PathLike) -> str:
         head = fh.read(1024)
     if head[:4] in (b"PK\x03\x04", b"PK\x05\x06") or zipfile.is_zipfile(path):
         return _sniff_zip(path)
+    # h5py only for a .mat file: its import is not paid by zip and folder users
     import h5py
 
     if h5py.is_hdf5(str(path)):
@@ -184,7 +186,6 @@ def open_validation_set(data: str, *, split: str = "train", num_images: int | No
 
 def _spread(dataset: Dataset, n: int | None, exclude: set[int]) -> Dataset:
     """``n`` samples (all when ``None``) evenly spaced over ``dataset``'s indices outside ``exclude``, in order."""
-    from grmc_plugin.data.labels import LabeledSubset
 
     keep = [i for i in range(len(dataset)) if i not in exclude]
     if n is not None and n < len(keep):

@@ -28,6 +28,7 @@ import warnings
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 from torch.utils.data import Dataset
 
@@ -101,6 +102,7 @@ def _stems(folder: Path, prefix: str, suffixes: tuple[str, ...]) -> dict[str, Pa
 
 def load_make3d_depth(path: str | os.PathLike) -> np.ndarray:
     """``Position3DGrid[:, :, 3]`` of a Make3D ``depth_sph_corr-*.mat`` as float32 metres (55 x 305)."""
+    # scipy.io only for the Make3D .mat depth files (import cost)
     import scipy.io
 
     path = Path(path)
@@ -220,8 +222,6 @@ class Make3DDataset(Dataset):
         return len(self.image_files)
 
     def __getitem__(self, index: int) -> dict[str, Any]:
-        import cv2
-
         index = check_index(index, self)
         path = self.image_files[index]
         bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)

@@ -52,11 +52,13 @@ import os
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 from torch.utils.data import Dataset
 
 from grmc_plugin.data.nyu.common import check_index, check_metres
 from grmc_plugin.errors import DataFormatError
+from grmc_plugin.io import atomic_write_bytes
 
 __all__ = [
     "RGBDFolder",
@@ -100,8 +102,6 @@ def _check_scale(depth_scale: Any, invalid_value: Any) -> tuple[float, float]:
 
 
 def _read_png(path: Path) -> np.ndarray:
-    import cv2
-
     raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if raw is None:
         raise DataFormatError(f"{path}: cannot decode the depth PNG (empty, truncated or not a PNG)")
@@ -132,8 +132,6 @@ def _read_npy(path: Path) -> np.ndarray:
 
 
 def _read_exr(path: Path) -> np.ndarray:
-    import cv2
-
     try:
         raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     except cv2.error:
@@ -192,9 +190,6 @@ def write_depth_png(path: str | os.PathLike, depth_m: np.ndarray, depth_scale: f
         >>> read_depth_file(p, depth_scale=256)[0].tolist()
         [[1.0, 2.5]]
     """
-    import cv2
-
-    from grmc_plugin.io import atomic_write_bytes
 
     depth_scale, _ = _check_scale(depth_scale, 0.0)
     depth_m = np.asarray(depth_m)
@@ -328,8 +323,6 @@ class RGBDFolder(Dataset):
         return len(self.stems)
 
     def _read_rgb(self, path: Path) -> np.ndarray:
-        import cv2
-
         bgr = cv2.imread(str(path), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
         if bgr is None:
             raise DataFormatError(f"{path}: cannot decode the image (empty, truncated or not an image)")

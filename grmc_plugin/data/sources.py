@@ -39,6 +39,10 @@ from typing import Any
 
 from torch.utils.data import Dataset
 
+from grmc_plugin.data.folder import ImageFolder
+from grmc_plugin.data.make3d import is_make3d_root
+from grmc_plugin.data.rgbd_folder import is_rgbd_folder
+from grmc_plugin.data.synthetic import SyntheticRGBD
 from grmc_plugin.errors import ConfigError, DataFormatError
 
 __all__ = ["open_dataset", "FOLDER_OPTIONS", "SYNTHETIC"]
@@ -82,6 +86,7 @@ def open_dataset(
     """
     if source is None or (isinstance(source, str) and source == SYNTHETIC):
         return _synthetic(split, labeled, kwargs)
+    # imported here: depth_datasets imports this module (a cycle at the top)
     from grmc_plugin.data.depth_datasets import open_format
 
     if labeled:
@@ -90,8 +95,6 @@ def open_dataset(
 
 
 def _synthetic(split: str, labeled: bool, kwargs: dict[str, Any]) -> Dataset:
-    from grmc_plugin.data.synthetic import SyntheticRGBD
-
     kwargs = {k: v for k, v in kwargs.items() if k not in FOLDER_OPTIONS}
     unknown = sorted(set(kwargs) - set(inspect.signature(SyntheticRGBD).parameters))
     if unknown:
@@ -105,14 +108,11 @@ def _synthetic(split: str, labeled: bool, kwargs: dict[str, Any]) -> Dataset:
 
 
 def _unlabeled(p: Path, split: str, format: str | None, kwargs: dict[str, Any]) -> Dataset:  # noqa: A002
+    # imported here: depth_datasets imports this module (a cycle at the top)
     from grmc_plugin.data.depth_datasets import detect_depth_format, open_format
-    from grmc_plugin.data.make3d import is_make3d_root
-    from grmc_plugin.data.rgbd_folder import is_rgbd_folder
 
     # an rgb/ + depth/ folder is read RGB only: a recursive image folder would take the depth PNGs for photos
     if format is None and p.is_dir() and not is_make3d_root(p) and not is_rgbd_folder(p):
-        from grmc_plugin.data.folder import ImageFolder
-
         return ImageFolder(p, **kwargs)
     if not p.exists():
         raise DataFormatError(f"{p}: no such file or directory (expected an image folder or an NYU Depth v2 file)")

@@ -25,6 +25,7 @@ from __future__ import annotations
 import os
 from typing import Any, Mapping, Sequence
 
+import cv2
 import numpy as np
 import torch
 
@@ -43,7 +44,6 @@ def _check_size(size: Sequence[int] | None) -> tuple[int, int] | None:
 
 def resize_sample(sample: dict[str, Any], size: Sequence[int]) -> dict[str, Any]:
     """Resize to ``size = (H, W)``: bilinear for rgb, nearest for depth and mask (no invented depths)."""
-    import cv2
 
     h, w = _check_size(size)  # type: ignore[misc]
     out = dict(sample)

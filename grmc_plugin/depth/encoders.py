@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from torch import nn
 
-from grmc_plugin.backbones import (  # noqa: F401 - importable from here as before
+from grmc_plugin.backbones import (
     DENSEDEPTH_TAPS,
     ENCODER_TAPS,
     densedepth_taps,
@@ -27,6 +27,7 @@ from grmc_plugin.backbones import (  # noqa: F401 - importable from here as befo
     resolve_taps,
 )
 from grmc_plugin.encoders import IMAGENET_PREFIX, BuiltEncoder, build_encoder, he_init_
+from grmc_plugin.transforms import backbone_normalization
 
 __all__ = ["IMAGENET_PREFIX", "BuiltEncoder", "he_init_", "build_encoder", "load_timm_weights", "normalization",
            "features_model", "densedepth_taps", "resolve_taps", "DENSEDEPTH_TAPS", "ENCODER_TAPS"]
@@ -38,6 +39,5 @@ def normalization(encoder: nn.Module) -> tuple[tuple[float, ...], tuple[float, .
         >>> normalization(build_encoder("random", "resnet18", features_only=True).encoder)[0]
         (0.485, 0.456, 0.406)
     """
-    from grmc_plugin.transforms import backbone_normalization
 
     return backbone_normalization(encoder)

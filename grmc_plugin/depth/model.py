@@ -14,6 +14,7 @@ that into metres. ``DepthModel`` is the Lightning module used for fine-tuning;
 
 from __future__ import annotations
 
+import inspect
 import os
 import warnings
 from typing import Any, Mapping, Sequence
@@ -22,6 +23,7 @@ import numpy as np
 import pytorch_lightning as pl
 import torch
 import torch.nn.functional as F
+from lightly.utils.scheduler import cosine_schedule
 from torch import nn
 
 from grmc_plugin.checks import check_positive
@@ -29,6 +31,7 @@ from grmc_plugin.depth.encoders import IMAGENET_PREFIX, build_encoder, normaliza
 from grmc_plugin.depth.heads import OUTPUT_KINDS, create_head, default_arch_for, default_loss_for, get_head
 from grmc_plugin.errors import CheckpointError, ConfigError
 from grmc_plugin.losses import depth_to_inverse, get_loss, inverse_to_depth
+from grmc_plugin.metrics import compute_depth_metrics
 
 __all__ = ["DepthNet", "DepthModel", "predict_depth", "resize_like"]
 
@@ -148,7 +151,6 @@ def optimizer_settings_changed(saved: Mapping[str, Any], ours: Mapping[str, Any]
     parameters would be a traceback from torch, another lr, scale, schedule or
     kernel silently ignored.
     """
-    import inspect
 
     defaults = {n: p.default for n, p in inspect.signature(DepthModel.__init__).parameters.items()}
     for key in OPTIMIZER_SETTINGS:
@@ -370,8 +372,6 @@ class DepthModel(pl.LightningModule):
         return loss
 
     def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
-        from grmc_plugin.metrics import compute_depth_metrics
-
         loss, raw = self._loss(batch)
         bs = batch["image"].shape[0]
         self.log("val/loss", loss, prog_bar=True, batch_size=bs, sync_dist=True)
@@ -408,7 +408,6 @@ class DepthModel(pl.LightningModule):
         optimizer = self._adam(self._param_groups())
         if self.hparams.get("lr_schedule", "constant") == "constant":
             return optimizer
-        from lightly.utils.scheduler import cosine_schedule
 
         total = max(1, int(self.trainer.estimated_stepping_batches))
         # as in pretraining (MoCoBase): one extra step keeps the last real update at lr > 0

@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from grmc_plugin.checks import check_int, check_seeds, check_size, check_timm_arch
+from grmc_plugin.depth import list_heads
 from grmc_plugin.errors import ConfigError
 from grmc_plugin.experiments.cells import Cells
 from grmc_plugin.experiments.grid import (
@@ -35,10 +36,13 @@ from grmc_plugin.experiments.grid import (
     prior_rows,
 )
 from grmc_plugin.experiments.paper import HEADS, LABEL_FRACTIONS, TABLE1_METHODS
-from grmc_plugin.experiments.presets import load_preset, with_preset
 from grmc_plugin.experiments.parallel import fill_cells, job_count, torch_threads, usable_cores
+from grmc_plugin.experiments.presets import load_preset, with_preset
 from grmc_plugin.experiments.tables import benchmark_markdown
 from grmc_plugin.io import atomic_write, atomic_write_json, write_csv
+from grmc_plugin.registry import list_methods
+from grmc_plugin.report import plot_label_efficiency, plot_training_curves
+from grmc_plugin.report.curves import latest_metrics_csv
 from grmc_plugin.runtime import numerics_environment, progress_bar
 
 __all__ = ["BenchmarkSettings", "run_benchmark"]
@@ -194,9 +198,6 @@ class BenchmarkSettings:
         return out
 
     def validate(self) -> None:
-        from grmc_plugin.depth import list_heads
-        from grmc_plugin.registry import list_methods
-
         known = list_methods()
         bad = [m for m in self.methods if m not in known]
         if bad:
@@ -342,8 +343,6 @@ def write_benchmark_figures(out: Path, rows: Sequence[Mapping[str, Any]], s: Ben
     """
     if importlib.util.find_spec("matplotlib") is None:
         return {}
-    from grmc_plugin.report.curves import latest_metrics_csv
-    from grmc_plugin.report import plot_label_efficiency, plot_training_curves
 
     paths: dict[str, str] = {}
     curves: dict[str, dict[float, list[float]]] = {}

@@ -20,10 +20,20 @@ import warnings
 from pathlib import Path
 from typing import Any, Callable, Iterator, Mapping, Sequence
 
+import cv2
 import numpy as np
+import torch
 
+from grmc_plugin.config import FinetuneConfig, PretrainConfig
+from grmc_plugin.data import open_dataset
+from grmc_plugin.data.crops import NYU_CROPS
+from grmc_plugin.data.synthetic import SyntheticRGBD
 from grmc_plugin.errors import CheckpointError, ConfigError
+from grmc_plugin.finetuning import evaluate_checkpoint, finetune, load_depth_model, write_metrics
 from grmc_plugin.io import atomic_directory, atomic_write_json
+from grmc_plugin.metrics import METRIC_NAMES, crop_description, evaluate
+from grmc_plugin.runtime import resolve_device
+from grmc_plugin.training import pretrain
 
 __all__ = ["CellSettingsError", "materialize_unlabeled"]
 
@@ -45,8 +55,6 @@ def scoring_text(clip_min: float = 1e-3) -> str:
         >>> scoring_text()
         'densedepth crop [20:460, 24:616] (at 480 x 640, scaled to the image), predictions clipped to [0.001, 10] m, flip TTA, per-image mean'
     """
-    from grmc_plugin.data.crops import NYU_CROPS
-    from grmc_plugin.metrics import crop_description
 
     crop = crop_description({"crop": SCORING_CROP, "crop_box": NYU_CROPS[SCORING_CROP], "protocol": "nyu"})
     return f"{crop} (at 480 x 640, scaled to the image), predictions clipped to [{clip_min:g}, 10] m, flip TTA, per-image mean"
@@ -84,8 +92,6 @@ def paired_pretrain_seed(seeds: Sequence[int], pretrain_seeds: Sequence[int], se
 
 
 def all_metrics() -> tuple[str, ...]:
-    from grmc_plugin.metrics import METRIC_NAMES
-
     return tuple(METRIC_NAMES)
 
 
@@ -125,7 +131,6 @@ def cached_synthetic(n: int, size: Sequence[int], **kwargs: Any):
     attribute ``grmc_plugin.data.labels.dataset_names`` would render the whole
     pool just to read them.
     """
-    from grmc_plugin.data import open_dataset
 
     ds = open_dataset(None, kwargs.pop("split", "train"), num_images=int(n), size=tuple(int(s) for s in size),
                       cache=True, **kwargs)
@@ -166,8 +171,6 @@ def materialize_unlabeled(root: str | os.PathLike, num_images: int, size: Sequen
     once instead of once per epoch is what makes CPU pretraining affordable.
     The images are exactly ``SyntheticRGBD(num_images, size, split="unlabeled", seed=seed)``.
     """
-    import cv2
-    import torch
 
     root = Path(root)
     spec = {"num_images": int(num_images), "size": [int(s) for s in size], "split": "unlabeled", "seed": int(seed)}
@@ -178,7 +181,6 @@ def materialize_unlabeled(root: str | os.PathLike, num_images: int, size: Sequen
                 return root
         except json.JSONDecodeError:
             pass
-    from grmc_plugin.data.synthetic import SyntheticRGBD
 
     ds = SyntheticRGBD(num_images=int(num_images), size=tuple(size), split="unlabeled", seed=seed, load_depth=False)
     loader = torch.utils.data.DataLoader(ds, batch_size=None, num_workers=num_workers,
@@ -278,8 +280,6 @@ def pretrain_cell(cells: Cells, run_dir: Path, cfg_dict: dict, *, keep_checkpoin
     Without ``keep_checkpoint`` the Lightning checkpoint is deleted once the
     encoder is exported and the cell recorded (it is only needed to resume).
     """
-    from grmc_plugin.config import PretrainConfig
-    from grmc_plugin.training import pretrain
 
     state = cells.read(run_dir, cfg_dict)
     if state is not None:
@@ -311,8 +311,6 @@ def finetune_cell(
 
     ``train_sets`` provides the (cached) synthetic training set when the config names no data path.
     """
-    from grmc_plugin.config import FinetuneConfig
-    from grmc_plugin.finetuning import finetune, write_metrics
 
     state = cells.read(run_dir, cfg_dict)
     ckpt = run_dir / "checkpoints" / "last.ckpt"
@@ -357,14 +355,11 @@ def _same_scoring(saved: Mapping[str, Any] | None, evaluator: Callable[[str], di
 
 def _threads() -> int:
     """The torch threads a cell ran with: its numbers depend on them (the order of float sums)."""
-    import torch
 
     return torch.get_num_threads()
 
 
 def _check_final_checkpoint(path: Path, global_step: int) -> None:
-    import torch
-
     ckpt = torch.load(path, map_location="cpu", weights_only=True)
     if int(ckpt.get("global_step", -1)) != global_step:
         raise CheckpointError(
@@ -379,8 +374,6 @@ def _check_final_checkpoint(path: Path, global_step: int) -> None:
 def synthetic_evaluator(dataset: Any, device: str, batch_size: int = 16,
                         clip_min: float | None = None) -> Callable[[str], dict]:
     def run(ckpt: str) -> dict:
-        from grmc_plugin.finetuning import load_depth_model
-
         result = _synthetic_score(load_depth_model(ckpt), dataset, device, batch_size, clip_min)
         result["model"] = ckpt
         result["data"] = repr(dataset)
@@ -394,8 +387,6 @@ def synthetic_evaluator(dataset: Any, device: str, batch_size: int = 16,
 def _synthetic_score(model: Any, dataset: Any, device: str, batch_size: int = 16,
                      clip_min: float | None = None) -> dict:
     """``model`` (anything with ``predict``) scored as every synthetic cell is: NYU protocol, flip TTA, SCORING_CROP."""
-    from grmc_plugin.metrics import evaluate
-    from grmc_plugin.runtime import resolve_device
 
     return evaluate(model, dataset, protocol="nyu", flip_tta=True, crop=SCORING_CROP, batch_size=batch_size,
                     device=resolve_device(device), clip_min=clip_min)
@@ -407,6 +398,7 @@ def synthetic_prior_scores(train: Any, counts: Sequence[int], seeds: Sequence[in
 
     One place for the demo's and Table 2's prior rows, so the baseline cannot be scored unlike the networks.
     """
+    # imported here: prior imports cells (a cycle at the top)
     from grmc_plugin.experiments.prior import label_mean_priors
 
     return label_mean_priors(train, counts, seeds,
@@ -415,8 +407,6 @@ def synthetic_prior_scores(train: Any, counts: Sequence[int], seeds: Sequence[in
 
 def file_evaluator(path: str, device: str, clip_min: float | None = None) -> Callable[[str], dict]:
     def run(ckpt: str) -> dict:
-        from grmc_plugin.finetuning import evaluate_checkpoint
-
         return evaluate_checkpoint(ckpt, path, device=device, progress=False, clip_min=clip_min)
 
     run.clip_min = clip_min  # type: ignore[attr-defined]
@@ -429,5 +419,3 @@ def file_evaluator(path: str, device: str, clip_min: float | None = None) -> Cal
 def advance_progress(progress: Any, n: int = 1) -> None:
     if progress is not None:
         progress.update(n)
-
-

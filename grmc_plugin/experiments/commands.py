@@ -23,11 +23,14 @@ import sys
 from pathlib import Path
 from typing import Any, Sequence
 
+import yaml
+
 from grmc_plugin.experiments.benchmark import BenchmarkSettings, run_benchmark
 from grmc_plugin.experiments.demo import run_demo
 from grmc_plugin.experiments.demo_settings import PRECISIONS, DemoSettings
 from grmc_plugin.experiments.paper import HEADS, LABEL_FRACTIONS, TABLE1_METHODS
 from grmc_plugin.experiments.presets import layered_values
+from grmc_plugin.registry import get_method, list_methods
 
 __all__ = ["add_benchmark_parser", "add_demo_parser", "benchmark_settings_from_args", "demo_settings_from_args"]
 
@@ -134,7 +137,6 @@ def _given_flags(args: argparse.Namespace) -> dict[str, Any]:
 
 def _print_settings(settings: BenchmarkSettings | DemoSettings) -> None:
     """The settings a run would use, as ``--print-config`` shows them: resolved and validated first."""
-    import yaml
 
     plain = json.loads(json.dumps(dataclasses.asdict(settings.resolved()), default=str))  # tuples -> lists
     print(yaml.safe_dump(plain, sort_keys=False), end="")
@@ -221,8 +223,6 @@ def demo_settings_from_args(args: argparse.Namespace) -> DemoSettings:
     flags = _given_flags(args)
     chosen = flags.pop("methods", None)
     if chosen:
-        from grmc_plugin.registry import get_method, list_methods
-
         import grmc_plugin.methods  # noqa: F401 - the built-in methods register on import
 
         chosen = tuple(dict.fromkeys(chosen))

@@ -18,6 +18,9 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Mapping, NamedTuple, Sequence
 
+import torch
+
+from grmc_plugin.experiments.calibration import run_calibration
 from grmc_plugin.experiments.cells import (
     Cells,
     TrainSets,
@@ -36,19 +39,16 @@ from grmc_plugin.experiments.cells import (
 from grmc_plugin.experiments.claim import claim_check
 from grmc_plugin.experiments.demo_report import demo_figures, write_demo_index
 from grmc_plugin.experiments.demo_settings import DemoSettings
-from grmc_plugin.experiments.calibration import run_calibration
-from grmc_plugin.experiments.method_view import method_view
 from grmc_plugin.experiments.efficiency import EfficiencyInterval, efficiency_per_budget
+from grmc_plugin.experiments.method_view import method_view
+from grmc_plugin.experiments.paper import VALIDATION_SPLIT
 from grmc_plugin.experiments.parallel import job_count, run_in_workers, torch_threads, worker_state
 from grmc_plugin.experiments.stats import PairedDifference, paired_difference
-from grmc_plugin.experiments.paper import VALIDATION_SPLIT
 from grmc_plugin.experiments.tables import demo_markdown, demo_notes, demo_table
 from grmc_plugin.io import atomic_write_json, write_csv
-from grmc_plugin.runtime import numerics_environment, progress_bar
+from grmc_plugin.runtime import numerics_environment, progress_bar, resolve_device
 
 __all__ = ["DemoSettings", "run_demo", "demo_markdown", "demo_table", "demo_verdict"]
-
-
 
 
 def _demo_runs(s: DemoSettings) -> list[tuple[str, str, int, int]]:
@@ -66,7 +66,6 @@ def _demo_runs(s: DemoSettings) -> list[tuple[str, str, int, int]]:
 # ======================================================================================
 def run_demo(settings: DemoSettings | None = None) -> dict[str, Any]:
     """Pretrain, fine-tune, evaluate and write the report; returns the table, verdict, timing and paths."""
-    import torch
 
     s = (settings or DemoSettings()).resolved()
     started, load_start = time.time(), _load_avg()
@@ -121,7 +120,6 @@ def run_demo(settings: DemoSettings | None = None) -> dict[str, Any]:
 
 def _jobs_and_threads(s: DemoSettings) -> tuple[int, int | None]:
     """Worker processes and torch threads per cell (``None``: torch's default, on a GPU)."""
-    from grmc_plugin.runtime import resolve_device
 
     jobs = job_count(s)
     threads = s.threads if s.threads is not None else (None if resolve_device(s.device) == "cuda" else 1)
@@ -280,7 +278,6 @@ def _finetune_task(run: tuple[str, str, int, int], encoders: dict[tuple[str, int
 def _fill_in_workers(s: DemoSettings, cells: Cells, folder: Path, runs: Sequence[tuple[str, str, int, int]],
                      jobs: int, threads: int | None) -> int:
     """Train every unfinished cell in ``jobs`` processes (pretraining first); returns the cells they trained."""
-    import torch
 
     trained = 0
 
@@ -313,7 +310,6 @@ def _load_avg() -> list[float] | None:
 
 def _demo_timing(s: DemoSettings, cells: Cells, out: Path, report: Path, started: float,
                  load_start: list[float] | None) -> dict[str, Any]:
-    import torch
 
     wall = time.time() - started
     timing = {"wall_s": round(wall, 1), "load_avg_start": load_start, "load_avg_end": _load_avg(),

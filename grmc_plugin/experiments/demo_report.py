@@ -12,7 +12,18 @@ from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
 import numpy as np
 
+from grmc_plugin.depth import predict_depth
+from grmc_plugin.encoders import build_encoder
 from grmc_plugin.experiments.cells import cached_synthetic
+from grmc_plugin.finetuning import load_depth_model
+from grmc_plugin.report import (
+    plot_first_layer_kernels,
+    plot_gradient_field,
+    plot_label_efficiency,
+    plot_predictions,
+    plot_training_curves,
+    write_report_index,
+)
 from grmc_plugin.report.curves import latest_metrics_csv
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -20,8 +31,6 @@ if TYPE_CHECKING:  # pragma: no cover
 
 
 def write_demo_index(report: Path, markdown: str, figures: Mapping[str, Path], notes: str) -> Path:
-    from grmc_plugin.report import write_report_index
-
     return write_report_index(report, title="grmc demo: gradient-field MoCo vs MoCo vs random initialisation",
                               tables_markdown=markdown, figures=figures, notes=notes)
 
@@ -29,10 +38,6 @@ def write_demo_index(report: Path, markdown: str, figures: Mapping[str, Path], n
 def demo_figures(s: DemoSettings, report: Path, encoders: Mapping[tuple[str, int], str],
                  pretrain_dirs: Mapping[tuple[str, int], Path], results: Sequence[Mapping[str, Any]], eval_set: Any,
                  out: Path) -> dict[str, Path]:
-    from grmc_plugin.depth import predict_depth
-    from grmc_plugin.encoders import build_encoder
-    from grmc_plugin.finetuning import load_depth_model
-    from grmc_plugin.report import plot_first_layer_kernels, plot_gradient_field, plot_predictions
 
     figures: dict[str, Path] = {}
     # Fig. 3 on a larger render of the first pretraining scene, so the edges are visible.
@@ -71,7 +76,6 @@ def demo_figures(s: DemoSettings, report: Path, encoders: Mapping[tuple[str, int
 def _demo_curves(s: DemoSettings, report: Path, pretrain_dirs: Mapping[tuple[str, int], Path],
                  results: Sequence[Mapping[str, Any]], out: Path) -> dict[str, Path]:
     """Label efficiency, pretraining (loss, similarities, probe) and fine-tuning validation curves."""
-    from grmc_plugin.report import plot_label_efficiency, plot_training_curves
 
     figures: dict[str, Path] = {}
     curves: dict[str, dict[float, list[float]]] = {}

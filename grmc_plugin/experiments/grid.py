@@ -15,10 +15,11 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Mapping, NamedTuple
 
 from grmc_plugin.data import open_dataset
+from grmc_plugin.data.labels import num_labeled as count_labels
 from grmc_plugin.errors import ConfigError, GrmcError
 from grmc_plugin.experiments.cells import (
-    CellSettingsError,
     Cells,
+    CellSettingsError,
     TrainSets,
     advance_progress,
     all_metrics,
@@ -34,8 +35,8 @@ from grmc_plugin.experiments.cells import (
     synthetic_prior_scores,
 )
 from grmc_plugin.experiments.efficiency import fraction_key
-from grmc_plugin.experiments.paper import SHIFT_DESCRIPTION, SHIFT_SPLIT, TABLE2_METHODS, TABLE3_METHODS, arch_for
 from grmc_plugin.experiments.method_view import MethodView, method_view
+from grmc_plugin.experiments.paper import SHIFT_DESCRIPTION, SHIFT_SPLIT, TABLE2_METHODS, TABLE3_METHODS, arch_for
 from grmc_plugin.methods.base import method_arguments
 from grmc_plugin.registry import get_method
 
@@ -248,7 +249,6 @@ class BenchmarkRun:
     given_up: dict[str, str] = field(default_factory=dict)  # the same, from worker processes (--jobs)
 
 
-
 def unlabeled_source(run: BenchmarkRun) -> tuple[str | None, int | None]:
     """``(data path, number of images)`` the pretraining cells read; renders the synthetic pool once."""
     s, plan = run.s, run.plan
@@ -314,7 +314,6 @@ def prior_rows(run: BenchmarkRun) -> list[dict[str, Any]]:
     Not on NYU: its test file is scored by path (``file_evaluator``), and the prior would read every labeled
     depth map of the training file.
     """
-    from grmc_plugin.data.labels import num_labeled as count_labels
 
     s = run.s
     if s.nyu or 2 not in s.tables:
@@ -363,7 +362,6 @@ def _cell_encoder(run: BenchmarkRun, encoders: Mapping[tuple[str, str, int], str
 
 def finetune_cell_rows(run: BenchmarkRun, cell: Mapping[str, Any], encoders: Mapping[tuple[str, str, int], str],
                        num_train: int) -> list[dict[str, Any]]:
-    from grmc_plugin.data.labels import num_labeled as count_labels
 
     s = run.s
     head, method, fraction, seed = cell["head"], cell["method"], cell["fraction"], cell["seed"]

@@ -7,6 +7,8 @@ synthetic stand-in splits (for Make3D, and the demo's validation split).
 
 from __future__ import annotations
 
+from grmc_plugin.depth import DEFAULT_ARCH
+
 __all__ = [
     "TABLE1_METHODS",
     "TABLE2_METHODS",
@@ -79,6 +81,5 @@ VALIDATION_SPLIT = dict(split="train", seed=1)
 
 def arch_for(head: str, arch: str | None) -> str:
     """The encoder of ``head`` in the grid: ``arch`` when given, else the paper's (DenseNet-161 / ResNet-50)."""
-    from grmc_plugin.depth import DEFAULT_ARCH
 
     return arch or DEFAULT_ARCH[head]

@@ -26,10 +26,14 @@ from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Hashable, Iterator, Mapping, NamedTuple, Sequence, Tuple
 
+import torch
+
 from grmc_plugin.errors import ConfigError, GrmcError
-from grmc_plugin.registry import UnknownNameError
+from grmc_plugin.registry import UnknownNameError, import_plugins, imported_plugins
+from grmc_plugin.runtime import resolve_device
 
 if TYPE_CHECKING:  # pragma: no cover
+    # imported here: grid imports this module (a cycle at the top)
     from grmc_plugin.experiments.benchmark import BenchmarkSettings
     from grmc_plugin.experiments.grid import BenchmarkRun
 
@@ -46,7 +50,6 @@ def usable_cores() -> int:
 
 def job_count(s: "BenchmarkSettings") -> int:
     """The worker processes for ``s.jobs`` (0: one per usable core, at most 8, and 1 on a GPU)."""
-    from grmc_plugin.runtime import resolve_device
 
     if s.jobs:
         return int(s.jobs)
@@ -56,7 +59,6 @@ def job_count(s: "BenchmarkSettings") -> int:
 @contextlib.contextmanager
 def torch_threads(n: int | None) -> Iterator[None]:
     """Run the block with ``n`` torch intra-op threads (unchanged for ``None``)."""
-    import torch
 
     before = torch.get_num_threads()
     if n:
@@ -77,10 +79,6 @@ def _worker_start(build: Callable[..., Any], build_args: tuple, threads: int, pl
     # Ctrl-C reaches the whole process group: the parent stops the workers, who must not print tracebacks.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
-        import torch
-
-        from grmc_plugin.registry import import_plugins
-
         torch.set_num_threads(threads)
         import_plugins(plugins)  # a third-party method or head registers in this process too
         _WORKER["state"] = build(*build_args)
@@ -114,7 +112,6 @@ def run_in_workers(jobs: int, threads: int, build: Callable[..., Any], build_arg
     a value (at once for ``key=None``); ``values`` maps root keys to values.
     An exception in a task stops every worker and is raised here.
     """
-    from grmc_plugin.registry import imported_plugins
 
     waiting: dict[Hashable, list[Callable[[dict], Task]]] = {}
     ready: list[Callable[[dict], Task]] = []
@@ -170,6 +167,7 @@ class _Done(NamedTuple):
 
 
 def _benchmark_run(settings: "BenchmarkSettings") -> "BenchmarkRun":
+    # imported here: grid imports this module (a cycle at the top)
     from grmc_plugin.experiments.cells import Cells
     from grmc_plugin.experiments.grid import BenchmarkRun, evaluation_sets, plan_cells
 
@@ -185,6 +183,7 @@ def _report(run: "BenchmarkRun", encoder: str | None, before: tuple[int, int]) -
 
 
 def _pretrain_task(source: tuple[str | None, int | None], key: tuple[str, str, int]) -> _Done:
+    # imported here: grid imports this module (a cycle at the top)
     from grmc_plugin.experiments.grid import pretrain_one
 
     run = worker_state()
@@ -193,6 +192,7 @@ def _pretrain_task(source: tuple[str | None, int | None], key: tuple[str, str, i
 
 
 def _finetune_task(index: int, encoders: dict[tuple[str, str, int], str], num_train: int) -> _Done:
+    # imported here: grid imports this module (a cycle at the top)
     from grmc_plugin.experiments.grid import finetune_cell_rows
 
     run = worker_state()
@@ -208,6 +208,7 @@ def fill_cells(run: "BenchmarkRun", jobs: int, threads: int) -> int:
     without trying again); an error in the settings of a finished cell, or a
     bug, stops the whole run as it would without ``--jobs``.
     """
+    # imported here: grid imports this module (a cycle at the top)
     from grmc_plugin.experiments.cells import advance_progress
     from grmc_plugin.experiments.grid import pretraining_key, pretraining_keys, train_pool_size, unlabeled_source
 

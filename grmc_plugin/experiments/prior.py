@@ -28,6 +28,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from grmc_plugin.data.labels import dataset_names, select_labeled_subset
+from grmc_plugin.data.transforms_depth import sample_to_tensors
 from grmc_plugin.errors import DataFormatError
 
 __all__ = ["LabelMeanPrior", "label_mean_priors"]
@@ -51,7 +53,6 @@ class LabelMeanPrior:
 
         A pixel that no labeled image covers gets the median of all their valid depths.
         """
-        from grmc_plugin.data.transforms_depth import sample_to_tensors
 
         maps, masks = [], []
         for i in indices:
@@ -87,7 +88,6 @@ def label_mean_priors(train_set: Any, counts: Sequence[int], seeds: Sequence[int
     The subset is chosen exactly as the fine-tuning runs choose theirs (by sample name, with the
     seed), so each prior sees the labels of the runs it is compared with.
     """
-    from grmc_plugin.data.labels import dataset_names, select_labeled_subset
 
     names = dataset_names(train_set)
     for n in counts:

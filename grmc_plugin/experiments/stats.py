@@ -29,6 +29,7 @@ HIGHER_IS_BETTER = frozenset({"d1", "d2", "d3"})
 
 
 def _t_quantile(df: int, level: float = 0.975) -> float:
+    # scipy.stats costs about a second to import; only the intervals need it
     from scipy.stats import t
 
     return float(t.ppf(level, df))

@@ -10,7 +10,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any, Mapping, Sequence
 
-
+from grmc_plugin.data.make3d import MAKE3D_MAX_DEPTH
+from grmc_plugin.depth import DEFAULT_ARCH
 from grmc_plugin.experiments.cells import scoring_text
 from grmc_plugin.experiments.claim import claim_check
 from grmc_plugin.experiments.efficiency import (
@@ -20,7 +21,7 @@ from grmc_plugin.experiments.efficiency import (
     format_percent,
     fraction_key,
 )
-from grmc_plugin.experiments.stats import PairedDifference, paired_difference
+from grmc_plugin.experiments.grid import table2_fractions
 from grmc_plugin.experiments.paper import (
     HEAD_TITLES,
     PAPER_TABLE1,
@@ -32,10 +33,12 @@ from grmc_plugin.experiments.paper import (
     ZERO_SHOT_METRICS,
     arch_for,
 )
-from grmc_plugin.experiments.grid import table2_fractions
+from grmc_plugin.experiments.stats import PairedDifference, paired_difference
+from grmc_plugin.metrics import crop_description
 from grmc_plugin.runtime import environment_text
 
 if TYPE_CHECKING:
+    # imported here: calibration imports tables (a cycle at the top)
     from grmc_plugin.experiments.benchmark import BenchmarkSettings
     from grmc_plugin.experiments.demo_settings import DemoSettings
 
@@ -128,9 +131,6 @@ def _finetune_length(s: BenchmarkSettings) -> str:
 def _scored_line(zero_shot: str | None = None, clip_min: float = 1e-3) -> str:
     """How the table above was scored: the NYU-protocol crop and clip, or Make3D's C1 protocol for its column."""
     if zero_shot == "make3d":
-        from grmc_plugin.data.make3d import MAKE3D_MAX_DEPTH
-        from grmc_plugin.metrics import crop_description
-
         # what file_evaluator -> evaluate_checkpoint does on a Make3D folder with its defaults
         text = (f"{crop_description({'protocol': 'make3d'})} (gt < {MAKE3D_MAX_DEPTH:g} m), predictions clipped to "
                 f"[{clip_min:g}, {MAKE3D_MAX_DEPTH:g}] m, flip TTA, per-image mean")
@@ -140,8 +140,6 @@ def _scored_line(zero_shot: str | None = None, clip_min: float = 1e-3) -> str:
 
 
 def _table1_lines(rows: Rows, s: BenchmarkSettings) -> list[str]:
-    from grmc_plugin.depth import DEFAULT_ARCH
-
     lines = ["## Table 1: depth estimation by encoder initialisation", "",
              "| model | init | | d1 ↑ | d2 ↑ | d3 ↑ | rel ↓ | rms ↓ | log10 ↓ |",
              "|---|---|---|---|---|---|---|---|---|"]
@@ -170,8 +168,6 @@ def _table1_lines(rows: Rows, s: BenchmarkSettings) -> list[str]:
 
 
 def _table2_lines(rows: Rows, s: BenchmarkSettings) -> list[str]:
-    from grmc_plugin.depth import DEFAULT_ARCH
-
     fractions = table2_fractions(s)
     arch = arch_for("densedepth", s.arch)
     t2 = [r for r in rows if r["table"] == 2 and r.get("protocol", "finetune") == "finetune"]
@@ -213,6 +209,7 @@ def _table2_lines(rows: Rows, s: BenchmarkSettings) -> list[str]:
 
 def _calibration_lines(rows: Rows) -> list[str]:
     """Whether this run's instrument could see: random init and the prior only (:mod:`.calibration`)."""
+    # imported here: calibration imports tables (a cycle at the top)
     from grmc_plugin.experiments.calibration import run_calibration
 
     good = [r for r in rows if r["status"] == "ok" and r.get("d1") is not None]
@@ -304,8 +301,6 @@ def _table2_differences(t2: Rows, methods: Sequence[str], fractions: Sequence[fl
 
 
 def _table3_lines(rows: Rows, s: BenchmarkSettings, eval_desc: Mapping[str, str], zero_shot: str) -> list[str]:
-    from grmc_plugin.depth import DEFAULT_ARCH
-
     arch = arch_for("densedepth", s.arch)
     title = "Make3D, zero-shot" if zero_shot == "make3d" else "shifted synthetic split, zero-shot (NOT Make3D)"
     lines = [f"## Table 3: {title} (DenseDepth / {arch}, fine-tuned on the training data only)", "",

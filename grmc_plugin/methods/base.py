@@ -20,8 +20,11 @@ import torch
 from lightly.utils.scheduler import cosine_schedule
 from torch import nn
 
-from grmc_plugin.errors import CheckpointError, ConfigError
+from grmc_plugin._version import __version__
 from grmc_plugin.checks import check_int, check_size, check_timm_arch
+from grmc_plugin.encoders import IMAGENET_PREFIX, build_encoder
+from grmc_plugin.errors import CheckpointError, ConfigError
+from grmc_plugin.export import export_encoder
 from grmc_plugin.transforms import backbone_normalization
 
 __all__ = ["PretrainMethod", "method_arguments"]
@@ -142,7 +145,6 @@ class PretrainMethod(pl.LightningModule):
             >>> PretrainMethod.build_backbone("resnet18").num_classes
             0
         """
-        from grmc_plugin.encoders import IMAGENET_PREFIX, build_encoder
 
         if not weights:
             return build_encoder("random", arch).encoder
@@ -202,8 +204,6 @@ class PretrainMethod(pl.LightningModule):
 
     # ---------------------------------------------------------------- metadata
     def export_metadata(self) -> dict[str, Any]:
-        from grmc_plugin._version import __version__
-
         hp = {k: (list(v) if isinstance(v, tuple) else v) for k, v in dict(self.hparams).items()}
         meta: dict[str, Any] = {
             "plugin_version": __version__,
@@ -221,15 +221,12 @@ class PretrainMethod(pl.LightningModule):
 
     def export(self, path: str | Path, metadata: Mapping[str, Any] | None = None) -> Path:
         """Export the query encoder (see :mod:`grmc_plugin.export`)."""
-        from grmc_plugin.export import export_encoder
 
         meta = self.export_metadata()
         meta.update(dict(metadata or {}))
         return export_encoder(self.query_encoder, path, arch=self.arch, metadata=meta)
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        from grmc_plugin._version import __version__
-
         checkpoint["grmc"] = {"method": self.method_name, "plugin_version": __version__, "arch": self.arch}
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:

@@ -21,11 +21,12 @@ from typing import Any, Sequence
 
 import torch
 
-from grmc_plugin.errors import ConfigError
-from grmc_plugin.methods.moco_base import MoCoBase  # also importable from here, as before
 from grmc_plugin.checks import check_prob, check_range
+from grmc_plugin.errors import ConfigError
+from grmc_plugin.gradient_field import gradient_field_torch
+from grmc_plugin.methods.moco_base import MoCoBase
 from grmc_plugin.registry import register_method
-from grmc_plugin.transforms import GradientFieldCollate, GradientFieldPairTransform
+from grmc_plugin.transforms import KEY_MEAN, KEY_STD, GradientFieldCollate, GradientFieldPairTransform
 
 __all__ = ["MoCoBase", "GradMoCo"]
 
@@ -87,12 +88,8 @@ class GradMoCo(MoCoBase):
         if self.hparams.key_field != "device":
             # the loader ships the one-channel field; a 3-channel key (a batch built elsewhere) is used as is
             return key.expand(-1, 3, -1, -1) if key.ndim == 4 and key.shape[1] == 1 else key
-        from grmc_plugin.gradient_field import gradient_field_torch
 
         field = gradient_field_torch(key, self.hparams.low, self.hparams.high)
         if self.hparams.key_standardize:
-            from grmc_plugin.transforms import KEY_MEAN, KEY_STD
-
             field = (field - KEY_MEAN) / KEY_STD
         return field.expand(-1, 3, -1, -1).contiguous()
-

@@ -16,7 +16,9 @@ import torch
 from torch import nn
 from torchvision.transforms import v2 as T
 
+from grmc_plugin.encoders import IMAGENET_PREFIX, build_encoder, he_init_
 from grmc_plugin.errors import ConfigError
+from grmc_plugin.io import file_sha256
 from grmc_plugin.methods.base import PretrainMethod
 from grmc_plugin.registry import register_method
 from grmc_plugin.transforms import IMAGENET_MEAN, IMAGENET_STD, first_image, size2, to_normalized_tensor, to_pil_rgb
@@ -97,7 +99,6 @@ class RandomInit(NoTraining, PretrainMethod):
         if base.get("backbone_weights"):
             raise ConfigError("method 'random' starts from He initialization: remove model.backbone_weights")
         super().__init__(**base)
-        from grmc_plugin.encoders import he_init_
 
         he_init_(self.backbone)
 
@@ -118,12 +119,6 @@ def _imagenet_weights(arch: str, weights: str | Path | None) -> Path:
     if not path.is_file():
         raise ConfigError(f"model.backbone_weights: {path} does not exist (a local timm weights file for {arch!r})")
     return path
-
-
-def file_sha256(path: Path) -> str | None:
-    from grmc_plugin.io import file_sha256
-
-    return file_sha256(path)
 
 
 @register_method("imagenet")
@@ -152,7 +147,6 @@ class ImageNetInit(NoTraining, PretrainMethod):
             >>> ImageNetInit.depth_encoder("w.safetensors"), ImageNetInit.depth_encoder(None)
             ('imagenet:w.safetensors', None)
         """
-        from grmc_plugin.encoders import IMAGENET_PREFIX
 
         return f"{IMAGENET_PREFIX}{weights}" if weights else None
 
@@ -163,8 +157,6 @@ class ImageNetInit(NoTraining, PretrainMethod):
 
     @staticmethod
     def build_backbone(arch: str, weights: str | None = None) -> nn.Module:
-        from grmc_plugin.encoders import IMAGENET_PREFIX, build_encoder
-
         return build_encoder(f"{IMAGENET_PREFIX}{_imagenet_weights(arch, weights)}", arch).encoder
 
     def export_metadata(self) -> dict[str, Any]:

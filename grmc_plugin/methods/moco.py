@@ -18,11 +18,12 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 import torch
+from lightly.transforms import MoCoV2Transform
 from torchvision.transforms import v2 as T
 
+from grmc_plugin.checks import check_prob, check_range
 from grmc_plugin.errors import ConfigError
 from grmc_plugin.methods.moco_base import MoCoBase
-from grmc_plugin.checks import check_prob, check_range
 from grmc_plugin.registry import register_method
 from grmc_plugin.transforms import (
     IMAGENET_MEAN,
@@ -93,7 +94,6 @@ class MoCoV2PairTransform:
         mean: Sequence[float] = IMAGENET_MEAN,
         std: Sequence[float] = IMAGENET_STD,
     ) -> None:
-        from lightly.transforms import MoCoV2Transform
 
         self.input_size = size2(input_size)
         self.transform = MoCoV2Transform(

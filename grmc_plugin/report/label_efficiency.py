@@ -113,6 +113,7 @@ def _draw_paper(
 
 
 def _format_axes(ax: Any, fractions: set[float], metric: str) -> None:
+    # matplotlib is the optional viz extra
     from matplotlib.ticker import FuncFormatter, NullLocator
 
     ax.set_xscale("log")

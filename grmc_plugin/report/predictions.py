@@ -130,6 +130,7 @@ def plot_predictions(
     _check_inputs(rgbs, gts, preds, names, max_depth)
 
     matplotlib_classes()  # the extra's ImportError before matplotlib's own
+    # matplotlib is the optional viz extra
     from matplotlib import colormaps
 
     cmap = colormaps[DEPTH_CMAP].with_extremes(bad=INVALID_COLOR)

@@ -17,6 +17,7 @@ __all__ = ["NYULabeledMat", "load_nyu_splits"]
 
 def load_mat_any(path: Path) -> dict[str, np.ndarray]:
     """Read a small MATLAB file of either flavour (v5 via scipy, v7.3 via h5py) into arrays."""
+    # scipy.io / h5py only for the .mat formats (import cost)
     import scipy.io
 
     try:
@@ -24,10 +25,12 @@ def load_mat_any(path: Path) -> dict[str, np.ndarray]:
     except NotImplementedError:  # scipy's way of saying "this is v7.3 / HDF5"
         pass
     except (scipy.io.matlab.MatReadError, ValueError, TypeError, OSError, EOFError, struct.error) as exc:
+        # scipy.io / h5py only for the .mat formats (import cost)
         import h5py
 
         if not h5py.is_hdf5(str(path)):
             raise DataFormatError(f"{path}: not a readable MATLAB .mat file ({exc})") from None
+    # scipy.io / h5py only for the .mat formats (import cost)
     import h5py
 
     try:
@@ -81,6 +84,7 @@ class LazyH5:
         self._pid: int | None = None
 
     def get(self) -> Any:
+        # scipy.io / h5py only for the .mat formats (import cost)
         import h5py
 
         pid = os.getpid()
@@ -131,6 +135,7 @@ class NYULabeledMat(NYUBase):
         load_depth: bool = True,
         max_depth: float = NYU_MAX_DEPTH,
     ) -> None:
+        # scipy.io / h5py only for the .mat formats (import cost)
         import h5py
 
         if split not in ("train", "test", "all"):
@@ -194,6 +199,7 @@ class NYULabeledMat(NYUBase):
     @staticmethod
     def _v5_hint(p: Path) -> str:
         try:
+            # scipy.io / h5py only for the .mat formats (import cost)
             import scipy.io
 
             names = [n for n, *_ in scipy.io.whosmat(str(p))]
