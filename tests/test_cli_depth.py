@@ -89,10 +89,11 @@ def test_fcrn_random_init_and_predict(nyu, tmp_path, capsys, monkeypatch):
     assert color.shape == (64, 64, 3) and color.dtype == np.uint8
 
     # A prediction outside the model's range (10 m here) is clipped to it, and the output says so.
-    import grmc_plugin.depth
+    import grmc_plugin.inference
 
-    real = grmc_plugin.depth.predict_depth
-    monkeypatch.setattr(grmc_plugin.depth, "predict_depth", lambda *a, **k: real(*a, **k) * 0 + np.linspace(0, 100, 64))
+    real = grmc_plugin.inference.predict_depth  # the name grmc predict calls
+    monkeypatch.setattr(grmc_plugin.inference, "predict_depth",
+                        lambda *a, **k: real(*a, **k) * 0 + np.linspace(0, 100, 64))
     capsys.readouterr()
     assert main(["predict", "--model", str(run / "checkpoints" / "last.ckpt"), str(image), "--out",
                  str(tmp_path / "far"), "--device", "cpu"]) == 0

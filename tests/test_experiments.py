@@ -303,15 +303,14 @@ def test_table2_markdown_gives_paired_intervals_and_the_factor_only_for_a_signif
 @pytest.mark.slow
 def test_rerun_skips_finished_cells_and_redoes_only_unfinished_ones(quick_run, monkeypatch):
     out, settings, first = quick_run
-    import grmc_plugin.finetuning
-    import grmc_plugin.training
+    import grmc_plugin.experiments.cells
 
     def no_training(*args, **kwargs):
         raise AssertionError("a finished cell was trained again")
 
     with monkeypatch.context() as m:
-        m.setattr(grmc_plugin.training, "pretrain", no_training)
-        m.setattr(grmc_plugin.finetuning, "finetune", no_training)
+        m.setattr(grmc_plugin.experiments.cells, "pretrain", no_training)  # what the cells call
+        m.setattr(grmc_plugin.experiments.cells, "finetune", no_training)
         again = run_benchmark(settings)
     assert again["trained"] == 0 and again["evaluated"] == 0 and again["skipped"] == 4 + 20
     assert [r["d1"] for r in again["rows"]] == [r["d1"] for r in first["rows"]]
