@@ -66,7 +66,8 @@ _PROTOCOLS: dict[str, dict[str, Any]] = {
 class BenchmarkSettings:
     """What ``grmc benchmark`` runs: every field the caller did not pass takes the preset's value.
 
-    The preset (``benchmark_<name>.yaml`` in ``grmc_plugin/configs/presets/``) is ``"nyu"`` when ``nyu`` is given (the paper's settings),
+    The preset (``benchmark_<name>.yaml`` in ``grmc_plugin/configs/presets/``)
+    is ``"nyu"`` when ``nyu`` is given (the paper's settings),
     ``"quick"`` with ``quick=True`` (tiny settings on synthetic data, every
     cell filled in minutes: a smoke run that decides nothing),
     ``"cpu"`` with ``profile="cpu"`` (the label-efficiency study on the
@@ -184,11 +185,8 @@ class BenchmarkSettings:
         return values
 
     def resolved(self) -> "BenchmarkSettings":
-        """A copy with sequences as tuples and switches as booleans, validated (the preset is already in)."""
+        """A copy with the switches as booleans, validated (the preset is already in, sequences are tuples)."""
         values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        for key, value in values.items():  # YAML and the command line give lists
-            if isinstance(value, list):
-                values[key] = tuple(value)
         values["share_pretraining"] = bool(values["share_pretraining"])
         values["frozen_readout"] = bool(values["frozen_readout"])
         values["keep_checkpoints"] = True if values["keep_checkpoints"] is None else bool(values["keep_checkpoints"])

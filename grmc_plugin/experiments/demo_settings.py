@@ -189,13 +189,10 @@ class DemoSettings:
         return load_preset("demo", "tiny") if self.tiny else {}
 
     def resolved(self) -> "DemoSettings":
-        """A copy with integer sequences as tuples (labels sorted), validated (the preset is already in)."""
+        """A copy with integer sequences checked (labels sorted), validated (the preset is already in)."""
         values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         for key in ("input_size", "labels", "seeds", "pretrain_seeds"):
             values[key] = _int_tuple(key, values[key])
-        for key, value in values.items():  # YAML and the command line give lists
-            if isinstance(value, list):
-                values[key] = tuple(value)
         values["labels"] = tuple(sorted(values["labels"]))
         out = DemoSettings(**values)
         out.validate()

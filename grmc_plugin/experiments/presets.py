@@ -31,7 +31,7 @@ import yaml
 from grmc_plugin.config import argument_types, check_types, load_yaml
 from grmc_plugin.errors import ConfigError
 
-__all__ = ["PRESET_DIR", "with_preset", "given_fields", "preset_names", "load_preset", "layered_values"]
+__all__ = ["PRESET_DIR", "with_preset", "preset_names", "load_preset", "layered_values"]
 
 #: where the preset files live (shipped with the package)
 PRESET_DIR = Path(__file__).resolve().parents[1] / "configs" / "presets"
@@ -55,22 +55,19 @@ def with_preset(cls: type[T]) -> type[T]:
         init(self, *args, **kwargs)
         names = [f.name for f in dataclasses.fields(cls)]
         given = frozenset(names[:len(args)]) | frozenset(kwargs)
-        object.__setattr__(self, "_given", given)
         preset = self.preset_values(given)
         unknown = sorted(set(preset) - set(names))
         if unknown:  # a preset file is ours: a stale key is a bug that must not pass silently
             raise ConfigError(f"preset: unknown key(s) {unknown}; valid keys: {', '.join(names)}")
         for key, value in preset.items():
             if key not in given:
-                setattr(self, key, tuple(value) if isinstance(value, list) else value)
+                setattr(self, key, value)
+        for name in names:  # YAML, the command line and callers give lists: hold every sequence as a tuple
+            if isinstance(getattr(self, name), list):
+                setattr(self, name, tuple(getattr(self, name)))
 
     cls.__init__ = __init__  # type: ignore[method-assign]
     return cls
-
-
-def given_fields(settings: Any) -> frozenset[str]:
-    """The fields the caller of ``settings``' constructor passed explicitly."""
-    return getattr(settings, "_given", frozenset())
 
 
 def preset_names(command: str) -> list[str]:
