@@ -15,15 +15,17 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import yaml
 
 from grmc_plugin._version import __version__
-from grmc_plugin.config import FinetuneConfig, PretrainConfig, apply_overrides, load_yaml
+from grmc_plugin.cli_format import HelpFormatter, examples, show_defaults
+from grmc_plugin.config import FinetuneConfig, FinetuneDataConfig, PretrainConfig, apply_overrides, load_yaml
 from grmc_plugin.errors import ConfigError, GrmcError
 from grmc_plugin.experiments.commands import (
     add_benchmark_parser,
@@ -44,10 +46,13 @@ __all__ = ["main", "build_parser", "add_benchmark_parser", "add_demo_parser", "b
 
 def _add_pretrain(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "pretrain",
+        "pretrain", formatter_class=HelpFormatter,
         help="pretrain an encoder (grmc by default) on unlabeled images",
-        description="Pretrain a timm encoder with a registered method and export its query encoder. "
-        "Precedence: defaults < --config YAML < explicit flags < --set overrides.",
+        description="Pretrain a timm encoder with a registered method and export its query encoder (the defaults "
+        "shown are grmc's). Precedence: defaults < --config YAML < explicit flags < --set overrides.",
+        epilog=examples("grmc pretrain --data ~/images --arch resnet18 --max-steps 2000",
+                        "grmc pretrain --config grmc_resnet50_nyu --data nyu_data.zip --devices 4",
+                        "grmc pretrain --method moco --data ~/images --set model.queue_size=4096 --print-config"),
     )
     p.add_argument("--config", help="YAML config file, or the name of a bundled one (grmc_resnet50_nyu, "
                    "grmc_densenet161_nyu, ...); sections: imports, method, model, data, trainer, probe")
@@ -57,14 +62,16 @@ def _add_pretrain(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--arch", help="timm model name, e.g. resnet50, densenet161")
     p.add_argument("--input-size", nargs=2, type=int, metavar=("H", "W"), help="training crop size")
     p.add_argument("--batch-size", type=int, help="images per device and step (global batch = this x --devices x --num-nodes)")
-    p.add_argument("--queue-size", type=int, help="MoCo queue length K")
-    p.add_argument("--lr", type=float)
-    p.add_argument("--on-bad-image", choices=["skip", "error"])
+    p.add_argument("--queue-size", type=int, help="MoCo queue length K (MoCo-family methods)")
+    p.add_argument("--lr", type=float, help="SGD learning rate (keep it in proportion to the global batch)")
+    p.add_argument("--on-bad-image", choices=["skip", "error"],
+                   help="an unreadable image: skip it (listed in RUN_DIR/skipped_images.tsv) or stop with its name")
     _add_trainer_flags(p, pretraining=True)
+    show_defaults(p, flag_defaults(PretrainConfig().to_dict(), PRETRAIN_FLAGS))
     p.set_defaults(func=cmd_pretrain)
 
 
-def _config_sections(args: argparse.Namespace) -> tuple[dict[str, Any], dict, dict, dict]:
+def _config_sections(args: argparse.Namespace) -> dict[str, Any]:
     """The --config YAML (or nothing) with mutable model / data / trainer sections for the flags to fill."""
 
     raw: dict[str, Any] = load_yaml(args.config) if args.config else {}
@@ -74,25 +81,54 @@ def _config_sections(args: argparse.Namespace) -> tuple[dict[str, Any], dict, di
     if _CLI_IMPORTS:  # recorded in config.yaml with the config's own imports: the run needs them
         own = raw.get("imports") or []
         raw["imports"] = list(dict.fromkeys([*(own if isinstance(own, list) else [own]), *_CLI_IMPORTS]))
-    return raw, raw["model"], raw["data"], raw["trainer"]
+    return raw
+
+
+#: the trainer flags both commands share -> trainer.KEY
+_TRAINER_FLAGS = {flag: ("trainer", flag) for flag in ("max_epochs", "max_steps", "device", "devices", "num_nodes",
+                                                         "strategy", "precision", "seed", "run_dir")}
+
+#: ``grmc pretrain``'s flags -> (section, key) of the config they set: applies them and shows their defaults
+PRETRAIN_FLAGS: dict[str, tuple[str | None, str]] = {
+    "method": (None, "method"), "arch": ("model", "arch"), "input_size": ("model", "input_size"),
+    "batch_size": ("model", "batch_size"), "queue_size": ("model", "queue_size"), "lr": ("model", "lr"),
+    "data": ("data", "path"), "num_workers": ("data", "num_workers"), "on_bad_image": ("data", "on_bad_image"),
+    **_TRAINER_FLAGS,
+}
+
+#: ``grmc finetune``'s flags -> (section, key), as :data:`PRETRAIN_FLAGS`
+FINETUNE_FLAGS: dict[str, tuple[str | None, str]] = {
+    **{flag: ("model", flag) for flag in ("encoder", "arch", "head", "lr")},
+    **{flag: ("data", flag) for flag in ("label_fraction", "num_labels", "subset_seed", "batch_size", "num_workers",
+                                         "depth_scale", "invalid_value", "input_size")},
+    "data": ("data", "path"), **_TRAINER_FLAGS,
+}
+
+
+def _apply_flags(args: argparse.Namespace, raw: dict[str, Any], table: Mapping[str, tuple[str | None, str]]) -> None:
+    """Write every flag the user gave into its section of ``raw`` (flags left out are ``None``)."""
+    for flag, (section, key) in table.items():
+        value = getattr(args, flag, None)
+        if value is not None:
+            target = raw if section is None else raw[section]
+            target[key] = list(value) if isinstance(value, tuple) else value
+    if getattr(args, "no_progress", False):
+        raw["trainer"]["progress_bar"] = False
+
+
+def flag_defaults(config: Mapping[str, Any], table: Mapping[str, tuple[str | None, str]]) -> dict[str, Any]:
+    """Each flag's default, read off a full config (``to_dict()`` of the default config)."""
+    out = {}
+    for flag, (section, key) in table.items():
+        where = config if section is None else config.get(section, {})
+        if key in where:
+            out[flag] = where[key]
+    return out
 
 
 def resolve_pretrain_config(args: argparse.Namespace):
-    raw, model, data, trainer = _config_sections(args)
-    if args.method:
-        raw["method"] = args.method
-    for flag, key in (("arch", "arch"), ("batch_size", "batch_size"), ("queue_size", "queue_size"), ("lr", "lr")):
-        if getattr(args, flag) is not None:
-            model[key] = getattr(args, flag)
-    if args.input_size is not None:
-        model["input_size"] = list(args.input_size)
-    if args.data is not None:
-        data["path"] = args.data
-    if args.num_workers is not None:
-        data["num_workers"] = args.num_workers
-    if args.on_bad_image is not None:
-        data["on_bad_image"] = args.on_bad_image
-    _apply_trainer_flags(args, trainer)
+    raw = _config_sections(args)
+    _apply_flags(args, raw, PRETRAIN_FLAGS)
     raw = apply_overrides(raw, args.set)
     if args.global_batch_size is not None:
         raw["model"]["batch_size"] = _per_device_batch(args, raw)
@@ -138,7 +174,11 @@ def cmd_pretrain(args: argparse.Namespace) -> int:
 
 
 def _add_export(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("export", help="export the query encoder of a pretraining checkpoint")
+    p = sub.add_parser("export", help="export the query encoder of a pretraining checkpoint", formatter_class=HelpFormatter,
+                       description="Write the query encoder of a pretraining checkpoint as a file timm loads "
+                       "(timm.create_model(arch, pretrained=True, pretrained_cfg_overlay=dict(file=OUT))).",
+                       epilog=examples("grmc export --checkpoint runs/grmc/checkpoints/last.ckpt --out encoder.safetensors",
+                                       "grmc export --checkpoint runs/grmc/checkpoints/last.ckpt --out encoder_dir/"))
     p.add_argument("--checkpoint", required=True, help="Lightning checkpoint (e.g. RUN/checkpoints/last.ckpt)")
     p.add_argument("--out", required=True, help="NAME.safetensors (file + .json) or a directory (timm local-dir)")
     p.set_defaults(func=cmd_export)
@@ -153,9 +193,14 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 def _add_finetune(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "finetune",
+        "finetune", formatter_class=HelpFormatter,
         help="fine-tune a depth network (DenseDepth or FCRN head) from an encoder initialization",
-        description="Precedence: defaults < --config YAML < explicit flags < --set overrides.",
+        description="Fine-tune a depth network whose encoder starts from an export, a pretraining checkpoint, "
+        "random init or local ImageNet weights, on a labeled subset. "
+        "Precedence: defaults < --config YAML < explicit flags < --set overrides.",
+        epilog=examples("grmc finetune --encoder runs/grmc/encoder.safetensors --data nyu_data.zip --label-fraction 0.01",
+                        "grmc finetune --encoder random --arch resnet18 --data my_rgbd/ --num-labels 200 --depth-scale 5000",
+                        "grmc finetune --config densedepth_nyu_paper --encoder runs/grmc/encoder.safetensors --data nyu_data.zip"),
     )
     p.add_argument("--config", help="YAML config file, or the name of a bundled one; sections: imports, model, data, trainer")
     p.add_argument("--encoder", help="random | imagenet:FILE | exported encoder file or directory | "
@@ -170,27 +215,28 @@ def _add_finetune(sub: argparse._SubParsersAction) -> None:
     fraction.add_argument("--num-labels", type=int, help="use this many labeled training samples")
     p.add_argument("--subset-seed", type=int, help="seed of the (nested) labeled subset")
     p.add_argument("--input-size", nargs=2, type=int, metavar=("H", "W"), help="resize samples (default: native)")
-    p.add_argument("--batch-size", type=int)
-    p.add_argument("--lr", type=float)
+    p.add_argument("--batch-size", type=int, help="labeled samples per device and step")
+    p.add_argument("--lr", type=float, help="Adam learning rate of the whole network")
     _add_trainer_flags(p)
+    show_defaults(p, flag_defaults(FinetuneConfig().to_dict(), FINETUNE_FLAGS))
     p.set_defaults(func=cmd_finetune)
 
 
 def _add_depth_encoding_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--depth-scale", type=float, metavar="S",
-                   help="rgb/ + depth/ folder: 16-bit PNG value / S = metres (1000 = millimetres, the default; "
+                   help="rgb/ + depth/ folder: 16-bit PNG value / S = metres (1000 = millimetres; "
                         "256 KITTI; 5000 TUM)")
     p.add_argument("--invalid-value", type=float, metavar="V",
-                   help="rgb/ + depth/ folder: the stored depth value of missing pixels (default 0)")
+                   help="rgb/ + depth/ folder: the stored depth value of missing pixels")
 
 
 def _add_trainer_flags(p: argparse.ArgumentParser, pretraining: bool = False) -> None:
     p.add_argument("--epochs", type=int, dest="max_epochs", help="maximum epochs")
-    p.add_argument("--max-steps", type=int, help="stop after this many optimizer steps")
-    p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="where to train (default auto)")
+    p.add_argument("--max-steps", type=int, help="stop after this many optimizer steps (-1: no limit)")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="where to train")
     p.add_argument("--devices", type=int, help="devices (processes) per node; >1 uses Lightning DDP")
     p.add_argument("--num-nodes", type=int, help="machines; launch with torchrun or srun (see README, Scale)")
-    p.add_argument("--strategy", choices=["auto", "ddp", "fsdp"], help="Lightning strategy (default auto: ddp when "
+    p.add_argument("--strategy", choices=["auto", "ddp", "fsdp"], help="Lightning strategy (auto: ddp when "
                    "devices x num-nodes > 1); " + ("fsdp is for fine-tuning" if pretraining else
                                                    "fsdp shards weights and optimizer state over the processes"))
     p.add_argument("--global-batch-size", type=int, metavar="N",
@@ -199,7 +245,7 @@ def _add_trainer_flags(p: argparse.ArgumentParser, pretraining: bool = False) ->
                                                                      else ")"))
     p.add_argument("--precision", help="Lightning precision: 32-true, 16-mixed, bf16-mixed")
     p.add_argument("--num-workers", type=int, help="DataLoader worker processes")
-    p.add_argument("--seed", type=int)
+    p.add_argument("--seed", type=int, help="seed of every random draw (weights, augmentations, order)")
     p.add_argument("--run-dir", help="where checkpoints, logs" + (" and the exported encoder go" if pretraining else
                                                                    " and results go"))
     p.add_argument("--resume", nargs="?", const="auto", help="resume from PATH, or from RUN_DIR/checkpoints/last.ckpt")
@@ -208,28 +254,9 @@ def _add_trainer_flags(p: argparse.ArgumentParser, pretraining: bool = False) ->
     p.add_argument("--print-config", action="store_true", help="print the resolved config and exit")
 
 
-def _apply_trainer_flags(args: argparse.Namespace, trainer: dict[str, Any]) -> None:
-    for flag in ("max_epochs", "max_steps", "device", "devices", "num_nodes", "strategy", "precision", "seed", "run_dir"):
-        if getattr(args, flag, None) is not None:
-            trainer[flag] = getattr(args, flag)
-    if getattr(args, "no_progress", False):
-        trainer["progress_bar"] = False
-
-
 def resolve_finetune_config(args: argparse.Namespace):
-    raw, model, data, trainer = _config_sections(args)
-    for flag in ("encoder", "arch", "head", "lr"):
-        if getattr(args, flag) is not None:
-            model[flag] = getattr(args, flag)
-    for flag in ("label_fraction", "num_labels", "subset_seed", "batch_size", "num_workers", "depth_scale",
-                 "invalid_value"):
-        if getattr(args, flag) is not None:
-            data[flag] = getattr(args, flag)
-    if args.data is not None:
-        data["path"] = args.data
-    if args.input_size is not None:
-        data["input_size"] = list(args.input_size)
-    _apply_trainer_flags(args, trainer)
+    raw = _config_sections(args)
+    _apply_flags(args, raw, FINETUNE_FLAGS)
     raw = apply_overrides(raw, args.set)
     if args.global_batch_size is not None:
         raw["data"]["batch_size"] = _per_device_batch(args, raw)
@@ -248,18 +275,26 @@ def cmd_finetune(args: argparse.Namespace) -> int:
 
 
 def _add_evaluate(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("evaluate", help="evaluate a fine-tuned depth checkpoint (prints the paper's table row)")
+    p = sub.add_parser("evaluate", help="evaluate a fine-tuned depth checkpoint (prints the paper's table row)",
+                       formatter_class=HelpFormatter,
+                       description="Score a fine-tuned depth checkpoint with the standard metrics (delta < 1.25^k, "
+                       "rel, rms, log10) on a test set and write metrics.json, metrics.csv and per_image.csv.",
+                       epilog=examples("grmc evaluate --model runs/finetune/checkpoints/last.ckpt --data nyu_test.zip",
+                                       "grmc evaluate --model runs/finetune/checkpoints/last.ckpt --data make3d/",
+                                       "grmc evaluate --model runs/finetune/checkpoints/last.ckpt --data my_rgbd/ "
+                                       "--crop center --depth-scale 5000"))
     p.add_argument("--model", required=True, help="checkpoint written by grmc finetune (RUN/checkpoints/last.ckpt)")
     p.add_argument("--data", help="nyu_test.zip, nyu_data.zip, nyu_depth_v2_labeled.mat, a Make3D folder or an rgb/ + "
                    "depth/ folder (its test split); default: synthetic")
     _add_depth_encoding_flags(p)
-    p.add_argument("--protocol", choices=["auto", "nyu", "make3d"], default="auto")
+    p.add_argument("--protocol", choices=["auto", "nyu", "make3d"], default="auto",
+                   help="scoring protocol (depth range, crop, table row); auto: make3d for a Make3D folder, else nyu")
     p.add_argument("--max-depth", type=float, metavar="M",
                    help="score ground truth below M metres and clip predictions to M (default: the protocol's, "
                         "10 m NYU-style, 70 m Make3D)")
     p.add_argument("--no-flip", action="store_true", help="disable flip test-time augmentation")
     p.add_argument("--crop", choices=["densedepth", "eigen", "file", "center", "none"], default="densedepth",
-                   help="NYU evaluation crop: densedepth [20:460, 24:616] (DenseDepth, the authors' code; default), "
+                   help="NYU evaluation crop: densedepth [20:460, 24:616] (DenseDepth, the authors' code), "
                         "eigen [45:471, 41:601] (BTS / AdaBins), file (the crop stored in nyu_test.zip), center (the "
                         "central 90 %% of rows and columns, for your own data), none")
     p.add_argument("--no-eigen-crop", action="store_true", help="score the whole NYU image (same as --crop none)")
@@ -267,10 +302,12 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
                    help="clip predictions to [M, max depth] before scoring (default: the min depth, 1e-3 m; "
                         "the authors' code: 0.1)")
     p.add_argument("--pooled", action="store_true", help="pool pixels over all images (DenseDepth's convention)")
-    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto", help="where to run the network")
     p.add_argument("--limit", type=int, help="evaluate only the first N test images")
     p.add_argument("--out", help="directory for metrics.json / metrics.csv / per_image.csv (default: next to the model)")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="disable the progress bar")
+    show_defaults(p, {k: v for k, v in dataclasses.asdict(FinetuneDataConfig()).items()
+                      if k in ("depth_scale", "invalid_value")})
     p.set_defaults(func=cmd_evaluate)
 
 
@@ -293,15 +330,21 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _add_predict(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("predict", help="predict depth maps for images (16-bit PNG, mm by default, + colourized PNG)")
+    p = sub.add_parser("predict", help="predict depth maps for images (16-bit PNG, mm by default, + colourized PNG)",
+                       formatter_class=HelpFormatter,
+                       description="Predict a depth map for each image with a fine-tuned checkpoint: a 16-bit PNG "
+                       "(value = metres x --depth-scale) and a colourized PNG beside it.",
+                       epilog=examples("grmc predict --model runs/finetune/checkpoints/last.ckpt photo.jpg",
+                                       "grmc predict --model runs/finetune/checkpoints/last.ckpt --out depth/ "
+                                       "--depth-scale 5000 frames/0001.png frames/0002.png"))
     p.add_argument("--model", required=True, help="checkpoint written by grmc finetune")
     p.add_argument("images", nargs="+", help="image files")
-    p.add_argument("--out", default="predictions", help="output directory (default: predictions/)")
+    p.add_argument("--out", default="predictions", help="output directory")
     p.add_argument("--no-flip", action="store_true", help="disable flip test-time augmentation")
     p.add_argument("--depth-scale", type=float, default=1000.0, metavar="S",
-                   help="write PNG value = metres x S (1000 = millimetres, the default; use your data's scale, e.g. "
+                   help="write PNG value = metres x S (1000 = millimetres; use your data's scale, e.g. "
                         "256 KITTI, 5000 TUM, so predictions read back like your depth/ folder)")
-    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto", help="where to run the network")
     p.set_defaults(func=cmd_predict)
 
 
@@ -317,9 +360,12 @@ def cmd_predict(args: argparse.Namespace) -> int:
 
 
 def _add_methods(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("methods", help="list registered pretraining methods")
+    p = sub.add_parser("methods", help="list registered pretraining methods", formatter_class=HelpFormatter,
+                       description="List the registered pretraining methods with the first line of their docstring.",
+                       epilog=examples("grmc methods", "grmc methods 'moco*' --json",
+                                       "grmc methods --import my_package.my_method"))
     p.add_argument("pattern", nargs="?", default="*", help="shell pattern, e.g. 'moco*' (default: all)")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the names as one JSON list")
     p.set_defaults(func=cmd_methods)
 
 
@@ -335,7 +381,12 @@ def cmd_methods(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="grmc", description="Gradient-field momentum contrast for timm encoders.")
+    parser = argparse.ArgumentParser(
+        prog="grmc", formatter_class=HelpFormatter,
+        description="Gradient-field momentum contrast (GRMC) for timm encoders: pretrain without depth labels, "
+        "fine-tune a depth network with few labels, evaluate. `grmc COMMAND --help` shows each command's flags.",
+        epilog=examples("grmc demo", "grmc pretrain --data ~/images --arch resnet18 --max-steps 2000",
+                        "grmc finetune --encoder runs/grmc/encoder.safetensors --data nyu_data.zip --label-fraction 0.01"))
     parser.add_argument("--version", action="version", version=f"grmc_plugin {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     _add_pretrain(sub)

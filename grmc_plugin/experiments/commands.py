@@ -25,10 +25,10 @@ from typing import Any, Sequence
 
 import yaml
 
+from grmc_plugin.cli_format import HelpFormatter, examples, show_defaults
 from grmc_plugin.experiments.benchmark import BenchmarkSettings, run_benchmark
 from grmc_plugin.experiments.demo import run_demo
 from grmc_plugin.experiments.demo_settings import PRECISIONS, DemoSettings
-from grmc_plugin.experiments.paper import HEADS, LABEL_FRACTIONS, TABLE1_METHODS
 from grmc_plugin.experiments.presets import layered_values
 from grmc_plugin.registry import get_method, list_methods
 
@@ -49,66 +49,66 @@ def _imagenet_arg(values: Sequence[str] | None) -> dict[str, str] | None:
 
 
 def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--out", help="results and run directories (default runs/benchmark)")
+    p.add_argument("--out", help="results and run directories")
     p.add_argument("--nyu", help="NYU Depth v2 training data (nyu_data.zip / nyu_depth_v2_labeled.mat): pretraining "
-                   "+ fine-tuning with the paper's settings; default: the embedded synthetic scenes")
-    p.add_argument("--nyu-test", help="NYU test file (nyu_test.zip); default: the test split of --nyu")
-    p.add_argument("--make3d", help="Make3D folder (Test134 + Gridlaserdata) for Table 3; default: a shifted "
+                   "+ fine-tuning with the paper's settings; unset: the embedded synthetic scenes")
+    p.add_argument("--nyu-test", help="NYU test file (nyu_test.zip); unset: the test split of --nyu")
+    p.add_argument("--make3d", help="Make3D folder (Test134 + Gridlaserdata) for Table 3; unset: a shifted "
                    "synthetic split, labelled as such")
     p.add_argument("--imagenet-weights", nargs="+", metavar="[ARCH=]FILE",
                    help="local timm ImageNet weights for the imagenet row (one file, or ARCH=FILE per architecture)")
     p.add_argument("--quick", action="store_true",
-                   help="smoke run: tiny settings on synthetic data, every cell in minutes, no verdict")
+                   help="smoke run: tiny settings on synthetic data, no verdict (its numbers mean nothing)")
     p.add_argument("--profile", choices=["cpu"],
-                   help="cpu: Table 2 on the embedded scenes with the calibrated protocol (1/10/100 %% of 1000 "
-                        "labels, 20 epochs each, cosine lr; random, rotation, moco, grmc, random alone at 100 %%; "
-                        "5 fine-tuning seeds on 2 pretraining seeds; frozen readout), resumable")
+                   help="cpu: Table 2 on the embedded scenes with the protocol calibrated on random init and the "
+                        "prior (grmc_plugin/configs/presets/benchmark_cpu.yaml), resumable")
     p.add_argument("--protocol", choices=["ours", "paper"], help="paper: the paper's and its "
                    "authors' choices where ours differ, for every method (README, The paper's protocol)")
-    p.add_argument("--tables", nargs="+", type=int, choices=[1, 2, 3], help="default: 1 2 3 (--profile cpu: 2)")
-    p.add_argument("--methods", nargs="+", help=f"default: {' '.join(TABLE1_METHODS)} (--profile cpu: random "
-                   "rotation moco grmc)")
-    p.add_argument("--heads", nargs="+", help=f"depth heads (default: {' '.join(HEADS)})")
-    p.add_argument("--arch", help="one timm encoder for every head (default: densenet161 / resnet50)")
-    p.add_argument("--seeds", nargs="+", type=int, help="fine-tuning seeds (default: 0; --profile cpu: 0 1 2 3 4)")
+    p.add_argument("--tables", nargs="+", type=int, choices=[1, 2, 3], help="the paper's tables to run")
+    p.add_argument("--methods", nargs="+", help="Table 1's initialisations (registered method names)")
+    p.add_argument("--table2-methods", nargs="+", help="Table 2's initialisations (unset: --methods)")
+    p.add_argument("--heads", nargs="+", help="depth heads")
+    p.add_argument("--arch", help="one timm encoder for every head (unset: the paper's, densenet161 for densedepth "
+                   "and resnet50 for fcrn)")
+    p.add_argument("--seeds", nargs="+", type=int, help="fine-tuning seeds")
     p.add_argument("--pretrain-seeds", nargs="+", type=int,
-                   help="pretraining seeds; fine-tuning seed i starts from pretraining seed i mod their number")
-    p.add_argument("--label-fractions", nargs="+", type=float,
-                   help=f"Table 2's fractions (default: {' '.join(map(str, LABEL_FRACTIONS))}; --profile cpu: 0.01 0.1 1)")
+                   help="pretraining seeds; fine-tuning seed i starts from pretraining seed i mod their number "
+                        "(unset: one per fine-tuning seed)")
+    p.add_argument("--label-fractions", nargs="+", type=float, help="Table 2's label fractions")
     p.add_argument("--whole-pool-methods", nargs="+",
-                   help="the inits Table 2 fine-tunes on the whole pool, fraction 1 (default: all; --profile cpu: "
-                        "random)")
+                   help="the inits Table 2 fine-tunes on the whole pool, fraction 1 (unset: all)")
     p.add_argument("--share-pretraining", action="store_true",
                    help="pretrain once (first seed) and fine-tune every seed from it")
-    p.add_argument("--input-size", nargs=2, type=int, metavar=("H", "W"))
+    p.add_argument("--input-size", nargs=2, type=int, metavar=("H", "W"),
+                   help="pretraining and fine-tuning size (unset: the data's native size)")
     p.add_argument("--pretrain-batch-size", "--batch-size", type=int, dest="pretrain_batch_size",
                    help="pretraining batch (fine-tuning: --finetune-batch-size)")
-    p.add_argument("--queue-size", type=int)
-    p.add_argument("--pretrain-steps", type=int)
-    p.add_argument("--pretrain-epochs", type=int)
-    p.add_argument("--finetune-batch-size", type=int)
-    p.add_argument("--finetune-steps", type=int)
-    p.add_argument("--finetune-epochs", type=int)
-    p.add_argument("--finetune-min-steps", type=int,
-                   help="with --finetune-epochs: the fewest steps of any budget (--profile cpu: 150)")
-    p.add_argument("--finetune-lr", type=float, help="fine-tuning Adam lr (default 1e-4; --profile cpu: 1e-3)")
+    p.add_argument("--queue-size", type=int, help="MoCo queue length of the MoCo-family methods")
+    p.add_argument("--pretrain-steps", type=int, help="pretraining steps of every method")
+    p.add_argument("--pretrain-epochs", type=int, help="pretraining epochs of every method (instead of steps)")
+    p.add_argument("--finetune-batch-size", type=int, help="fine-tuning batch")
+    p.add_argument("--finetune-steps", type=int, help="fine-tuning steps of every cell")
+    p.add_argument("--finetune-epochs", type=int, help="fine-tuning epochs of each cell's labels (instead of steps)")
+    p.add_argument("--finetune-min-steps", type=int, help="with --finetune-epochs: the fewest steps of any budget")
+    p.add_argument("--finetune-lr", type=float, help="fine-tuning Adam lr")
     p.add_argument("--finetune-lr-schedule", choices=["constant", "cosine"],
-                   help="constant (default) or cosine decay over each cell's steps (--profile cpu: cosine)")
+                   help="constant, or cosine decay over each cell's steps (unset: constant)")
     p.add_argument("--decoder-width", type=float,
-                   help="depth head channels / deepest encoder channels (default 0.5)")
+                   help="depth head channels / deepest encoder channels (unset: DepthModel's 0.5)")
     p.add_argument("--frozen-readout", action=argparse.BooleanOptionalAction,
-                   help="also train the head alone on every frozen encoder at the smallest budget (--profile cpu: on)")
-    p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="default: auto")
-    p.add_argument("--num-workers", type=int)
-    _add_jobs_flags(p, "--profile cpu: 0", "--profile cpu: 1")
+                   help="also train the head alone on every frozen encoder at the smallest budget")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="where every run trains")
+    p.add_argument("--num-workers", type=int, help="DataLoader worker processes of every run")
+    _add_jobs_flags(p, "1", "torch's default, or the cores shared out over --jobs")
     _add_layer_flags(p, "benchmark")
-    p.add_argument("--no-progress", dest="progress", action="store_false")
+    p.add_argument("--no-progress", dest="progress", action="store_false", help="disable the progress bars")
 
 
-def _add_jobs_flags(p: argparse.ArgumentParser, jobs_default: str, threads_default: str) -> None:
-    p.add_argument("--jobs", type=int, help=f"cells run in N processes at once (0: one per core; {jobs_default})")
-    p.add_argument("--threads", type=int, help=f"torch threads per cell ({threads_default}, so the numbers do not "
-                   "depend on the machine's core count)")
+def _add_jobs_flags(p: argparse.ArgumentParser, jobs_unset: str, threads_unset: str) -> None:
+    p.add_argument("--jobs", type=int, help=f"cells run in N processes at once (0: one per usable core, at most 8; "
+                   f"unset: {jobs_unset})")
+    p.add_argument("--threads", type=int, help=f"torch threads per cell (unset: {threads_unset}); a fixed count "
+                   "keeps the numbers independent of the machine's core count")
 
 
 def _add_layer_flags(p: argparse.ArgumentParser, command: str) -> None:
@@ -166,57 +166,61 @@ def add_benchmark_parser(subparsers: argparse._SubParsersAction) -> argparse.Arg
     """Add ``grmc benchmark`` (the paper's Tables 1-3 as a resumable grid)."""
     p = subparsers.add_parser(
         "benchmark", help="run the paper's Tables 1-3 (pretrain x fine-tune x evaluate), resumable",
-        argument_default=argparse.SUPPRESS,
+        argument_default=argparse.SUPPRESS, formatter_class=HelpFormatter,
         description="Pretrain every method, fine-tune every head, evaluate, and write results.md / results.csv. "
-                    "A rerun skips finished cells. Default data: the embedded synthetic scenes.")
+                    "A rerun skips finished cells. Default data: the embedded synthetic scenes. Precedence: "
+                    "defaults < preset (--profile, --quick, --nyu) < --config < flags < --set.",
+        epilog=examples("grmc benchmark --quick --out runs/smoke",
+                        "grmc benchmark --profile cpu --out runs/cpu_study",
+                        "grmc benchmark --nyu nyu_data.zip --nyu-test nyu_test.zip --make3d make3d/ --device cuda"))
     _benchmark_arguments(p)
+    show_defaults(p, dataclasses.asdict(BenchmarkSettings()),
+                  {"--profile cpu": dataclasses.asdict(BenchmarkSettings(profile="cpu")),
+                   "--nyu": dataclasses.asdict(BenchmarkSettings(nyu="nyu_data.zip"))})
     p.set_defaults(func=cmd_benchmark)
     return p
 
 
 def _demo_arguments(p: argparse.ArgumentParser) -> None:
-    d = DemoSettings()
-    p.add_argument("--out", help=f"run directory; the report goes to OUT/report (default {d.out})")
+    p.add_argument("--out", help="run directory; the report goes to OUT/report")
     p.add_argument("--seeds", nargs="+", type=int, help="fine-tuning seeds")
     p.add_argument("--pretrain-seeds", nargs="+", type=int,
                    help="pretraining seeds (fine-tuning seed i starts from pretraining seed i mod their number)")
-    p.add_argument("--arch")
-    p.add_argument("--input-size", nargs=2, type=int, metavar=("H", "W"))
-    p.add_argument("--pretrain-steps", type=int)
+    p.add_argument("--arch", help="timm encoder of every initialisation")
+    p.add_argument("--input-size", nargs=2, type=int, metavar=("H", "W"), help="pretraining and fine-tuning size")
+    p.add_argument("--pretrain-steps", type=int, help="pretraining steps of every pretrained method")
     p.add_argument("--pretrain-lr", type=float, help="SGD lr of every pretraining method")
-    p.add_argument("--finetune-steps", type=int)
+    p.add_argument("--finetune-steps", type=int, help="fine-tuning steps of every budget (see --finetune-epochs)")
     p.add_argument("--finetune-lr", type=float, help="Adam lr of every init's fine-tuning")
-    p.add_argument("--finetune-lr-schedule", choices=["constant", "cosine"])
+    p.add_argument("--finetune-lr-schedule", choices=["constant", "cosine"], help="fine-tuning lr schedule")
     p.add_argument("--encoder-lr-scale", type=float,
                    help="fine-tuning: the encoder's lr is --finetune-lr x this, the head's --finetune-lr "
                         "(every init; not the frozen readout)")
     p.add_argument("--finetune-epochs", type=int,
                    help="train each budget this many epochs of its labels, at least --finetune-steps steps "
-                        "(default: --finetune-steps for every budget)")
+                        "(unset: --finetune-steps for every budget)")
     p.add_argument("--labels", nargs="+", type=int, help="label budgets (counts)")
     p.add_argument("--precision", choices=PRECISIONS,
                    help="Lightning precision of every pretraining and fine-tuning run (scoring stays float32; "
                         "32-true is faster on a CPU without bfloat16 instructions)")
     p.add_argument("--whole-pool-methods", nargs="+", metavar="METHOD",
                    help="at a budget of the whole pool (--labels N with N = --train-images) fine-tune only these "
-                        f"inits (default: {' '.join(d.whole_pool_methods or ())}; 'all': every one)")
-    p.add_argument("--whole-pool-seeds", type=int,
-                   help="at that budget fine-tune only the first N --seeds")
-    p.add_argument("--train-images", type=int,
-                   help="the pool of labeled training scenes the budgets are drawn from")
+                        "inits ('all': every one)")
+    p.add_argument("--whole-pool-seeds", type=int, help="at that budget fine-tune only the first N --seeds")
+    p.add_argument("--train-images", type=int, help="the pool of labeled training scenes the budgets are drawn from")
     p.add_argument("--methods", nargs="+", metavar="METHOD",
-                   help="initialisations to fine-tune at every budget (default: "
-                        f"{' '.join(d.methods)}); the MoCo-family ones are pretrained")
+                   help="initialisations to fine-tune at every budget (registered method names); the ones that "
+                        "train are pretrained with the same steps, batch and lr")
     p.add_argument("--validation", dest="eval_split", action="store_const", const="validation",
                    help="score on a validation split of training-distribution scenes instead of the test split")
     p.add_argument("--frozen-readout", action="store_true",
                    help="also train the head alone on every frozen encoder (the frozen-encoder protocol)")
     p.add_argument("--num-workers", type=int, help="pretraining DataLoader workers")
-    p.add_argument("--device", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="where every run trains")
     p.add_argument("--tiny", action="store_true", help="seconds-long smoke run (tests); the numbers mean nothing")
-    _add_jobs_flags(p, "default 0 on the CPU, 1 on a GPU", "default 1 on the CPU")
+    _add_jobs_flags(p, "0 on the CPU, 1 on a GPU", "1 on the CPU, torch's default on a GPU")
     _add_layer_flags(p, "demo")
-    p.add_argument("--no-progress", dest="progress", action="store_false")
+    p.add_argument("--no-progress", dest="progress", action="store_false", help="disable the progress bars")
 
 
 def demo_settings_from_args(args: argparse.Namespace) -> DemoSettings:
@@ -251,10 +255,17 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def add_demo_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add ``grmc demo`` (the main job on the embedded synthetic scenes, CPU-sized, with a report)."""
     p = subparsers.add_parser(
-        "demo", argument_default=argparse.SUPPRESS, help="pretrain grmc and moco, fine-tune with few labels, evaluate and write a report (CPU, minutes)",
+        "demo", argument_default=argparse.SUPPRESS, formatter_class=HelpFormatter,
+        help="pretrain grmc and moco, fine-tune with few labels, evaluate and write a report (CPU-sized)",
         description="The main job on the embedded synthetic scenes, sized for 2 CPU cores: "
                     "grmc vs moco vs random initialisation at two label budgets, over several seeds, next to "
-                    "the image-blind prior, with the instrument's calibration and the claim check.")
+                    "the image-blind prior, with the instrument's calibration and the claim check. Precedence: "
+                    "defaults < --tiny < --config < flags < --set.",
+        epilog=examples("grmc demo --out runs/demo",
+                        "grmc demo --methods random grmc moco densecl --out runs/demo_dense",
+                        "grmc demo --tiny --out /tmp/demo_smoke"))
     _demo_arguments(p)
+    defaults = dataclasses.asdict(DemoSettings())
+    show_defaults(p, {**defaults, "methods": defaults["curve_methods"]})
     p.set_defaults(func=cmd_demo)
     return p
