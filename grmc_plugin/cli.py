@@ -25,7 +25,16 @@ import yaml
 
 from grmc_plugin._version import __version__
 from grmc_plugin.cli_format import HelpFormatter, examples, show_defaults
-from grmc_plugin.config import FinetuneConfig, FinetuneDataConfig, PretrainConfig, apply_overrides, load_yaml
+from grmc_plugin.config import (
+    DataConfig,
+    FinetuneConfig,
+    FinetuneDataConfig,
+    PretrainConfig,
+    TrainerConfig,
+    apply_overrides,
+    load_yaml,
+)
+from grmc_plugin.declared import choices
 from grmc_plugin.errors import ConfigError, GrmcError
 from grmc_plugin.experiments.commands import (
     add_benchmark_parser,
@@ -64,7 +73,7 @@ def _add_pretrain(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--batch-size", type=int, help="images per device and step (global batch = this x --devices x --num-nodes)")
     p.add_argument("--queue-size", type=int, help="MoCo queue length K (MoCo-family methods)")
     p.add_argument("--lr", type=float, help="SGD learning rate (keep it in proportion to the global batch)")
-    p.add_argument("--on-bad-image", choices=["skip", "error"],
+    p.add_argument("--on-bad-image", choices=choices(DataConfig, "on_bad_image"),
                    help="an unreadable image: skip it (listed in RUN_DIR/skipped_images.tsv) or stop with its name")
     _add_trainer_flags(p, pretraining=True)
     show_defaults(p, flag_defaults(PretrainConfig().to_dict(), PRETRAIN_FLAGS))
@@ -233,10 +242,10 @@ def _add_depth_encoding_flags(p: argparse.ArgumentParser) -> None:
 def _add_trainer_flags(p: argparse.ArgumentParser, pretraining: bool = False) -> None:
     p.add_argument("--epochs", type=int, dest="max_epochs", help="maximum epochs")
     p.add_argument("--max-steps", type=int, help="stop after this many optimizer steps (-1: no limit)")
-    p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="where to train")
+    p.add_argument("--device", choices=choices(TrainerConfig, "device"), help="where to train")
     p.add_argument("--devices", type=int, help="devices (processes) per node; >1 uses Lightning DDP")
     p.add_argument("--num-nodes", type=int, help="machines; launch with torchrun or srun (see README, Scale)")
-    p.add_argument("--strategy", choices=["auto", "ddp", "fsdp"], help="Lightning strategy (auto: ddp when "
+    p.add_argument("--strategy", choices=choices(TrainerConfig, "strategy"), help="Lightning strategy (auto: ddp when "
                    "devices x num-nodes > 1); " + ("fsdp is for fine-tuning" if pretraining else
                                                    "fsdp shards weights and optimizer state over the processes"))
     p.add_argument("--global-batch-size", type=int, metavar="N",

@@ -19,20 +19,16 @@ falls back to a default.
 
 from __future__ import annotations
 
-import collections.abc
 import dataclasses
 import inspect
-import math
-import os
-import types
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Annotated, Any, Literal, Mapping, Sequence
 
 import yaml
 
-from grmc_plugin.checks import check_int, check_seed, check_size, check_timm_arch
+from grmc_plugin.checks import MAX_SEED, check_size, check_timm_arch
+from grmc_plugin.declared import Bound, check_values, declarations
 from grmc_plugin.depth import DepthModel
 from grmc_plugin.errors import ConfigError
 from grmc_plugin.methods.base import method_arguments
@@ -51,19 +47,13 @@ class DataConfig:
     """
 
     path: str | None = None
-    on_bad_image: str = "skip"
-    num_workers: int = 2
-    synthetic_images: int = 2000
+    on_bad_image: Literal["skip", "error"] = "skip"
+    num_workers: Annotated[int, Bound(ge=0)] = 2
+    synthetic_images: Annotated[int, Bound(ge=1)] = 2000
 
     def validate(self) -> None:
-        if self.on_bad_image not in ("skip", "error"):
-            raise ConfigError(f"data.on_bad_image must be 'skip' or 'error', got {self.on_bad_image!r}")
-        check_int("data.num_workers", self.num_workers, 0)
-        check_int("data.synthetic_images", self.synthetic_images)
+        check_declared(self, "data")
 
-
-#: trainer.strategy values (Lightning strategies we set up and test)
-STRATEGIES = ("auto", "ddp", "fsdp")
 
 #: trainer.logger names -> (Lightning logger class, the package it needs beyond ours)
 LOGGERS = {"csv": ("CSVLogger", None), "tensorboard": ("TensorBoardLogger", "tensorboard"),
@@ -75,20 +65,22 @@ class TrainerConfig:
     """Arguments of the Lightning run (see :func:`grmc_plugin.training.pretrain`)."""
 
     run_dir: str = "runs/grmc"
-    max_epochs: int = 200
-    max_steps: int = -1
-    device: str = "auto"
-    devices: int = 1  # per node
-    num_nodes: int = 1
+    max_epochs: Annotated[int, Bound(ge=1)] = 200
+    max_steps: int = -1  # -1: no limit (checked in validate)
+    device: Literal["auto", "cpu", "cuda", "gpu"] = "auto"
+    devices: Annotated[int, Bound(ge=1)] = 1  # per node
+    num_nodes: Annotated[int, Bound(ge=1)] = 1
     # auto: DDP when devices x num_nodes > 1; ddp; fsdp (fine-tuning only, see build_trainer)
-    strategy: str = "auto"
-    precision: str = "32-true"
-    seed: int = 0
-    checkpoint_every_n_steps: int = 500
-    log_every_n_steps: int = 10
+    strategy: Literal["auto", "ddp", "fsdp"] = "auto"
+    precision: Literal["32-true", "32", 32, "16-mixed", "bf16-mixed", "bf16-true", "16-true", "64-true"] = "32-true"
+    # numpy's seed range, which Lightning's seed_everything enforces with a traceback
+    seed: Annotated[int, Bound(ge=0, le=MAX_SEED)] = 0
+    checkpoint_every_n_steps: Annotated[int, Bound(ge=1)] = 500
+    log_every_n_steps: Annotated[int, Bound(ge=1)] = 10
     progress_bar: bool = True
     deterministic: bool = False
-    val_every_n_steps: int | None = None  # fine-tuning: validate every N steps (needs data.val_data)
+    # fine-tuning: validate every N steps (needs data.val_data)
+    val_every_n_steps: Annotated[int | None, Bound(ge=1)] = None
     # Lightning loggers: csv (what the report reads), tensorboard, wandb, mlflow, or none; a name or a list
     logger: str | list[str] = "csv"
 
@@ -98,27 +90,13 @@ class TrainerConfig:
         return self.devices * self.num_nodes
 
     def validate(self) -> None:
+        check_declared(self, "trainer")
         names = [self.logger] if isinstance(self.logger, str) else self.logger
         if not isinstance(names, list) or not names or any(n not in LOGGERS for n in names) or \
                 ("none" in names and len(names) > 1):
             raise ConfigError(f"trainer.logger must be one of {', '.join(LOGGERS)} or a list of them, got {self.logger!r}")
-        if self.device not in ("auto", "cpu", "cuda", "gpu"):
-            raise ConfigError(f"trainer.device must be auto, cpu or cuda, got {self.device!r}")
-        check_int("trainer.devices", self.devices)
-        check_int("trainer.num_nodes", self.num_nodes)
-        if self.strategy not in STRATEGIES:
-            raise ConfigError(f"trainer.strategy must be one of {', '.join(STRATEGIES)}, got {self.strategy!r}")
-        check_int("trainer.max_epochs", self.max_epochs)
-        if not isinstance(self.max_steps, int) or isinstance(self.max_steps, bool) or (self.max_steps < 1 and self.max_steps != -1):
+        if self.max_steps < 1 and self.max_steps != -1:
             raise ConfigError(f"trainer.max_steps must be a positive integer or -1 (no limit), got {self.max_steps!r}")
-        valid_precision = ("32-true", "32", "16-mixed", "bf16-mixed", "bf16-true", "16-true", "64-true")
-        if str(self.precision) not in valid_precision:
-            raise ConfigError(f"trainer.precision must be one of {', '.join(valid_precision)}, got {self.precision!r}")
-        check_seed("trainer.seed", self.seed)
-        check_int("trainer.checkpoint_every_n_steps", self.checkpoint_every_n_steps)
-        check_int("trainer.log_every_n_steps", self.log_every_n_steps)
-        if self.val_every_n_steps is not None:
-            check_int("trainer.val_every_n_steps", self.val_every_n_steps)
 
 
 @dataclass
@@ -138,20 +116,16 @@ class ProbeConfig:
     """
 
     data: str | None = None
-    split: str = "train"
-    every_n_steps: int = 50
-    num_train: int = 64
-    num_val: int = 32
+    split: Literal["train", "test"] = "train"
+    every_n_steps: Annotated[int, Bound(ge=1)] = 50
+    num_train: Annotated[int, Bound(ge=4)] = 64
+    num_val: Annotated[int, Bound(ge=1)] = 32
     input_size: list[int] | None = None
-    depth_scale: float = 1000.0
-    invalid_value: float = 0.0
+    depth_scale: Annotated[float, Bound(gt=0)] = 1000.0
+    invalid_value: Annotated[float, Bound(ge=0)] = 0.0
 
     def validate(self) -> None:
-        _labeled_source("probe.data", self.data, "probe.split", self.split)
-        _check_depth_encoding("probe", self)
-        check_int("probe.every_n_steps", self.every_n_steps)
-        check_int("probe.num_val", self.num_val)
-        check_int("probe.num_train", self.num_train, 4)
+        check_declared(self, "probe")
         if self.input_size is not None:
             _size_hw("probe.input_size", self.input_size)
 
@@ -160,95 +134,13 @@ class ProbeConfig:
         return _depth_options(self)
 
 
-def _labeled_source(data_key: str, data: Any, split_key: str, split: Any) -> None:
-    """A labeled set to validate or probe on: null, 'synthetic' or a path, and the split to read."""
-    if data is not None and not isinstance(data, str):
-        raise ConfigError(f"{data_key} must be null, 'synthetic' or a dataset path, got {data!r}")
-    if split not in ("train", "test"):
-        raise ConfigError(f"{split_key} must be 'train' or 'test', got {split!r}")
+def check_declared(obj: Any, section: str) -> None:
+    """Every field of a config dataclass against its declaration (:mod:`grmc_plugin.declared`)."""
+    check_values({f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}, declarations(type(obj)), section)
 
 
 def _size_hw(name: str, value: Any) -> None:
     check_size(value, name, minimum=16)
-
-
-# --------------------------------------------------------------------------------------
-# argument types: every key is checked against its annotation before anything is built
-# --------------------------------------------------------------------------------------
-def argument_types(target: Any) -> dict[str, Any]:
-    """Annotations of a dataclass's fields, or of ``__init__`` along a class's MRO."""
-    if dataclasses.is_dataclass(target):
-        return _hints(target)
-    out: dict[str, Any] = {}
-    for klass in reversed(getattr(target, "__mro__", (target,))):
-        if klass is not object:
-            out.update({k: v for k, v in _hints(getattr(klass, "__init__", None)).items() if k != "return"})
-    return out
-
-
-def _hints(obj: Any) -> dict[str, Any]:
-    try:
-        return typing.get_type_hints(obj) if obj is not None else {}
-    except Exception:  # an annotation that cannot be evaluated: the constructor checks instead
-        return {}
-
-
-def check_types(values: Mapping[str, Any], types_: Mapping[str, Any], section: str, source: str) -> None:
-    """A one-line :class:`ConfigError` for the first value whose type does not fit its annotation.
-
-        >>> check_types({"lr": "abc"}, {"lr": float}, "model", "command line")
-        Traceback (most recent call last):
-        ...
-        grmc_plugin.errors.ConfigError: command line: model.lr must be a number, got 'abc'
-    """
-    for key, value in values.items():
-        hint = types_.get(key)
-        if hint is not None and not _matches(value, hint):
-            raise ConfigError(f"{source}: {section}.{key} must be {_describe(hint)}, got {value!r}")
-
-
-def _matches(value: Any, hint: Any) -> bool:
-    origin, args = typing.get_origin(hint), typing.get_args(hint)
-    if hint is Any or hint is object:
-        return True
-    if origin in (typing.Union, types.UnionType):
-        return any(_matches(value, a) for a in args)
-    if hint is type(None):
-        return value is None
-    if hint is bool:
-        return isinstance(value, bool)
-    if hint is int:
-        return isinstance(value, int) and not isinstance(value, bool)
-    if hint is float:
-        return isinstance(value, (int, float)) and not isinstance(value, bool)
-    if hint is str:
-        return isinstance(value, str)
-    if origin is typing.Literal:
-        return value in args
-    if origin in (list, tuple, collections.abc.Sequence):
-        if not isinstance(value, (list, tuple)):
-            return False
-        if origin is tuple and args and args[-1] is not Ellipsis:
-            return len(value) == len(args) and all(_matches(v, a) for v, a in zip(value, args))
-        return all(_matches(v, args[0]) for v in value) if args else True
-    if origin in (dict, collections.abc.Mapping):
-        return isinstance(value, dict)
-    if isinstance(hint, type) and hint.__module__ in ("os", "pathlib"):  # os.PathLike, Path: a path string
-        return isinstance(value, (str, os.PathLike))
-    return True  # anything else: the constructor decides
-
-
-def _describe(hint: Any) -> str:
-    origin, args = typing.get_origin(hint), typing.get_args(hint)
-    if origin in (typing.Union, types.UnionType):
-        return " or ".join(_describe(a) for a in args)
-    if origin is typing.Literal:
-        return "one of " + ", ".join(repr(a) for a in args)
-    if origin in (list, tuple, collections.abc.Sequence):
-        plural = {int: "integers", float: "numbers", str: "strings", bool: "true/false values"}
-        return f"a list of {plural.get(args[0], _describe(args[0])) if args else 'values'}"
-    names = {bool: "true or false", int: "an integer", float: "a number", str: "a string", type(None): "null"}
-    return names.get(hint, getattr(hint, "__name__", str(hint)))
 
 
 def _build_dataclass(cls: type, values: Mapping[str, Any] | None, section: str, source: str) -> Any:
@@ -257,7 +149,7 @@ def _build_dataclass(cls: type, values: Mapping[str, Any] | None, section: str, 
     unknown = sorted(set(values) - set(names))
     if unknown:
         raise ConfigError(f"{source}: unknown key(s) {unknown} in '{section}'; valid keys: {', '.join(names)}")
-    check_types(values, argument_types(cls), section, source)
+    check_values(values, declarations(cls), section, source)
     obj = cls(**values)
     obj.validate()
     return obj
@@ -375,7 +267,7 @@ class PretrainConfig:
             raise ConfigError(
                 f"{source}: unknown key(s) {bad} in 'model' for method {method!r}; valid keys: {', '.join(sorted(valid))}"
             )
-        check_types(model, argument_types(method_cls), "model", source)
+        check_values(model, declarations(method_cls), "model", source)
         if model.get("arch") is not None:
             try:
                 check_timm_arch("model.arch", model["arch"])
@@ -470,26 +362,24 @@ class FinetuneDataConfig:
     """
 
     path: str | None = None
-    label_fraction: float | None = None
-    num_labels: int | None = None
-    subset_seed: int = 0
+    label_fraction: float | None = None  # in (0, 1], checked in validate (with a hint for a percentage)
+    num_labels: Annotated[int | None, Bound(ge=1)] = None
+    subset_seed: Annotated[int, Bound(ge=0)] = 0
     input_size: list[int] | None = None
-    batch_size: int = 4
-    num_workers: int = 2
-    hflip_p: float = 0.5
-    channel_swap_p: float = 0.5
-    synthetic_images: int = 1000
+    batch_size: Annotated[int, Bound(ge=1)] = 4
+    num_workers: Annotated[int, Bound(ge=0)] = 2
+    hflip_p: Annotated[float, Bound(ge=0, le=1)] = 0.5
+    channel_swap_p: Annotated[float, Bound(ge=0, le=1)] = 0.5
+    synthetic_images: Annotated[int, Bound(ge=1)] = 1000
     synthetic_size: list[int] = field(default_factory=lambda: [96, 128])
     val_data: str | None = None
-    val_split: str = "train"
-    val_images: int = 64
-    depth_scale: float = 1000.0
-    invalid_value: float = 0.0
+    val_split: Literal["train", "test"] = "train"
+    val_images: Annotated[int, Bound(ge=1)] = 64
+    depth_scale: Annotated[float, Bound(gt=0)] = 1000.0  # stored value / depth_scale = metres
+    invalid_value: Annotated[float, Bound(ge=0)] = 0.0
 
     def validate(self) -> None:
-        _labeled_source("data.val_data", self.val_data, "data.val_split", self.val_split)
-        _check_depth_encoding("data", self)
-        check_int("data.val_images", self.val_images)
+        check_declared(self, "data")
         if self.label_fraction is not None and self.num_labels is not None:
             raise ConfigError("give either data.label_fraction or data.num_labels, not both")
         if self.label_fraction is not None:
@@ -497,32 +387,15 @@ class FinetuneDataConfig:
             if isinstance(f, bool) or not isinstance(f, (int, float)) or not 0 < f <= 1:
                 hint = f" ({f} % is {f / 100:g})" if isinstance(f, (int, float)) and 1 < f <= 100 else ""
                 raise ConfigError(f"data.label_fraction must be in (0, 1], got {f!r}{hint}")
-        if self.num_labels is not None:
-            check_int("data.num_labels", self.num_labels)
-        check_int("data.subset_seed", self.subset_seed, 0)
-        check_int("data.batch_size", self.batch_size)
-        check_int("data.num_workers", self.num_workers, 0)
-        check_int("data.synthetic_images", self.synthetic_images)
         for name in ("input_size", "synthetic_size"):
             value = getattr(self, name)
             if value is None and name == "input_size":
                 continue
             _size_hw(f"data.{name}", value)
-        for name in ("hflip_p", "channel_swap_p"):
-            if not 0 <= getattr(self, name) <= 1:
-                raise ConfigError(f"data.{name} must be in [0, 1], got {getattr(self, name)!r}")
 
     def depth_options(self) -> dict[str, float]:
         """The depth-encoding options that differ from the defaults (only an ``rgb/`` + ``depth/`` folder takes them)."""
         return _depth_options(self)
-
-
-def _check_depth_encoding(section: str, cfg: Any) -> None:
-    if not (math.isfinite(cfg.depth_scale) and cfg.depth_scale > 0):
-        raise ConfigError(f"{section}.depth_scale must be > 0 (stored value / scale = metres; 1000 for mm), "
-                          f"got {cfg.depth_scale!r}")
-    if not (math.isfinite(cfg.invalid_value) and cfg.invalid_value >= 0):
-        raise ConfigError(f"{section}.invalid_value must be a number >= 0, got {cfg.invalid_value!r}")
 
 
 def _depth_options(cfg: Any) -> dict[str, float]:
@@ -553,7 +426,7 @@ class FinetuneConfig:
         bad = sorted(set(model) - set(valid))
         if bad:
             raise ConfigError(f"{source}: unknown key(s) {bad} in 'model'; valid keys: {', '.join(valid)}")
-        check_types(model, argument_types(DepthModel), "model", source)
+        check_values(model, declarations(DepthModel), "model", source)
         trainer = dict(FINETUNE_TRAINER_DEFAULTS)
         trainer.update(raw.get("trainer") or {})
         return cls(

@@ -94,3 +94,11 @@ def test_version(capsys):
         main(["--version"])
     assert exc.value.code == 0
     assert capsys.readouterr().out.strip() == f"grmc_plugin {__version__}"
+
+
+def test_benchmark_errors_name_a_flag_only_where_one_exists():
+    from grmc_plugin.experiments.benchmark import WITHOUT_FLAG
+
+    dests = {a.dest for a in _subcommands()["benchmark"]._actions}
+    fields = {f.name for f in dataclasses.fields(BenchmarkSettings)}
+    assert set(WITHOUT_FLAG) == fields - dests

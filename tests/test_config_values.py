@@ -1,9 +1,9 @@
 """Every config key of every method and command: a wrong type or an out-of-range value is one line, exit 2.
 
-The values are derived from each key's default (and annotation), so a key added later is walked too:
-a wrong type, -5 (or an inverted pair), and, where a constructor or config check gives a key an upper
-bound, a value above it (``UPPER``). A numeric key without an upper bound must be listed in ``NO_UPPER``
-with the reason, so a new key cannot be skipped silently. Then the flags of ``grmc evaluate``,
+The values are derived from each key's default and its declaration (grmc_plugin.declared), so a key
+added later is walked too: a wrong type, -5 (or an inverted pair), and a value above its declared upper
+bound. A numeric key must declare a Bound or be one of the few checked in code (``HAND_CHECKED``), so a
+new key cannot go unchecked silently. Then the flags of ``grmc evaluate``,
 ``grmc predict``, ``grmc benchmark`` and ``grmc demo``, and ``grmc benchmark --pretrain-batch-size``.
 """
 
@@ -21,8 +21,8 @@ from grmc_plugin.config import (
     FinetuneDataConfig,
     ProbeConfig,
     TrainerConfig,
-    argument_types,
 )
+from grmc_plugin.declared import declarations
 from grmc_plugin.methods.base import method_arguments
 from grmc_plugin.registry import get_method, list_methods
 
@@ -35,53 +35,19 @@ NO_RANGE = {"arch", "backbone_weights", "channels_last", "shuffle_bn", "proj_bat
             "on_bad_image", "path", "run_dir", "progress_bar", "deterministic", "encoder_source", "val_data", "data",
             "logger", "freeze_encoder", "split", "val_split", "input_standardize", "keep_aspect"}
 
-# A value just above each key's upper bound, read off the check that enforces it. A name means the
-# same in every method / section that has it (hflip_prob is a probability in all four methods).
-UPPER = {
-    "momentum": "1",  # PretrainMethod: SGD momentum in [0, 1)
-    "lr_step_gamma": "2",  # PretrainMethod: in (0, 1]
-    "key_momentum": "1.5",  # MoCoBase: in [0, 1]
+# Keys whose bounds are rules between values, or ranges of a pair, checked in code rather than declared
+# in the key's annotation (grmc_plugin.declared): a value just above each one's upper bound.
+HAND_UPPER = {
     "bn_splits": "8",  # MoCoBase: must divide batch_size (4 in SMALL)
-    "hflip_prob": "2",  # checks.check_prob: a probability
-    "cj_prob": "2",
-    "random_gray_scale": "2",
-    "gaussian_blur": "2",
-    "min_scale": "2",  # MoCoV2: a fraction of the image area, in (0, 1]
-    "cj_hue": "0.6",  # MoCoV2: a fraction of the hue circle, in [0, 0.5]
-    "crop_scale": "[0.5, 2]",  # _check_range(crop_scale, 0, 1): fractions of the image area
-    "rotation_degrees": "181",  # ExemplarTransform: in [0, 180]
-    "hue_shift": "0.6",  # ExemplarTransform: in [0, 0.5]
-    "hsv_shift": "[0, 2]",  # ExemplarTransform: _check_range(hsv_shift, -1, 1)
+    "crop_scale": "[0.5, 2]",  # check_range(crop_scale, 0, 1): fractions of the image area
+    "hsv_shift": "[0, 2]",  # ExemplarTransform: check_range(hsv_shift, -1, 1)
     "low": "201",  # GradMoCo: low <= high (default 200), Canny's hysteresis pair
-    "decoder_width": "9",  # DepthModel: in (0, 8]
     "min_depth": "11",  # DepthModel: min_depth < max_depth (default 10 m)
-    "label_fraction": "2",  # FinetuneDataConfig: in (0, 1]
-    "hflip_p": "2",  # FinetuneDataConfig: probabilities in [0, 1]
-    "channel_swap_p": "2",
+    "label_fraction": "2",  # FinetuneDataConfig: in (0, 1], with a hint for a percentage
     "num_labels": str(SYNTHETIC_IMAGES + 1),  # labeled_subset: at most the training set (8 synthetic scenes here)
-    # Lightning's seed_everything: numpy's range [0, 2**32 - 1], checked by TrainerConfig.validate
-    # (config.py patch of this change's report) it is a ValueError traceback once the run starts.
-    "seed": str(2**32),
 }
-NO_UPPER = {
-    "a count, size or interval: any larger value is valid (memory or time are the limit)": {
-        "batch_size", "queue_size", "proj_hidden_dim", "proj_out_dim", "lr_step_epochs", "head_hidden_dim",
-        "input_size", "max_epochs", "max_steps", "checkpoint_every_n_steps", "log_every_n_steps",
-        "val_every_n_steps", "num_workers", "synthetic_images", "synthetic_size", "every_n_steps", "val_images"},
-    "devices / nodes: the launcher, not the config, knows how many there are (checked when the run starts)": {
-        "devices", "num_nodes"},
-    "capped by the data at run time, not by the config (num_exemplars: ExemplarSubset; the probe: its set)": {
-        "num_exemplars", "num_train", "num_val"},
-    "subset_seed is hashed with each sample name (data.labels), so any integer orders the samples": {"subset_seed"},
-    "a rate, scale or strength with no natural maximum": {
-        "lr", "encoder_lr_scale", "weight_decay", "temperature",
-        "cj_strength", "cj_bright", "cj_contrast", "cj_sat", "sigmas",
-        "hsv_power", "hsv_scale"},
-    "high: Canny compares it with Sobel gradient magnitudes (up to 2040 for 8-bit images), not the 0-255 range": {
-        "high"},
-    "metres or stored depth units: any positive value is a valid unit or range": {
-        "max_depth", "depth_scale", "invalid_value"},
-}
+# Numeric keys checked in code, not by a declared Bound (sizes and pairs: check_size / check_range).
+HAND_CHECKED = {"input_size", "synthetic_size", "sigmas", "hsv_power", "hsv_scale", "max_steps", *HAND_UPPER}
 _SAMPLES = {str: "x", float: 0.5, int: 1, bool: True}
 
 
@@ -121,44 +87,51 @@ def _out_of_range(key, default):
     return None
 
 
-def _bad_values(key, default):
+def _declared_upper(decl):
+    """A value just above the declared upper bound, as the command line writes it (``None``: no upper bound)."""
+    above = [b.above() for b in (decl.bounds if decl is not None else ()) if b.above() is not None]
+    return None if not above else str(int(above[0]) if float(above[0]).is_integer() else above[0])
+
+
+def _bad_values(key, default, decl):
     """``(kind, value)`` of every bad value of a key: a wrong type, below its range, above its upper bound."""
-    for kind, value in (("type", _wrong_type(default)), ("range", _out_of_range(key, default)),
-                        ("upper", UPPER.get(key))):
+    upper = HAND_UPPER.get(key, _declared_upper(decl))
+    for kind, value in (("type", _wrong_type(default)), ("range", _out_of_range(key, default)), ("upper", upper)):
         if value is not None:
             yield kind, value
 
 
 def _dataclass_keys(cls, defaults=None):
-    hints = argument_types(cls)
+    declared = declarations(cls)
     for name in cls.__dataclass_fields__:
-        yield name, _example((defaults or {}).get(name, getattr(cls(), name)), hints.get(name))
+        yield name, _example((defaults or {}).get(name, getattr(cls(), name)), declared[name].hint), declared[name]
 
 
 def _keys():
-    """``(command, method, section, key, example value)`` of every walked key."""
+    """``(command, method, section, key, example value, declaration)`` of every walked key."""
     for method in BUILTIN_METHODS:
+        declared = declarations(get_method(method))
         for key, default in method_arguments(get_method(method)).items():
             if default is not inspect.Parameter.empty and default is not None:
-                yield "pretrain", method, "model", key, default
+                yield "pretrain", method, "model", key, default, declared.get(key)
     for section, cls in (("data", DataConfig), ("trainer", TrainerConfig), ("probe", ProbeConfig)):
-        for key, value in _dataclass_keys(cls):
-            yield "pretrain", "grmc", section, key, value
+        for key, value, decl in _dataclass_keys(cls):
+            yield "pretrain", "grmc", section, key, value, decl
     from grmc_plugin.depth import DepthModel
 
-    hints = argument_types(DepthModel)
+    declared = declarations(DepthModel)
     for name, p in inspect.signature(DepthModel.__init__).parameters.items():
         if name not in ("self", "encoder", "arch"):
-            yield "finetune", None, "model", name, _example(p.default, hints.get(name))
-    for key, value in _dataclass_keys(FinetuneDataConfig):
-        yield "finetune", None, "data", key, value
-    for key, value in _dataclass_keys(TrainerConfig, FINETUNE_TRAINER_DEFAULTS):
-        yield "finetune", None, "trainer", key, value
+            yield "finetune", None, "model", name, _example(p.default, declared[name].hint), declared[name]
+    for key, value, decl in _dataclass_keys(FinetuneDataConfig):
+        yield "finetune", None, "data", key, value, decl
+    for key, value, decl in _dataclass_keys(TrainerConfig, FINETUNE_TRAINER_DEFAULTS):
+        yield "finetune", None, "trainer", key, value, decl
 
 
 def _cases():
-    for command, method, section, key, default in _keys():
-        for kind, value in _bad_values(key, default):
+    for command, method, section, key, default, decl in _keys():
+        for kind, value in _bad_values(key, default, decl):
             where = f"{method}-{section}" if method else section
             yield pytest.param(command, method, section, key, value, id=f"{command}-{where}-{key}-{kind}")
 
@@ -183,14 +156,23 @@ def test_the_walk_covers_every_builtin_method():
     assert set(BUILTIN_METHODS) <= set(list_methods())
 
 
-def test_every_numeric_key_has_an_upper_bound_or_a_reason_for_none():
-    walked = {key for *_, key, value in _keys() if key not in NO_RANGE and _numeric(value)}
-    reasons = set().union(*NO_UPPER.values())
-    assert not set(UPPER) & reasons, "a key is listed as bounded and as unbounded"
-    assert walked - set(UPPER) - reasons == set(), "classify these keys in UPPER or NO_UPPER"
-    assert set(UPPER) | reasons <= walked, "UPPER / NO_UPPER name a key that is not walked (renamed?)"
+def test_every_numeric_key_declares_its_bounds_or_is_checked_in_code():
+    walked = [(section, key, decl) for _, _, section, key, value, decl in _keys()
+              if key not in NO_RANGE and _numeric(value)]
+    undeclared = sorted({f"{section}.{key}" for section, key, decl in walked
+                         if key not in HAND_CHECKED and not (decl is not None and decl.bounds)})
+    assert not undeclared, "declare a Bound in these keys' annotations (grmc_plugin.declared)"
+    assert set(HAND_CHECKED) <= {key for _, key, _ in walked}, "HAND_CHECKED names a key that is not walked"
     # the walk includes grmc finetune's trainer section, with the fine-tuning defaults
-    assert ("finetune", None, "trainer", "max_epochs", FINETUNE_TRAINER_DEFAULTS["max_epochs"]) in list(_keys())
+    assert any(k[:5] == ("finetune", None, "trainer", "max_epochs", FINETUNE_TRAINER_DEFAULTS["max_epochs"])
+               for k in _keys())
+
+
+def test_declared_upper_bounds_are_walked():
+    cases = {(p.values[2], p.values[3], p.values[4]) for p in _cases()}
+    assert ("trainer", "seed", str(2**32)) in cases  # Bound(le=MAX_SEED): one above numpy's range
+    assert ("model", "momentum", "1") in cases  # Bound(lt=1)
+    assert ("data", "hflip_p", "2") in cases  # Bound(le=1)
 
 
 @pytest.mark.parametrize("command, method, section, key, value", list(_cases()))

@@ -193,7 +193,7 @@ def test_bn_splits_give_each_group_its_own_batch_statistics():
 
 def test_bn_splits_must_divide_the_batch():
     with pytest.raises(ConfigError, match="bn_splits"):
-        tiny_model(batch_size=6, bn_splits=4)
+        tiny_model(batch_size=6, queue_size=12, bn_splits=4)  # the queue fits the batch: only bn_splits is wrong
     with pytest.raises(ConfigError, match="bn_splits"):
         tiny_model(bn_splits=0)
 

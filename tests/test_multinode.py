@@ -261,7 +261,7 @@ def test_config_values_for_nodes_and_strategies():
 
     with pytest.raises(ConfigError, match="trainer.strategy fsdp applies to fine-tuning only"):
         PretrainConfig.from_dict({"trainer": {"strategy": "fsdp"}})
-    with pytest.raises(ConfigError, match="trainer.strategy must be one of auto, ddp, fsdp, got 'deepspeed'"):
+    with pytest.raises(ConfigError, match="trainer.strategy must be one of 'auto', 'ddp', 'fsdp', got 'deepspeed'"):
         TrainerConfig(strategy="deepspeed").validate()
     with pytest.raises(ConfigError, match="trainer.num_nodes must be a positive integer"):
         TrainerConfig(num_nodes=0).validate()

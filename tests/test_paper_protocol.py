@@ -217,5 +217,5 @@ def test_benchmark_protocol_paper_switches_every_method_and_the_scoring(tmp_path
     assert "predictions clipped to [0.001, 10] m" in benchmark_markdown([], ours, evals.descriptions, "shift")
     with pytest.raises(ConfigError, match="--protocol paper pretrains with the step schedule"):
         BenchmarkSettings(profile="cpu", protocol="paper").resolved()
-    with pytest.raises(ConfigError, match="--protocol must be one of ours, paper"):
+    with pytest.raises(ConfigError, match="--protocol must be one of 'ours', 'paper'"):
         BenchmarkSettings(quick=True, protocol="theirs").resolved()

@@ -233,7 +233,7 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "0000.png" in err and "8-bit" in err
     assert main(["finetune", "--data", str(root), "--depth-scale", "0", "--run-dir", str(tmp_path / "r"), *FAST]) == 2
-    assert "data.depth_scale must be > 0" in capsys.readouterr().err
+    assert "data.depth_scale must be a positive number" in capsys.readouterr().err
 
 
 def test_pretrain_reads_only_the_rgb(tmp_path, capsys):
@@ -282,5 +282,5 @@ def test_probe_folder_is_read_at_its_depth_scale(tmp_path):
     valid = depth > 0
     assert not valid[:3, :3].any() and valid.sum() == H * W - 9
     np.testing.assert_allclose(depth[valid], truth["0000"][valid], atol=1e-5)
-    with pytest.raises(ConfigError, match="probe.depth_scale must be > 0"):
+    with pytest.raises(ConfigError, match="probe.depth_scale must be a positive number"):
         ProbeConfig(depth_scale=0).validate()

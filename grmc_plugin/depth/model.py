@@ -17,7 +17,7 @@ from __future__ import annotations
 import inspect
 import os
 import warnings
-from typing import Any, Mapping, Sequence
+from typing import Annotated, Any, Literal, Mapping, Sequence
 
 import numpy as np
 import pytorch_lightning as pl
@@ -26,7 +26,7 @@ import torch.nn.functional as F
 from lightly.utils.scheduler import cosine_schedule
 from torch import nn
 
-from grmc_plugin.checks import check_positive
+from grmc_plugin.declared import Bound, Positive, check_values, declarations
 from grmc_plugin.depth.encoders import IMAGENET_PREFIX, build_encoder, normalization
 from grmc_plugin.depth.heads import OUTPUT_KINDS, create_head, default_arch_for, default_loss_for, get_head
 from grmc_plugin.errors import CheckpointError, ConfigError
@@ -278,40 +278,29 @@ class DepthModel(pl.LightningModule):
         encoder: str = "random",
         arch: str | None = None,
         head: str = "densedepth",
-        lr: float = 1e-4,
-        max_depth: float = 10.0,
-        min_depth: float = 1e-3,
+        lr: Positive = 1e-4,
+        max_depth: Positive = 10.0,  # metres
+        min_depth: Positive = 1e-3,  # below max_depth (checked below)
         loss: str | None = None,
-        decoder_width: float = 0.5,
+        # decoder channels / deepest encoder channels
+        decoder_width: Annotated[float, Bound(gt=0, le=8)] = 0.5,
         freeze_encoder: bool = False,
         encoder_source: str | None = None,
         input_standardize: bool | None = None,
         encoder_taps: str = "auto",
         fused_adam: bool = False,
-        lr_schedule: str = "constant",
-        encoder_lr_scale: float = 1.0,
+        lr_schedule: Literal["constant", "cosine"] = "constant",
+        encoder_lr_scale: Positive = 1.0,
     ) -> None:
         super().__init__()
-        if not isinstance(fused_adam, bool):
-            raise ConfigError(f"fused_adam must be true or false, got {fused_adam!r}")
-        if lr_schedule not in ("constant", "cosine"):
-            raise ConfigError(f"lr_schedule must be 'constant' or 'cosine', got {lr_schedule!r}")
-        if input_standardize is not None and not isinstance(input_standardize, bool):
-            raise ConfigError(f"input_standardize must be true, false or null, got {input_standardize!r}")
-        if not isinstance(freeze_encoder, bool):
-            raise ConfigError(f"freeze_encoder must be true or false, got {freeze_encoder!r}")
+        args = dict(locals())
+        check_values({k: v for k, v in args.items() if k not in ("self", "__class__")}, declarations(DepthModel))
         get_head(head)  # fail on an unknown head before building a large encoder
-        if not (0 < min_depth < max_depth):
+        if not min_depth < max_depth:
             raise ConfigError(f"need 0 < min_depth < max_depth, got min_depth={min_depth}, max_depth={max_depth}")
-        if lr <= 0:
-            raise ConfigError(f"lr must be positive, got {lr}")
-        check_positive("encoder_lr_scale", encoder_lr_scale, " (freeze_encoder: true trains no encoder weight)")
         if freeze_encoder and encoder_lr_scale != 1:
             raise ConfigError(f"encoder_lr_scale={encoder_lr_scale!r} with freeze_encoder: true: a frozen encoder "
                               "has no lr; set one or the other")
-        if not isinstance(decoder_width, (int, float)) or isinstance(decoder_width, bool) or not 0 < decoder_width <= 8:
-            raise ConfigError(f"decoder_width (decoder channels / deepest encoder channels) must be in (0, 8], "
-                              f"got {decoder_width!r}")
         encoder = os.fspath(encoder)
         if arch is None and (encoder == "random" or encoder.startswith(IMAGENET_PREFIX)):
             arch = default_arch_for(head)  # before save_hyperparameters: the checkpoint records it

@@ -20,9 +20,10 @@ import importlib.util
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Annotated, Any, Literal, Mapping, Sequence
 
-from grmc_plugin.checks import check_int, check_seeds, check_size, check_timm_arch
+from grmc_plugin.checks import check_seeds, check_size, check_timm_arch
+from grmc_plugin.declared import Bound, Positive, check_values, declarations
 from grmc_plugin.depth import list_heads
 from grmc_plugin.errors import ConfigError
 from grmc_plugin.experiments.cells import Cells
@@ -61,6 +62,17 @@ _PROTOCOLS: dict[str, dict[str, Any]] = {
 # ======================================================================================
 # settings
 # ======================================================================================
+#: the settings with no flag of their own (--set or --config sets them); the others are named as flags
+WITHOUT_FLAG = ("keep_checkpoints", "key_momentum", "pretrain_lr_schedule", "bn_splits", "proj_batch_norm",
+                "probe_every", "fused_adam", "synthetic_unlabeled", "synthetic_train", "synthetic_test",
+                "checkpoint_every")
+
+
+def settings_label(key: str) -> str:
+    """How an error names a setting: its ``grmc benchmark`` flag, or the key where it has none."""
+    return key if key in WITHOUT_FLAG else "--" + key.replace("_", "-")
+
+
 @with_preset
 @dataclass
 class BenchmarkSettings:
@@ -107,23 +119,23 @@ class BenchmarkSettings:
     share_pretraining: bool | None = None
     keep_checkpoints: bool | None = None
     input_size: Sequence[int] | None = None
-    pretrain_batch_size: int | None = None
-    queue_size: int | None = None
+    pretrain_batch_size: Annotated[int | None, Bound(ge=1)] = None
+    queue_size: Annotated[int | None, Bound(ge=1)] = None
     key_momentum: float | None = None
     pretrain_lr_schedule: str | None = None
     bn_splits: int | None = None
     proj_batch_norm: bool | None = None
     probe_every: int | None = None
-    pretrain_steps: int | None = None
-    pretrain_epochs: int | None = None
-    finetune_batch_size: int | None = None
-    finetune_steps: int | None = None
-    finetune_epochs: int | None = None
-    finetune_lr: float = 1e-4
-    finetune_lr_schedule: str | None = None  # "constant" (None) or "cosine" decay over each cell's steps
+    pretrain_steps: Annotated[int | None, Bound(ge=1)] = None
+    pretrain_epochs: Annotated[int | None, Bound(ge=1)] = None
+    finetune_batch_size: Annotated[int | None, Bound(ge=1)] = None
+    finetune_steps: Annotated[int | None, Bound(ge=1)] = None
+    finetune_epochs: Annotated[int | None, Bound(ge=1)] = None
+    finetune_lr: Positive = 1e-4
+    finetune_lr_schedule: Literal["constant", "cosine"] | None = None  # "constant" (None) or "cosine" decay over each cell's steps
     # with finetune_epochs: the fewest steps of any budget (a tiny budget's epochs are a few steps)
-    finetune_min_steps: int | None = None
-    decoder_width: float | None = None  # depth head channels / deepest encoder channels (None: the head's 0.5)
+    finetune_min_steps: Annotated[int | None, Bound(ge=1)] = None
+    decoder_width: Annotated[float | None, Bound(gt=0, le=8)] = None  # depth head channels / deepest encoder channels (None: the head's 0.5)
     # also train the head alone on every frozen encoder at the smallest budget (the frozen-encoder protocol)
     frozen_readout: bool | None = None
     # Adam's update as one kernel per step (DepthModel.fused_adam); None: off, except in --profile cpu
@@ -131,13 +143,13 @@ class BenchmarkSettings:
     synthetic_unlabeled: int | None = None
     synthetic_train: int | None = None
     synthetic_test: int | None = None
-    num_workers: int | None = None
+    num_workers: Annotated[int | None, Bound(ge=0)] = None
     checkpoint_every: int | None = None
     device: str = "auto"
     progress: bool = True
-    jobs: int | None = None
-    threads: int | None = None
-    protocol: str = "ours"
+    jobs: Annotated[int | None, Bound(ge=0)] = None
+    threads: Annotated[int | None, Bound(ge=1)] = None
+    protocol: Literal["ours", "paper"] = "ours"
 
     @property
     def preset(self) -> str:
@@ -224,35 +236,15 @@ class BenchmarkSettings:
                 raise ConfigError(f"{flag} {path}: no such file or directory")
         if self.nyu_test and not self.nyu:
             raise ConfigError("--nyu-test needs --nyu (the NYU training data to fine-tune on)")
-        # counts first: the queue check below would blame --queue-size for a bad batch, and a
-        # non-positive count would otherwise reach the cells (a silent 1-step run, or a crash mid-grid)
-        for flag, value in (("--pretrain-batch-size", self.pretrain_batch_size),
-                            ("--finetune-batch-size", self.finetune_batch_size), ("--queue-size", self.queue_size),
-                            ("--pretrain-steps", self.pretrain_steps), ("--pretrain-epochs", self.pretrain_epochs),
-                            ("--finetune-steps", self.finetune_steps), ("--finetune-epochs", self.finetune_epochs),
-                            ("--finetune-min-steps", self.finetune_min_steps), ("--num-workers", self.num_workers)):
-            if value is not None:
-                check_int(flag, value, 0 if flag == "--num-workers" else 1)
+        # the declared counts, rates and choices, named as flags; before the method rules, which
+        # would blame --queue-size for a bad batch, and before a non-positive count reaches the cells
+        check_values({f.name: getattr(self, f.name) for f in dataclasses.fields(self)},
+                     declarations(BenchmarkSettings), label=settings_label)
         if self.input_size is not None:
             check_size(self.input_size, "--input-size", minimum=16)
-        if isinstance(self.finetune_lr, bool) or not isinstance(self.finetune_lr, (int, float)) or not (
-                0 < self.finetune_lr < float("inf")):
-            raise ConfigError(f"--finetune-lr must be a positive number, got {self.finetune_lr!r}")
-        if self.finetune_lr_schedule not in (None, "constant", "cosine"):
-            raise ConfigError(f"--finetune-lr-schedule must be 'constant' or 'cosine', got {self.finetune_lr_schedule!r}")
-        if self.decoder_width is not None and (isinstance(self.decoder_width, bool) or not isinstance(
-                self.decoder_width, (int, float)) or not 0 < self.decoder_width <= 8):
-            raise ConfigError(f"--decoder-width must be in (0, 8], got {self.decoder_width!r}")
-        if self.protocol not in _PROTOCOLS:
-            raise ConfigError(f"--protocol must be one of {', '.join(_PROTOCOLS)}, got {self.protocol!r}")
         if self.protocol == "paper" and self.pretrain_lr_schedule not in (None, "step"):
             raise ConfigError(f"--protocol paper pretrains with the step schedule; this preset sets lr_schedule "
                               f"{self.pretrain_lr_schedule!r} (the cpu profile's constant lr): use one or the other")
-        if self.fused_adam is not None and not isinstance(self.fused_adam, bool):
-            raise ConfigError(f"fused_adam must be true or false, got {self.fused_adam!r}")
-        check_int("--jobs", self.jobs, 0)
-        if self.threads is not None:
-            check_int("--threads", self.threads, 1)
         for arch, file in self.imagenet_files().items():
             if not Path(file).is_file():
                 raise ConfigError(f"--imagenet-weights {file}: no such file (a local timm weights file for {arch})")

@@ -26,6 +26,7 @@ from typing import Any, Sequence
 import yaml
 
 from grmc_plugin.cli_format import HelpFormatter, examples, show_defaults
+from grmc_plugin.declared import choices
 from grmc_plugin.experiments.benchmark import BenchmarkSettings, run_benchmark
 from grmc_plugin.experiments.demo import run_demo
 from grmc_plugin.experiments.demo_settings import PRECISIONS, DemoSettings
@@ -62,7 +63,7 @@ def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--profile", choices=["cpu"],
                    help="cpu: Table 2 on the embedded scenes with the protocol calibrated on random init and the "
                         "prior (grmc_plugin/configs/presets/benchmark_cpu.yaml), resumable")
-    p.add_argument("--protocol", choices=["ours", "paper"], help="paper: the paper's and its "
+    p.add_argument("--protocol", choices=choices(BenchmarkSettings, "protocol"), help="paper: the paper's and its "
                    "authors' choices where ours differ, for every method (README, The paper's protocol)")
     p.add_argument("--tables", nargs="+", type=int, choices=[1, 2, 3], help="the paper's tables to run")
     p.add_argument("--methods", nargs="+", help="Table 1's initialisations (registered method names)")
@@ -91,7 +92,7 @@ def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--finetune-epochs", type=int, help="fine-tuning epochs of each cell's labels (instead of steps)")
     p.add_argument("--finetune-min-steps", type=int, help="with --finetune-epochs: the fewest steps of any budget")
     p.add_argument("--finetune-lr", type=float, help="fine-tuning Adam lr")
-    p.add_argument("--finetune-lr-schedule", choices=["constant", "cosine"],
+    p.add_argument("--finetune-lr-schedule", choices=choices(BenchmarkSettings, "finetune_lr_schedule"),
                    help="constant, or cosine decay over each cell's steps (unset: constant)")
     p.add_argument("--decoder-width", type=float,
                    help="depth head channels / deepest encoder channels (unset: DepthModel's 0.5)")
@@ -192,7 +193,8 @@ def _demo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pretrain-lr", type=float, help="SGD lr of every pretraining method")
     p.add_argument("--finetune-steps", type=int, help="fine-tuning steps of every budget (see --finetune-epochs)")
     p.add_argument("--finetune-lr", type=float, help="Adam lr of every init's fine-tuning")
-    p.add_argument("--finetune-lr-schedule", choices=["constant", "cosine"], help="fine-tuning lr schedule")
+    p.add_argument("--finetune-lr-schedule", choices=choices(DemoSettings, "finetune_lr_schedule"),
+                   help="fine-tuning lr schedule")
     p.add_argument("--encoder-lr-scale", type=float,
                    help="fine-tuning: the encoder's lr is --finetune-lr x this, the head's --finetune-lr "
                         "(every init; not the frozen readout)")

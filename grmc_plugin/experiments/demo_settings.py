@@ -8,11 +8,20 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Annotated, Any, Literal, Sequence
 
 import numpy as np
 
-from grmc_plugin.checks import check_int, check_positive, check_seeds, check_timm_arch
+from grmc_plugin.checks import check_seeds, check_timm_arch
+from grmc_plugin.declared import (
+    Bound,
+    NonNegativeInt,
+    Positive,
+    PositiveInt,
+    check_values,
+    choices,
+    declarations,
+)
 from grmc_plugin.errors import ConfigError
 from grmc_plugin.experiments.cells import epoch_steps, paired_pretrain_seed
 from grmc_plugin.experiments.presets import load_preset, with_preset
@@ -22,12 +31,6 @@ from grmc_plugin.registry import get_method, list_methods
 __all__ = ["PRECISIONS", "DemoSettings"]
 
 
-#: counts that must be >= 1 (checked before the modulo checks that would divide by them)
-_POSITIVE_INTS = ("unlabeled_images", "pretrain_steps", "pretrain_batch_size", "queue_size", "bn_splits",
-                  "probe_every", "train_images", "finetune_steps", "finetune_batch_size", "val_every", "val_images",
-                  "test_images")
-#: what every run may train in (the half-precision ones keep float32 weights; "-true" ones would not)
-PRECISIONS = ("32-true", "bf16-mixed", "16-mixed")
 
 
 def _int_tuple(name: str, values: Any) -> tuple[int, ...]:
@@ -92,20 +95,20 @@ class DemoSettings:
     input_size: Sequence[int] = (48, 64)
     # rendered once (~25 s); more distinct images than queue slots x 4, so the
     # queue rarely holds an older key of the query's own image (a false negative)
-    unlabeled_images: int = 2400
+    unlabeled_images: PositiveInt = 2400
     # two pretraining seeds of each method within the demo's budget
-    pretrain_steps: int = 125
-    pretrain_batch_size: int = 32
-    queue_size: int = 512  # 16 batches of keys: recent enough to come from a similar key encoder
+    pretrain_steps: PositiveInt = 125
+    pretrain_batch_size: PositiveInt = 32
+    queue_size: PositiveInt = 512  # 16 batches of keys: recent enough to come from a similar key encoder
     # The paper's 0.999 suits 10^5 steps; after 125 steps it would leave the key
     # encoder 88 % at its random init. 0.99 keeps ~28 %.
     key_momentum: float = 0.99
-    pretrain_lr: float = 0.015  # the paper's SGD lr
+    pretrain_lr: Positive = 0.015  # the paper's SGD lr
     # A cosine decay to 0 within ~150 steps lets the key encoder catch up with a
     # query encoder whose embeddings have not spread out: positives' and
     # negatives' similarities converge at the end (measured, see the README).
     pretrain_lr_schedule: str = "constant"
-    bn_splits: int = 4  # single-device shuffle-BN: 4 groups of 8 with their own BN statistics
+    bn_splits: PositiveInt = 4  # single-device shuffle-BN: 4 groups of 8 with their own BN statistics
     # Without BatchNorm in the projection head the queries of a batch had a mean
     # cosine of 0.93-0.98 throughout pretraining (a shared component dominates
     # pooled ReLU features) and the loss rose; with it the queries stay apart and
@@ -117,8 +120,8 @@ class DemoSettings:
     # 2 cores; grmc benchmark --profile cpu has two). A second seed did not fit beside the whole pool.
     pretrain_seeds: Sequence[int] = (0,)
     pretrain_methods: Sequence[str] = ("grmc", "moco")
-    probe_every: int = 50
-    train_images: int = 1000
+    probe_every: PositiveInt = 50
+    train_images: PositiveInt = 1000
     # The calibrated ladder's two ends (benchmarks/calibrate.py): 1 % of the pool, the paper's smallest
     # budget, where random init sits at the prior, and the whole pool, where it climbs well above it.
     # 10 % is not enough: random init beats the prior by only ~0.03 there on the test scenes.
@@ -130,13 +133,13 @@ class DemoSettings:
     # curve, which the calibration and the label-efficiency factor read; each of its cells trains 16
     # epochs of 1000 labels (2000 steps), so more of them would not fit the demo's 15 minutes.
     whole_pool_methods: Sequence[str] | None = ("random",)
-    whole_pool_seeds: int | None = 2
+    whole_pool_seeds: Annotated[int | None, Bound(ge=1)] = 2
     # chosen on the validation scenes: at Adam 1e-3 (constant) the mean validation d1
     # of every init with 10 labels levels off by steps 100-125 and only wobbles
     # after (two 200-step runs: random 0.432 / 0.447 / 0.440 at steps 124 / 149 /
     # 199, grmc 0.441 / 0.418 / 0.422, moco 0.452 / 0.428 / 0.421); at the paper's
     # 1e-4 it was still rising at 150. 150 steps keep ~25 steps of plateau and fit the budget.
-    finetune_steps: int = 150
+    finetune_steps: PositiveInt = 150
     # None: every budget trains ``finetune_steps``. An integer: each budget trains that many epochs of
     # its labeled set, as the paper does (20 for DenseDepth), and never fewer than ``finetune_steps``
     # steps, so a larger budget is not scored after fewer updates per label than a smaller one.
@@ -144,18 +147,18 @@ class DemoSettings:
     # 2500, which is what fits the demo's 15 minutes; on the validation scenes random init reached
     # 0.607 / 0.643 there (seeds 0 / 1), against 0.639 / 0.642 after 20 epochs and a prior of 0.431.
     # The 1 % budget trains its 150 steps either way.
-    finetune_epochs: int | None = 16
-    finetune_batch_size: int = 8
-    finetune_lr: float = 1e-3
+    finetune_epochs: Annotated[int | None, Bound(ge=1)] = 16
+    finetune_batch_size: PositiveInt = 8
+    finetune_lr: Positive = 1e-3
     # decayed to ~0 at the last step, so a run is scored where it settled, not wherever its last
     # batches left it ("constant" keeps the lr)
-    finetune_lr_schedule: str = "cosine"
+    finetune_lr_schedule: Literal["constant", "cosine"] = "cosine"
     # the depth head's channels / the deepest encoder channels (DepthModel.decoder_width)
-    decoder_width: float = 0.5
+    decoder_width: Positive = 0.5
     # the encoder's share of finetune_lr in the fine-tuned protocol (DepthModel.encoder_lr_scale)
-    encoder_lr_scale: float = 1.0
-    val_every: int = 25
-    val_images: int = 32
+    encoder_lr_scale: Positive = 1.0
+    val_every: PositiveInt = 25
+    val_images: PositiveInt = 32
     # one kernel per Adam step instead of torch's per-tensor loop on the CPU: the
     # same update, ~20 % of a one-thread fine-tuning step saved (DepthModel.fused_adam)
     fused_adam: bool = True
@@ -163,20 +166,21 @@ class DemoSettings:
     # bfloat16 convolutions with float32 weights: ~1.5x faster per step on a CPU with AVX512-BF16 or
     # AMX and on GPUs since Ampere, and random init learned alike on the whole pool (validation scenes,
     # seed 0: d1 0.635 against 0.639 in float32). On an older CPU, 32-true is the faster choice.
-    precision: str = "bf16-mixed"
+    # (the half-precision ones keep float32 weights; "-true" ones would not)
+    precision: Literal["32-true", "bf16-mixed", "16-mixed"] = "bf16-mixed"
     frozen_readout: bool = False
     seeds: Sequence[int] = (0, 1, 2)  # three keep every init at both budgets near the 15-minute target
-    test_images: int = 100
-    eval_split: str = "test"
-    num_workers: int = 0
+    test_images: PositiveInt = 100
+    eval_split: Literal["test", "validation"] = "test"
+    num_workers: NonNegativeInt = 0
     device: str = "cpu"
-    keep_checkpoints: str = "figures"
+    keep_checkpoints: Literal["all", "figures"] = "figures"
     # cells in worker processes (None / 0: one per usable core, at most 8; 1 on a GPU), each with
     # ``threads`` torch threads (None: 1 on the CPU, torch's default on a GPU). Two one-thread
     # processes train these small models ~1.35x faster than one two-thread process, and one thread
     # per cell makes the numbers independent of the machine's core count.
-    jobs: int | None = None
-    threads: int | None = None
+    jobs: Annotated[int | None, Bound(ge=0)] = None
+    threads: Annotated[int | None, Bound(ge=1)] = None
     progress: bool = True
     tiny: bool = False
 
@@ -200,38 +204,16 @@ class DemoSettings:
 
     def validate(self) -> None:
         """A one-line :class:`ConfigError` for the first bad value, before anything is rendered or trained."""
-        for name in _POSITIVE_INTS:
-            check_int(name, getattr(self, name), 1)
-        check_int("num_workers", self.num_workers, 0)
-        for name in ("pretrain_lr", "finetune_lr", "encoder_lr_scale", "decoder_width"):
-            check_positive(name, getattr(self, name))
+        check_values({f.name: getattr(self, f.name) for f in dataclasses.fields(self)}, declarations(DemoSettings))
         if len(self.input_size) != 2 or min(self.input_size) < 16:
             raise ConfigError(f"input_size must be H W with H, W >= 16, got {list(self.input_size)}")
         check_timm_arch("arch", self.arch)
-        if self.eval_split not in ("test", "validation"):
-            raise ConfigError(f"eval_split must be 'test' or 'validation', got {self.eval_split!r}")
         if not self.labels or self.labels[0] < 1 or self.labels[-1] > self.train_images:
             raise ConfigError(f"labels must be counts in [1, train_images={self.train_images}], "
                               f"got {list(self.labels)}")
         for name in ("seeds", "pretrain_seeds"):
             check_seeds(name, getattr(self, name))
         _check_methods(self)
-        if self.finetune_epochs is not None:
-            check_int("finetune_epochs", self.finetune_epochs, 1)
-        if self.whole_pool_seeds is not None:
-            check_int("whole_pool_seeds", self.whole_pool_seeds, 1)
-        for name in ("jobs", "threads"):
-            value = getattr(self, name)
-            if value is not None:
-                check_int(name, value, 0 if name == "jobs" else 1)
-        if not isinstance(self.fused_adam, bool):
-            raise ConfigError(f"fused_adam must be true or false, got {self.fused_adam!r}")
-        if self.finetune_lr_schedule not in ("constant", "cosine"):
-            raise ConfigError(f"finetune_lr_schedule must be 'constant' or 'cosine', got {self.finetune_lr_schedule!r}")
-        if self.precision not in PRECISIONS:
-            raise ConfigError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
-        if self.keep_checkpoints not in ("all", "figures"):
-            raise ConfigError(f"keep_checkpoints must be 'all' or 'figures', got {self.keep_checkpoints!r}")
         if self.unlabeled_images < self.pretrain_batch_size:
             raise ConfigError(f"unlabeled_images ({self.unlabeled_images}) must be >= the pretraining batch "
                               f"({self.pretrain_batch_size})")
@@ -291,3 +273,7 @@ class DemoSettings:
     def pretrain_seed_for(self, seed: int) -> int:
         """The pretraining seed whose encoders fine-tuning seed ``seed`` starts from."""
         return paired_pretrain_seed(self.seeds, self.pretrain_seeds, seed)
+
+
+#: what every run may train in: ``DemoSettings.precision``'s choices (the CLI's too)
+PRECISIONS = tuple(choices(DemoSettings, "precision"))

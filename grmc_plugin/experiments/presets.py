@@ -28,7 +28,8 @@ from typing import Any, Mapping, Sequence, TypeVar
 
 import yaml
 
-from grmc_plugin.config import argument_types, check_types, load_yaml
+from grmc_plugin.config import load_yaml
+from grmc_plugin.declared import check_values, declarations
 from grmc_plugin.errors import ConfigError
 
 __all__ = ["PRESET_DIR", "with_preset", "preset_names", "load_preset", "layered_values"]
@@ -101,7 +102,8 @@ def layered_values(cls: type, config: str | None, flags: Mapping[str, Any], sets
         unknown = sorted(set(layer) - set(names))
         if unknown:
             raise ConfigError(f"{source}: unknown {command} setting(s) {unknown}; valid keys: {', '.join(names)}")
-        check_types(layer, argument_types(cls), command, source)
+        # types only: the bounds are checked once the preset is in, by the class's validate()
+        check_values(layer, declarations(cls), command, source, bounds=False)
         values.update(layer)
     return values
 

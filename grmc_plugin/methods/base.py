@@ -11,9 +11,8 @@ metadata and the checkpoint bookkeeping. Subclasses add their pretext
 from __future__ import annotations
 
 import inspect
-import math
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Annotated, Any, Callable, Literal, Mapping, Sequence
 
 import pytorch_lightning as pl
 import torch
@@ -21,7 +20,8 @@ from lightly.utils.scheduler import cosine_schedule
 from torch import nn
 
 from grmc_plugin._version import __version__
-from grmc_plugin.checks import check_int, check_size, check_timm_arch
+from grmc_plugin.checks import check_size, check_timm_arch
+from grmc_plugin.declared import Bound, check_values, declarations
 from grmc_plugin.encoders import IMAGENET_PREFIX, build_encoder
 from grmc_plugin.errors import CheckpointError, ConfigError
 from grmc_plugin.export import export_encoder
@@ -71,13 +71,13 @@ class PretrainMethod(pl.LightningModule):
         self,
         arch: str = "resnet50",
         input_size: int | Sequence[int] = (480, 640),
-        batch_size: int = 64,
-        lr: float = 0.015,
-        momentum: float = 0.9,
-        weight_decay: float = 1e-4,
-        lr_schedule: str = "cosine",
-        lr_step_epochs: int = 30,
-        lr_step_gamma: float = 0.1,
+        batch_size: Annotated[int, Bound(ge=1)] = 64,
+        lr: Annotated[float, Bound(ge=0)] = 0.015,
+        momentum: Annotated[float, Bound(ge=0, lt=1)] = 0.9,
+        weight_decay: Annotated[float, Bound(ge=0)] = 1e-4,
+        lr_schedule: Literal["cosine", "step", "constant"] = "cosine",
+        lr_step_epochs: Annotated[int, Bound(ge=1)] = 30,
+        lr_step_gamma: Annotated[float, Bound(gt=0, le=1)] = 0.1,
         channels_last: bool = False,
         backbone_weights: str | None = None,
         input_standardize: bool = True,
@@ -109,30 +109,18 @@ class PretrainMethod(pl.LightningModule):
         ``args`` holds every argument of the constructor chain, defaults
         included (:func:`method_arguments`). The constructor calls it, and so
         do ``grmc benchmark`` and ``grmc demo`` for the settings they will
-        pretrain each method with, so each rule is written once: here, and in
-        each subclass that adds arguments (``super().check_arguments(args)`` first).
+        pretrain each method with. Types, bounds, choices and multiples are
+        declared in the constructors' annotations (:mod:`grmc_plugin.declared`)
+        and checked here for the whole chain; a subclass overrides this only
+        for rules that tie arguments together (``super().check_arguments(args)`` first).
 
             >>> PretrainMethod.check_arguments({**method_arguments(PretrainMethod), "lr_step_gamma": 2})
             Traceback (most recent call last):
             ...
-            grmc_plugin.errors.ConfigError: lr_step_gamma must be in (0, 1], got 2
+            grmc_plugin.errors.ConfigError: lr_step_gamma must be a number in (0, 1], got 2
         """
+        check_values(args, declarations(cls))
         check_timm_arch("arch", args["arch"])
-        check_int("batch_size", args["batch_size"])
-        for name in ("lr", "weight_decay"):
-            value = args[name]
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
-                raise ConfigError(f"{name} must be a finite number >= 0, got {value!r}")
-        if not 0 <= args["momentum"] < 1:
-            raise ConfigError(f"momentum must be in [0, 1), got {args['momentum']!r}")
-        if args["lr_schedule"] not in ("cosine", "step", "constant"):
-            raise ConfigError(f"lr_schedule must be 'cosine', 'step' or 'constant', got {args['lr_schedule']!r}")
-        check_int("lr_step_epochs", args["lr_step_epochs"])
-        gamma = args["lr_step_gamma"]
-        if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not 0 < gamma <= 1:
-            raise ConfigError(f"lr_step_gamma must be in (0, 1], got {gamma!r}")
-        if not isinstance(args["input_standardize"], bool):
-            raise ConfigError(f"input_standardize must be true or false, got {args['input_standardize']!r}")
 
     # ----------------------------------------------------------------- building
     @staticmethod

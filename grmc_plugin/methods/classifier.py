@@ -12,15 +12,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from grmc_plugin.errors import ConfigError
 from grmc_plugin.methods.base import PretrainMethod
 
 __all__ = ["ClassifierPretext"]
 
 
 def classifier_head(in_dim: int, num_classes: int, hidden_dim: int) -> nn.Module:
-    if not isinstance(hidden_dim, int) or hidden_dim < 0:
-        raise ConfigError(f"head_hidden_dim must be an integer >= 0 (0 = linear head), got {hidden_dim!r}")
+    """Linear (``hidden_dim`` 0) or Linear-BN-ReLU-Linear; the methods declare ``head_hidden_dim >= 0``."""
     if hidden_dim == 0:
         return nn.Linear(in_dim, num_classes)
     return nn.Sequential(

@@ -9,7 +9,7 @@ and the PCA contrast step is omitted.
 from __future__ import annotations
 
 import math
-from typing import Any, Mapping, Sequence
+from typing import Annotated, Any, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -20,7 +20,8 @@ from torchvision.transforms.v2 import functional as TF
 
 from grmc_plugin.errors import CheckpointError, ConfigError
 from grmc_plugin.methods.classifier import ClassifierPretext, classifier_head
-from grmc_plugin.checks import check_prob, check_range
+from grmc_plugin.checks import check_range
+from grmc_plugin.declared import Bound, HueFraction, NonNegativeInt, Probability, check_values, declarations
 from grmc_plugin.registry import register_method
 from grmc_plugin.transforms import (
     IMAGENET_MEAN,
@@ -31,6 +32,9 @@ from grmc_plugin.transforms import (
     to_normalized_tensor,
     to_pil_rgb,
 )
+
+#: a rotation angle's magnitude (the transform rotates by up to +-this)
+Degrees = Annotated[float, Bound(ge=0, le=180)]
 
 __all__ = ["ExemplarCNN", "ExemplarTransform", "ExemplarCollate", "ExemplarSubset", "hsv_jitter"]
 
@@ -74,27 +78,24 @@ class ExemplarTransform:
         self,
         input_size: int | Sequence[int],
         scale: Sequence[float] = (0.3, 1.0),
-        rotation_degrees: float = 20.0,
-        hflip_prob: float = 0.5,
+        rotation_degrees: Degrees = 20.0,
+        hflip_prob: Probability = 0.5,
         hsv_power: Sequence[float] = (0.25, 4.0),
         hsv_scale: Sequence[float] = (0.7, 1.4),
         hsv_shift: Sequence[float] = (-0.1, 0.1),
-        hue_shift: float = 0.1,
+        hue_shift: HueFraction = 0.1,
         mean: Sequence[float] = IMAGENET_MEAN,
         std: Sequence[float] = IMAGENET_STD,
     ) -> None:
+        check_values(dict(rotation_degrees=rotation_degrees, hflip_prob=hflip_prob, hue_shift=hue_shift),
+                     declarations(ExemplarTransform))
         self.input_size = size2(input_size)
         self.scale = check_range("crop_scale", scale, 0.0, 1.0, positive=True)
-        if not isinstance(rotation_degrees, (int, float)) or not 0 <= rotation_degrees <= 180:
-            raise ConfigError(f"rotation_degrees must be in [0, 180], got {rotation_degrees!r}")
-        check_prob("hflip_prob", hflip_prob)
         self.rotation_degrees = float(rotation_degrees)
         self.hflip_prob = float(hflip_prob)
         self.hsv_power = check_range("hsv_power", hsv_power, 0.0, math.inf, positive=True)
         self.hsv_scale = check_range("hsv_scale", hsv_scale, 0.0, math.inf)
         self.hsv_shift = check_range("hsv_shift", hsv_shift, -1.0, 1.0)
-        if not isinstance(hue_shift, (int, float)) or not 0 <= hue_shift <= 0.5:
-            raise ConfigError(f"hue_shift must be in [0, 0.5] (a fraction of the hue circle), got {hue_shift!r}")
         self.hue_shift = float(hue_shift)
         self.mean, self.std = tuple(mean), tuple(std)
         ratio = target_ratio(self.input_size)
@@ -221,20 +222,18 @@ class ExemplarCNN(ClassifierPretext):
 
     def __init__(
         self,
-        num_exemplars: int = DEFAULT_NUM_EXEMPLARS,
-        head_hidden_dim: int = 0,
+        num_exemplars: Annotated[int, Bound(ge=2)] = DEFAULT_NUM_EXEMPLARS,
+        head_hidden_dim: NonNegativeInt = 0,
         crop_scale: Sequence[float] = (0.3, 1.0),
-        rotation_degrees: float = 20.0,
-        hflip_prob: float = 0.5,
+        rotation_degrees: Degrees = 20.0,
+        hflip_prob: Probability = 0.5,
         hsv_power: Sequence[float] = (0.25, 4.0),
         hsv_scale: Sequence[float] = (0.7, 1.4),
         hsv_shift: Sequence[float] = (-0.1, 0.1),
-        hue_shift: float = 0.1,
+        hue_shift: HueFraction = 0.1,
         **base: Any,
     ) -> None:
-        super().__init__(**base)
-        if not isinstance(num_exemplars, int) or isinstance(num_exemplars, bool) or num_exemplars < 2:
-            raise ConfigError(f"num_exemplars must be an integer >= 2, got {num_exemplars!r}")
+        super().__init__(**base)  # checks every declared argument first
         self.exemplar_transform = ExemplarTransform(
             self.input_size,
             scale=crop_scale,

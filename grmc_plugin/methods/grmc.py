@@ -17,11 +17,12 @@ Example::
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from typing import Any, Literal, Sequence
 
 import torch
 
-from grmc_plugin.checks import check_prob, check_range
+from grmc_plugin.checks import check_range
+from grmc_plugin.declared import NonNegative, Probability
 from grmc_plugin.errors import ConfigError
 from grmc_plugin.gradient_field import gradient_field_torch
 from grmc_plugin.methods.moco_base import MoCoBase
@@ -47,24 +48,18 @@ class GradMoCo(MoCoBase):
 
     def __init__(
         self,
-        low: float = 50,
-        high: float = 200,
+        low: NonNegative = 50,  # Canny's hysteresis thresholds, on Sobel magnitudes
+        high: NonNegative = 200,
         key_standardize: bool = False,
         color_jitter: Sequence[float] | None = None,
-        key_field: str = "loader",
-        hflip_prob: float = 0.5,
+        key_field: Literal["loader", "device"] = "loader",
+        hflip_prob: Probability = 0.5,
         crop_scale: Sequence[float] = (0.5, 1.0),
         **moco: Any,
     ) -> None:
-        super().__init__(**moco)
-        if key_field not in ("loader", "device"):
-            raise ConfigError(f"key_field must be 'loader' or 'device', got {key_field!r}")
-        # checked here, under their config names, before the transform sees them
-        check_prob("hflip_prob", hflip_prob)
+        super().__init__(**moco)  # checks every declared argument first
+        # checked here, under its config name, before the transform sees it
         crop_scale = check_range("crop_scale", crop_scale, 0.0, 1.0, positive=True)
-        for name, value in (("low", low), ("high", high)):
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or not 0 <= value < float("inf"):
-                raise ConfigError(f"{name} (Canny threshold) must be a finite number >= 0, got {value!r}")
         if low > high:
             raise ConfigError(f"low ({low}) must not exceed high ({high}): they are Canny's hysteresis thresholds")
         self.pair_transform = GradientFieldPairTransform(

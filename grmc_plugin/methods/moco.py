@@ -14,14 +14,15 @@ view is not squashed.
 from __future__ import annotations
 
 import math
-from typing import Any, Callable, Sequence
+from typing import Annotated, Any, Callable, Sequence
 
 import numpy as np
 import torch
 from lightly.transforms import MoCoV2Transform
 from torchvision.transforms import v2 as T
 
-from grmc_plugin.checks import check_prob, check_range
+from grmc_plugin.checks import check_range
+from grmc_plugin.declared import Bound, HueFraction, NonNegative, Probability
 from grmc_plugin.errors import ConfigError
 from grmc_plugin.methods.moco_base import MoCoBase
 from grmc_plugin.registry import register_method
@@ -170,34 +171,21 @@ class MoCoV2(MoCoBase):
 
     def __init__(
         self,
-        min_scale: float = 0.2,
-        cj_prob: float = 0.8,
-        cj_strength: float = 1.0,
-        cj_bright: float = 0.4,
-        cj_contrast: float = 0.4,
-        cj_sat: float = 0.4,
-        cj_hue: float = 0.1,
-        random_gray_scale: float = 0.2,
-        gaussian_blur: float = 0.5,
+        min_scale: Annotated[float, Bound(gt=0, le=1)] = 0.2,  # a fraction of the image area
+        cj_prob: Probability = 0.8,
+        cj_strength: NonNegative = 1.0,
+        cj_bright: NonNegative = 0.4,
+        cj_contrast: NonNegative = 0.4,
+        cj_sat: NonNegative = 0.4,
+        cj_hue: HueFraction = 0.1,
+        random_gray_scale: Probability = 0.2,
+        gaussian_blur: Probability = 0.5,
         sigmas: Sequence[float] = (0.1, 2.0),
-        hflip_prob: float = 0.5,
+        hflip_prob: Probability = 0.5,
         keep_aspect: bool = True,
         **moco: Any,
     ) -> None:
-        super().__init__(**moco)
-        if not isinstance(min_scale, (int, float)) or not 0 < min_scale <= 1:
-            raise ConfigError(f"min_scale must be in (0, 1], got {min_scale!r}")
-        probabilities = dict(
-            cj_prob=cj_prob, random_gray_scale=random_gray_scale, gaussian_blur=gaussian_blur, hflip_prob=hflip_prob
-        )
-        for name, p in probabilities.items():
-            check_prob(name, p)
-        jitter = dict(cj_strength=cj_strength, cj_bright=cj_bright, cj_contrast=cj_contrast, cj_sat=cj_sat)
-        for name, value in jitter.items():
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or not 0 <= value < float("inf"):
-                raise ConfigError(f"{name} (colour jitter) must be a finite number >= 0, got {value!r}")
-        if not isinstance(cj_hue, (int, float)) or isinstance(cj_hue, bool) or not 0 <= cj_hue <= 0.5:
-            raise ConfigError(f"cj_hue must be in [0, 0.5] (a fraction of the hue circle), got {cj_hue!r}")
+        super().__init__(**moco)  # checks every declared argument first
         check_range("sigmas", sigmas, 0.0, math.inf, positive=True)
         try:
             self.pair_transform = MoCoV2PairTransform(

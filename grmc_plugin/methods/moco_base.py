@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import copy
 import warnings
-from typing import Any, Callable, Mapping, Sequence
+from typing import Annotated, Any, Callable, Literal, Mapping, Sequence
 
 import torch
 from lightly.loss import NTXentLoss
@@ -34,7 +34,8 @@ from lightly.models.utils import batch_shuffle, batch_unshuffle, deactivate_requ
 from lightly.utils.scheduler import cosine_schedule
 from torch import nn
 
-from grmc_plugin.checks import check_int, check_multiple
+from grmc_plugin.checks import check_multiple
+from grmc_plugin.declared import Bound, MultipleOf
 from grmc_plugin.errors import CheckpointError, ConfigError
 from grmc_plugin.methods.base import PretrainMethod
 
@@ -61,6 +62,9 @@ def split_pair_batch(batch: Sequence[Any]) -> tuple[torch.Tensor, torch.Tensor]:
         return first[0], first[1]
     return first, batch[1]
 
+
+#: why the queue is a whole number of batches
+_QUEUE_WHY = "so that every queue slot is overwritten by a real key"
 
 #: Odd stride between the seeds of consecutive steps' key permutations.
 _PERMUTATION_STRIDE = 7919
@@ -102,24 +106,9 @@ class MoCoBase(PretrainMethod):
     @classmethod
     def check_arguments(cls, args: Mapping[str, Any]) -> None:
         """The base's checks, then the queue's, the key encoder's and the head's (see the base)."""
-        super().check_arguments(args)
-        batch, bn_splits, queue_size = args["batch_size"], args["bn_splits"], args["queue_size"]
-        check_int("bn_splits", bn_splits)
+        super().check_arguments(args)  # every declared rule, the queue's multiple of the batch included
+        batch, bn_splits = args["batch_size"], args["bn_splits"]
         check_multiple("batch_size", batch, "bn_splits", bn_splits)
-        check_int("queue_size", queue_size)
-        check_multiple("queue_size", queue_size, "batch_size", batch, "so that every queue slot is overwritten by "
-                       "a real key")
-        if isinstance(args["temperature"], bool) or not isinstance(args["temperature"], (int, float)) or not (
-                args["temperature"] > 0):
-            raise ConfigError(f"temperature must be > 0, got {args['temperature']!r}")
-        if not 0 <= args["key_momentum"] <= 1:
-            raise ConfigError(f"key_momentum must be in [0, 1], got {args['key_momentum']!r}")
-        if args["momentum_schedule"] not in ("constant", "cosine"):
-            raise ConfigError(f"momentum_schedule must be 'constant' or 'cosine', got {args['momentum_schedule']!r}")
-        for name in ("proj_hidden_dim", "proj_out_dim"):
-            check_int(name, args[name])
-        if not isinstance(args["proj_batch_norm"], bool):
-            raise ConfigError(f"proj_batch_norm must be true or false, got {args['proj_batch_norm']!r}")
         if args["proj_batch_norm"] and batch // bn_splits < 2:
             raise ConfigError(f"proj_batch_norm needs at least 2 images per BatchNorm group, got batch_size "
                               f"{batch} in {bn_splits} group(s): raise batch_size, lower bn_splits "
@@ -127,15 +116,15 @@ class MoCoBase(PretrainMethod):
 
     def __init__(
         self,
-        queue_size: int = 16384,
-        temperature: float = 0.07,
-        key_momentum: float = 0.999,
-        momentum_schedule: str = "constant",
-        proj_hidden_dim: int = 2048,
-        proj_out_dim: int = 128,
+        queue_size: Annotated[int, Bound(ge=1), MultipleOf("batch_size", _QUEUE_WHY)] = 16384,
+        temperature: Annotated[float, Bound(gt=0)] = 0.07,
+        key_momentum: Annotated[float, Bound(ge=0, le=1)] = 0.999,
+        momentum_schedule: Literal["constant", "cosine"] = "constant",
+        proj_hidden_dim: Annotated[int, Bound(ge=1)] = 2048,
+        proj_out_dim: Annotated[int, Bound(ge=1)] = 128,
         proj_batch_norm: bool = True,
         shuffle_bn: bool = True,
-        bn_splits: int = 1,
+        bn_splits: Annotated[int, Bound(ge=1)] = 1,
         **base: Any,
     ) -> None:
         super().__init__(**base)  # checks every argument first (check_arguments)

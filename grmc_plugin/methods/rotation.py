@@ -26,7 +26,8 @@ from torchvision.transforms import v2 as T
 from torchvision.transforms.v2 import functional as TF
 
 from grmc_plugin.methods.classifier import ClassifierPretext, classifier_head
-from grmc_plugin.checks import check_prob, check_range
+from grmc_plugin.checks import check_range
+from grmc_plugin.declared import NonNegativeInt, Probability, check_values, declarations
 from grmc_plugin.registry import register_method
 from grmc_plugin.transforms import (
     IMAGENET_MEAN,
@@ -51,13 +52,13 @@ class RotationTransform:
         self,
         side: int,
         scale: Sequence[float] = (0.5, 1.0),
-        hflip_prob: float = 0.5,
+        hflip_prob: Probability = 0.5,
         mean: Sequence[float] = IMAGENET_MEAN,
         std: Sequence[float] = IMAGENET_STD,
     ) -> None:
+        check_values({"hflip_prob": hflip_prob}, declarations(RotationTransform))
         self.side = int(side)
         self.scale = check_range("crop_scale", scale, 0.0, 1.0, positive=True)
-        check_prob("hflip_prob", hflip_prob)
         self.hflip_prob = float(hflip_prob)
         self.mean, self.std = tuple(mean), tuple(std)
         self._crop = T.RandomResizedCrop((self.side, self.side), scale=self.scale, ratio=(3 / 4, 4 / 3), antialias=True)
@@ -104,9 +105,9 @@ class RotNet(ClassifierPretext):
 
     def __init__(
         self,
-        head_hidden_dim: int = 0,
+        head_hidden_dim: NonNegativeInt = 0,
         crop_scale: Sequence[float] = (0.5, 1.0),
-        hflip_prob: float = 0.5,
+        hflip_prob: Probability = 0.5,
         **base: Any,
     ) -> None:
         super().__init__(**base)
