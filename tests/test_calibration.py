@@ -128,7 +128,7 @@ def test_finetune_epochs_sets_each_budgets_steps_and_never_fewer_than_finetune_s
         DemoSettings(finetune_epochs=0).resolved()
 
 
-def test_demo_methods_flag_fine_tunes_those_inits_at_every_budget_and_pretrains_only_moco_family():
+def test_demo_methods_flag_fine_tunes_those_inits_at_every_budget_and_pretrains_those_that_train():
     from grmc_plugin.cli import build_parser, demo_settings_from_args
 
     def settings(*argv):
@@ -140,8 +140,13 @@ def test_demo_methods_flag_fine_tunes_those_inits_at_every_budget_and_pretrains_
     assert settings("--methods", "random").pretrain_methods == ()
     with pytest.raises(ConfigError, match="registered methods.*nope"):
         settings("--methods", "random", "nope")
-    with pytest.raises(ConfigError, match="MoCo-family methods only.*rotation"):
-        settings("--methods", "rotation")
+    # every method that trains is pretrained, with the shared settings its constructor takes
+    s = settings("--methods", "random", "grmc", "rotation", "exemplar")
+    assert s.pretrain_methods == ("grmc", "rotation", "exemplar")
+    assert "queue_size" in s.pretrain_model("grmc") and "queue_size" not in s.pretrain_model("rotation")
+    assert s.pretrain_model("exemplar")["num_exemplars"] == s.unlabeled_images  # Exemplar's seeds: the whole set
+    assert {k: v for k, v in s.pretrain_model("grmc").items() if k != "queue_size"} == {
+        k: v for k, v in s.pretrain_model("moco").items() if k != "queue_size"}
 
 
 @pytest.mark.slow

@@ -292,7 +292,9 @@ BAD_FLAGS = [
     ("demo-train-images-0", [*DEMO, "--train-images", "0"], "train_images"),
     ("demo-train-images-below-the-labels", [*DEMO, "--train-images", "50"], "labels"),
     ("demo-methods-unknown", [*DEMO, "--methods", "random", "nosuch"], "methods"),
-    ("demo-methods-not-moco-family", [*DEMO, "--methods", "rotation"], "MoCo-family"),
+    # a method sized by the unlabeled set: one image cannot make Exemplar's two classes
+    ("demo-methods-exemplar-too-few-images", [*DEMO, "--methods", "exemplar", "--set", "unlabeled_images=1",
+                                              "--set", "pretrain_batch_size=1"], "num_exemplars"),
     ("demo-input-size-too-small", [*DEMO, "--input-size", "8", "8"], "input_size"),
     ("demo-num-workers-negative", [*DEMO, "--num-workers", "-1"], "num_workers"),
     ("demo-arch-unknown", [*DEMO, "--arch", "nosuch"], "arch"),

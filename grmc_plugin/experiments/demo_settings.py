@@ -24,6 +24,7 @@ from grmc_plugin.declared import (
 )
 from grmc_plugin.errors import ConfigError
 from grmc_plugin.experiments.cells import epoch_steps, paired_pretrain_seed
+from grmc_plugin.experiments.method_view import method_view
 from grmc_plugin.experiments.presets import load_preset, with_preset
 from grmc_plugin.methods.base import method_arguments
 from grmc_plugin.registry import get_method, list_methods
@@ -42,7 +43,7 @@ def _int_tuple(name: str, values: Any) -> tuple[int, ...]:
 
 
 def _check_methods(s: "DemoSettings") -> None:
-    """Every fine-tuned init is registered, and what the demo pretrains takes every setting it pretrains with."""
+    """Every fine-tuned init is registered, and every one that trains is pretrained."""
     known = list_methods()
     bad = [m for m in (*s.methods, *s.pretrain_methods) if m not in known]
     if bad or not s.methods:
@@ -51,11 +52,6 @@ def _check_methods(s: "DemoSettings") -> None:
             m not in known for m in s.whole_pool_methods)):
         raise ConfigError(f"whole_pool_methods must be a list of registered methods or null, got "
                           f"{s.whole_pool_methods!r}; registered: {', '.join(known)}")
-    # the demo pretrains with one set of MoCo settings (queue, key momentum, shuffle-BN groups)
-    bad = [m for m in s.pretrain_methods if not set(s.pretrain_model()) <= set(method_arguments(get_method(m)))]
-    if bad:
-        raise ConfigError(f"grmc demo pretrains MoCo-family methods only (queue, key momentum); {bad} is not one: "
-                          "use grmc benchmark for it")
     missing = [m for m in s.methods if get_method(m).requires_training and m not in s.pretrain_methods]
     if missing:
         raise ConfigError(f"methods {missing} are fine-tuned but not in pretrain_methods")
@@ -220,16 +216,25 @@ class DemoSettings:
         for method in self.pretrain_methods:  # the rules live with the method (check_arguments)
             cls = get_method(method)
             try:
-                cls.check_arguments({**method_arguments(cls), **self.pretrain_model()})
+                cls.check_arguments({**method_arguments(cls), **self.pretrain_model(method)})
             except ConfigError as err:
                 raise ConfigError(f"pretraining {method}: {err}") from None
 
-    def pretrain_model(self) -> dict[str, Any]:
-        """The constructor arguments every pretrained method gets (the same MoCo settings for each)."""
-        return {"arch": self.arch, "input_size": list(self.input_size), "batch_size": self.pretrain_batch_size,
-                "queue_size": self.queue_size, "key_momentum": self.key_momentum, "lr": self.pretrain_lr,
-                "lr_schedule": self.pretrain_lr_schedule, "bn_splits": self.bn_splits,
-                "proj_batch_norm": self.proj_batch_norm}
+    def pretrain_model(self, method: str) -> dict[str, Any]:
+        """The constructor arguments ``method`` is pretrained with: the shared settings it takes.
+
+        Every method gets the same architecture, input, batch, lr and schedule;
+        the MoCo settings (queue, key momentum, shuffle-BN groups, projection
+        BatchNorm) go to each method whose constructor takes them, and a method
+        that sizes itself by the unlabeled set (Exemplar's seed images) gets
+        that size, as in ``grmc benchmark``.
+        """
+        shared = {"arch": self.arch, "input_size": list(self.input_size), "batch_size": self.pretrain_batch_size,
+                  "queue_size": self.queue_size, "key_momentum": self.key_momentum, "lr": self.pretrain_lr,
+                  "lr_schedule": self.pretrain_lr_schedule, "bn_splits": self.bn_splits,
+                  "proj_batch_norm": self.proj_batch_norm}
+        view = method_view(method)
+        return {**{k: v for k, v in shared.items() if view.takes(k)}, **view.dataset_arguments(self.unlabeled_images)}
 
     @property
     def protocols(self) -> tuple[str, ...]:
