@@ -26,7 +26,7 @@ from grmc_plugin.declared import declarations
 from grmc_plugin.methods.base import method_arguments
 from grmc_plugin.registry import get_method, list_methods
 
-BUILTIN_METHODS = ["exemplar", "grmc", "imagenet", "moco", "random", "rotation"]
+BUILTIN_METHODS = ["densecl", "detcon", "exemplar", "grmc", "imagenet", "moco", "random", "rotation", "vicregl"]
 SMALL = ["--arch", "resnet18", "--input-size", "32", "32", "--batch-size", "4", "--max-steps", "1", "--device", "cpu",
          "--no-progress", "--num-workers", "0"]
 SYNTHETIC_IMAGES = 8  # data.synthetic_images of every walked run
@@ -47,7 +47,7 @@ HAND_UPPER = {
     "num_labels": str(SYNTHETIC_IMAGES + 1),  # labeled_subset: at most the training set (8 synthetic scenes here)
 }
 # Numeric keys checked in code, not by a declared Bound (sizes and pairs: check_size / check_range).
-HAND_CHECKED = {"input_size", "synthetic_size", "sigmas", "hsv_power", "hsv_scale", "max_steps", *HAND_UPPER}
+HAND_CHECKED = {"num_matches", "mask_grid", "global_crop_scale", "local_crop_scale", "input_size", "synthetic_size", "sigmas", "hsv_power", "hsv_scale", "max_steps", *HAND_UPPER}
 _SAMPLES = {str: "x", float: 0.5, int: 1, bool: True}
 
 
@@ -181,7 +181,7 @@ def test_bad_value_is_one_line_naming_the_key(command, method, section, key, val
     if command == "pretrain":
         argv = ["pretrain", "--method", method, *SMALL, "--run-dir", str(tmp_path / "run"),
                 "--set", f"data.synthetic_images={SYNTHETIC_IMAGES}", "--set", f"{section}.{key}={value}"]
-        if method in ("grmc", "moco") and key != "queue_size":
+        if method in ("grmc", "moco", "densecl") and key != "queue_size":
             argv += ["--queue-size", "8"]
         if method == "exemplar" and key != "num_exemplars":
             argv += ["--set", "model.num_exemplars=4"]
@@ -233,7 +233,7 @@ QUICK = ["benchmark", "--quick", "--no-progress", "--out", "{tmp}/bench"]
 DEMO = ["demo", "--no-progress", "--out", "{tmp}/demo"]
 # (id, argv, what the one line must name): the flag, or the name the flag's value has where it is checked
 # (evaluate / predict check function arguments: max_depth; the demo checks DemoSettings fields: labels).
-# Marked (*): these used to be tracebacks or to start a run (see CHANGELOG, Fixed).
+# Marked (*): these used to be tracebacks or to start a run (each was fixed before 0.1.0).
 BAD_FLAGS = [
     ("evaluate-model-missing", [*EVAL, "--model", "{missing}"], "--model"),  # (*) cli.py
     ("evaluate-data-missing", [*EVAL, "--data", "{missing}"], "--data"),  # (*) cli.py
