@@ -1,11 +1,11 @@
-"""One-shot GPU check: the figures the README's Performance section lacks, in one markdown report.
+"""One-shot GPU check: the figures docs/performance.md lacks, in one markdown report.
 
 Usage::
 
     python benchmarks/gpu_check.py [--device auto|cpu|cuda] [--tiny] [--out FILE]
         [--precision auto|32|bf16] [--channels-last | --no-channels-last]
 
-Meant for a maintainer with one GPU, to run once and paste into the README;
+Meant for a maintainer with one GPU, to run once and paste into docs/performance.md;
 it is sized to finish in under 8 minutes on one recent GPU (an estimate: no
 GPU was available to this project to time it). It measures, with the
 functions of the sibling benchmark scripts:

@@ -1,6 +1,6 @@
 """The training curves of a ``grmc demo`` run as numbers: what its report plots, over every seed.
 
-The report draws one seed's curves; the README quotes the fine-tuning
+The report draws one seed's curves; docs/results.md quotes the fine-tuning
 validation d1 as a mean over all fine-tuning seeds and the pretraining loss and
 similarities over windows of steps. This prints both from the run directory's
 ``metrics.csv`` files, so those numbers come from a command::

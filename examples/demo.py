@@ -1,4 +1,4 @@
-"""The main job on the embedded synthetic scenes (same as ``grmc demo``): 12-20 minutes on 2 CPU cores.
+"""The main job on the embedded synthetic scenes (same as ``grmc demo``), sized for 2 CPU cores.
 
 Pretrains grmc and moco on synthetic images, fine-tunes a DenseDepth head from grmc, moco and random
 initialisation with 10 labels over three seeds and from random init on the whole pool of 1000 labels

@@ -244,7 +244,7 @@ def _add_trainer_flags(p: argparse.ArgumentParser, pretraining: bool = False) ->
     p.add_argument("--max-steps", type=int, help="stop after this many optimizer steps (-1: no limit)")
     p.add_argument("--device", choices=choices(TrainerConfig, "device"), help="where to train")
     p.add_argument("--devices", type=int, help="devices (processes) per node; >1 uses Lightning DDP")
-    p.add_argument("--num-nodes", type=int, help="machines; launch with torchrun or srun (see README, Scale)")
+    p.add_argument("--num-nodes", type=int, help="machines; launch with torchrun or srun (see docs/scale.md)")
     p.add_argument("--strategy", choices=choices(TrainerConfig, "strategy"), help="Lightning strategy (auto: ddp when "
                    "devices x num-nodes > 1); " + ("fsdp is for fine-tuning" if pretraining else
                                                    "fsdp shards weights and optimizer state over the processes"))

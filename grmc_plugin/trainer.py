@@ -170,7 +170,7 @@ def check_launcher(t: TrainerConfig) -> None:
             )
     elif t.num_nodes > 1 and "NODE_RANK" not in env:
         raise ConfigError(
-            f"--num-nodes {t.num_nodes}: start the run on every node with torchrun or srun (README, Scale), or set "
+            f"--num-nodes {t.num_nodes}: start the run on every node with torchrun or srun (docs/scale.md), or set "
             "NODE_RANK, MASTER_ADDR and MASTER_PORT on each node; without them every machine would wait for the others"
         )
 

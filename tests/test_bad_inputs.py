@@ -1,6 +1,6 @@
 """What a user sees for bad input, at the command line: one line naming the file and the problem.
 
-The README's Reliability table lists these cases; this file is its proof.
+docs/errors.md lists these cases; this file is its proof.
 """
 
 import pickle

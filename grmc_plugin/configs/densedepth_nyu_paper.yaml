@@ -1,4 +1,4 @@
-# grmc finetune with the paper's protocol (README, "The paper's protocol"): a DenseDepth
+# grmc finetune with the paper's protocol (docs/protocol.md): a DenseDepth
 # decoder fine-tuned with Adam lr 1e-4, batch 4, for 20 epochs, with the authors' training
 # loss: DenseDepth's SSIM + 0.1 L1 without its gradient term. Keys map one-to-one onto
 # DepthModel(...) (model), FinetuneDataConfig (data) and TrainerConfig (trainer). Run:

@@ -1,5 +1,5 @@
-# GRMC pretraining with the paper's protocol where it differs from our defaults (README,
-# "The paper's protocol"): the RGB query in [0, 1] without standardization (the paper
+# GRMC pretraining with the paper's protocol where it differs from our defaults (docs/protocol.md):
+# the RGB query in [0, 1] without standardization (the paper
 # normalizes query and key to [0, 1]), the lr x0.1 every 30 epochs of the authors' code
 # instead of cosine, and the paper's projection head without BatchNorm. Otherwise as grmc_resnet50_nyu: resnet50, NYU Depth v2 training images,
 # 480x640 crops, batch 64, queue K = 16384, tau = 0.07, SGD lr 0.015 / momentum 0.9 / wd 1e-4.

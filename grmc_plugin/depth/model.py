@@ -217,56 +217,35 @@ def _resize_target(depth: torch.Tensor, mask: torch.Tensor, size: tuple[int, int
 
 
 class DepthModel(pl.LightningModule):
-    """Fine-tuning module: ``DepthNet`` + loss + Adam.
+    """Fine-tuning module: ``DepthNet`` + loss + Adam, the depth network every initialization is scored with.
 
-    Arguments (all plain values, so a YAML config maps onto them):
+    Every argument is a plain value, so a YAML config's ``model:`` section maps onto it:
 
-    * ``encoder``: ``"random"``, ``"imagenet:<file>"``, a path to an exported
-      encoder or to a pretraining checkpoint (``.ckpt``; see ``build_encoder``);
-    * ``arch``: timm architecture; ``None`` means the export's (checkpoint's) own architecture,
-      else the head's ``default_arch`` (the paper's pairing: densedepth ->
-      densenet161, fcrn -> resnet50; resnet50 for a head that names none);
-    * ``head``: registered head name; ``loss``: a registered depth loss
-      (``"densedepth"``, ``"berhu"``, see ``grmc_plugin.losses.register_loss``) or
-      ``None`` for the head's ``default_loss`` (densedepth -> DenseDepth loss,
-      fcrn -> berHu, a head that names none -> the loss native to its output);
-    * ``lr`` (Adam), ``min_depth``/``max_depth`` (metres; predictions are clipped
-      to this range for validation metrics, and ground truth outside it is not
-      scored), ``decoder_width``;
-    * ``freeze_encoder``: train only the head (the frozen-encoder protocol, which
-      isolates representation quality). The encoder's weights stay fixed; its
-      BatchNorm statistics are still estimated from the labeled images, the same
-      way for every initialization (a random encoder has no statistics of its own);
-    * ``encoder_lr_scale``: the encoder's Adam lr is ``lr x encoder_lr_scale``,
-      the head's is ``lr`` (discriminative fine-tuning: a pretrained encoder
-      adapts gently while a new head learns fast; 1 trains every weight at ``lr``,
-      ``freeze_encoder`` is the limit 0). Cosine schedules scale both groups alike;
-    * ``encoder_source``: provenance only (filled in when a checkpoint is saved);
-    * ``encoder_taps``: the encoder maps the head sees: ``"auto"`` (DenseDepth's
-      relu0 / pool0 / transition1 / transition2 / norm5 for DenseNets, the paper's
-      network; timm's ``feature_info`` for every other encoder), ``"timm"``, ``"densedepth"``;
-    * ``input_standardize``: normalize RGB with the encoder's mean / std (``True``)
-      or feed it in [0, 1] (``False``, the paper's protocol); ``None`` follows
-      the export's metadata (an encoder pretrained on [0, 1] inputs), else ``True``;
-    * ``fused_adam``: Adam's update as one fused kernel per step (CUDA; the CPU
-      from torch 2.4): the same update, 7x faster than torch's default CPU loop
-      (72 -> 9.5 ms per step for resnet18 + DenseDepth on one core), but its float
-      rounding differs, so a run's numbers change slightly. Off by default, so
-      earlier runs and the README's benchmark tables reproduce; ``grmc demo`` turns it on;
-    * ``lr_schedule``: ``"constant"`` (DenseDepth's Adam, the default) or ``"cosine"``
-      (per step, to 0 at the last step). With few labels a constant lr ends wherever
-      the last batches left the weights, so the score of a run depends on its last
-      step; a cosine decay ends at a settled point.
+    * ``encoder``: ``"random"``, ``"imagenet:<file>"``, an exported encoder or a pretraining
+      ``.ckpt`` (see ``build_encoder``); ``arch``: the timm encoder (``None``: the export's own,
+      else the head's ``default_arch``); ``encoder_taps``: which encoder maps the head sees
+      (``"auto"``: DenseDepth's for DenseNets, timm's ``feature_info`` otherwise);
+    * ``head``: a registered head; ``loss``: a registered depth loss, ``None`` for the head's
+      ``default_loss``;
+    * ``lr`` (Adam), ``min_depth`` / ``max_depth`` (metres: predictions are clipped to this range
+      for validation, ground truth outside it is not scored), ``decoder_width``;
+    * ``freeze_encoder``: train the head alone (the frozen-encoder protocol, which isolates what
+      the encoder holds); its BatchNorm statistics still come from the labeled images;
+    * ``encoder_lr_scale``: the encoder's lr is ``lr x encoder_lr_scale``, the head's ``lr``, so a
+      pretrained encoder can adapt gently while a new head learns fast;
+    * ``input_standardize``: RGB normalized with the encoder's mean / std (``True``) or in [0, 1]
+      (``False``, the paper's); ``None`` follows the export's metadata;
+    * ``fused_adam``: Adam as one fused kernel per step: the same update, much faster on the CPU
+      (docs/performance.md), but rounded differently, so it is off by default and earlier runs
+      reproduce; ``grmc demo`` turns it on;
+    * ``lr_schedule``: ``"constant"`` (DenseDepth's) or ``"cosine"`` (to 0 at the last step, so a
+      few-label run is scored where it settled, not wherever its last batches left it);
+    * ``encoder_source``: provenance only, filled in when a checkpoint is saved.
 
-    Batches are dicts ``{"image": (B,3,H,W) in [0,1], "depth": (B,1,H,W) m,
-    "mask": (B,1,H,W) bool}``. Ground truth is resized to the output resolution
-    with nearest neighbour for the loss; validation metrics are computed at the
-    ground-truth resolution after a bilinear upsampling of the prediction.
-
-    A saved checkpoint records ``encoder="random"`` and the resolved ``arch``
-    (the weights are in the checkpoint), so
-    ``DepthModel.load_from_checkpoint(path, weights_only=True)`` works without
-    the original encoder file; the original value is kept as ``encoder_source``.
+    Batches are dicts ``{"image": (B,3,H,W) in [0,1], "depth": (B,1,H,W) m, "mask": (B,1,H,W) bool}``.
+    A saved checkpoint records ``encoder="random"`` and the resolved ``arch`` (the weights are in
+    the checkpoint), so ``DepthModel.load_from_checkpoint(path, weights_only=True)`` works without
+    the original encoder file.
 
         >>> model = DepthModel(encoder="random", arch="resnet18", head="fcrn")
         >>> model.net(torch.rand(1, 3, 64, 64)).shape

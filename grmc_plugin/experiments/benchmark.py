@@ -7,7 +7,7 @@ stand-in) and writes ``results.md`` (:func:`~grmc_plugin.experiments.tables.benc
 ``results.csv`` and ``results.json`` under ``out``. The settings come in three
 presets (``nyu``: the paper's; ``synthetic``: CPU-sized; ``quick``: every cell
 in minutes, a smoke run) and one profile (``cpu``: Table 2 on the embedded
-scenes on the calibrated protocol, 5 seeds; the README gives its wall time),
+scenes on the calibrated protocol, 5 seeds; docs/results.md gives its wall time),
 each a YAML file in ``grmc_plugin/configs/presets/`` (see
 :mod:`~grmc_plugin.experiments.presets` for the order in which settings apply).
 """
@@ -159,7 +159,7 @@ class BenchmarkSettings:
 
     @property
     def protocol_switches(self) -> dict[str, Any]:
-        """What ``protocol="paper"`` changes (README, "The paper's protocol"), for every method alike."""
+        """What ``protocol="paper"`` changes (docs/protocol.md), for every method alike."""
         return _PROTOCOLS[self.protocol]
 
     @property

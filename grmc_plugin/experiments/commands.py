@@ -64,7 +64,7 @@ def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
                    help="cpu: Table 2 on the embedded scenes with the protocol calibrated on random init and the "
                         "prior (grmc_plugin/configs/presets/benchmark_cpu.yaml), resumable")
     p.add_argument("--protocol", choices=choices(BenchmarkSettings, "protocol"), help="paper: the paper's and its "
-                   "authors' choices where ours differ, for every method (README, The paper's protocol)")
+                   "authors' choices where ours differ, for every method (docs/protocol.md)")
     p.add_argument("--tables", nargs="+", type=int, choices=[1, 2, 3], help="the paper's tables to run")
     p.add_argument("--methods", nargs="+", help="Table 1's initialisations (registered method names)")
     p.add_argument("--table2-methods", nargs="+", help="Table 2's initialisations (unset: --methods)")

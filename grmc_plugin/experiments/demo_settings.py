@@ -62,8 +62,8 @@ def _check_methods(s: "DemoSettings") -> None:
 class DemoSettings:
     """``grmc demo``: GRMC vs MoCo vs random initialisation on the embedded synthetic scenes.
 
-    Defaults are sized for about 15 minutes on 2 CPU cores (the README's Demo
-    section says what they measured). The same budgets apply to every method:
+    Defaults are sized for about 15 minutes on 2 CPU cores (why each is what it
+    is: docs/studies/2026-12-21-demo-settings.md). The same budgets apply to every method:
     grmc and moco pretrain with identical MoCo settings and steps, and every
     initialisation is fine-tuned with the same labels (per seed), steps, batch
     and learning rate. Fine-tuning seed ``seeds[i]`` starts from the encoder
@@ -86,10 +86,11 @@ class DemoSettings:
     out: str = "runs/demo"
     arch: str = "resnet18"
     head: str = "densedepth"
-    # NYU's 3:4 aspect at 1/10 of its size: the two calibrated budgets come near the 15-minute target on
-    # 2 cores only at this size, and random init learned from labels alike at 72x96 (calibrate.py)
+    # NYU's 3:4 aspect at 1/10 of its size: the size at which the two calibrated budgets fit the
+    # 15-minute target; random init learns from labels as it does at 72x96
+    # (docs/studies/2026-12-21-demo-settings.md)
     input_size: Sequence[int] = (48, 64)
-    # rendered once (~25 s); more distinct images than queue slots x 4, so the
+    # rendered once; more distinct images than queue slots x 4, so the
     # queue rarely holds an older key of the query's own image (a false negative)
     unlabeled_images: PositiveInt = 2400
     # two pretraining seeds of each method within the demo's budget
@@ -102,25 +103,24 @@ class DemoSettings:
     pretrain_lr: Positive = 0.015  # the paper's SGD lr
     # A cosine decay to 0 within ~150 steps lets the key encoder catch up with a
     # query encoder whose embeddings have not spread out: positives' and
-    # negatives' similarities converge at the end (measured, see the README).
+    # negatives' similarities converge at the end (docs/studies/2026-12-21-demo-settings.md).
     pretrain_lr_schedule: str = "constant"
     bn_splits: PositiveInt = 4  # single-device shuffle-BN: 4 groups of 8 with their own BN statistics
-    # Without BatchNorm in the projection head the queries of a batch had a mean
-    # cosine of 0.93-0.98 throughout pretraining (a shared component dominates
-    # pooled ReLU features) and the loss rose; with it the queries stay apart and
-    # grmc's loss falls after the queue fills. Its probe moves within the demo's
-    # 125 steps only by about its noise, and clearly with 900 (benchmarks/README.md).
+    # Without BatchNorm in the projection head the queries of a batch nearly collapse
+    # (a shared component dominates pooled ReLU features) and the loss rises; with it
+    # the queries stay apart and grmc's loss falls after the queue fills
+    # (docs/studies/2026-12-21-demo-settings.md).
     proj_batch_norm: bool = True
     # One pretraining run per method: every fine-tuning seed starts from it, so the seeds' spread is the
-    # fine-tuning's alone (``--pretrain-seeds 0 1`` adds the pretraining's, about two minutes more on
-    # 2 cores; grmc benchmark --profile cpu has two). A second seed did not fit beside the whole pool.
+    # fine-tuning's alone (``--pretrain-seeds 0 1`` adds the pretraining's; grmc benchmark --profile cpu
+    # has two). A second seed did not fit beside the whole pool.
     pretrain_seeds: Sequence[int] = (0,)
     pretrain_methods: Sequence[str] = ("grmc", "moco")
     probe_every: PositiveInt = 50
     train_images: PositiveInt = 1000
     # The calibrated ladder's two ends (benchmarks/calibrate.py): 1 % of the pool, the paper's smallest
     # budget, where random init sits at the prior, and the whole pool, where it climbs well above it.
-    # 10 % is not enough: random init beats the prior by only ~0.03 there on the test scenes.
+    # 10 % is not enough to show the instrument sees (docs/studies/2026-12-21-demo-settings.md).
     labels: Sequence[int] = (10, 1000)
     curve_methods: Sequence[str] = ("random", "grmc", "moco")  # fine-tuned at every budget
     smallest_only_methods: Sequence[str] = ()  # fine-tuned at the smallest budget only
@@ -130,19 +130,16 @@ class DemoSettings:
     # epochs of 1000 labels (2000 steps), so more of them would not fit the demo's 15 minutes.
     whole_pool_methods: Sequence[str] | None = ("random",)
     whole_pool_seeds: Annotated[int | None, Bound(ge=1)] = 2
-    # chosen on the validation scenes: at Adam 1e-3 (constant) the mean validation d1
-    # of every init with 10 labels levels off by steps 100-125 and only wobbles
-    # after (two 200-step runs: random 0.432 / 0.447 / 0.440 at steps 124 / 149 /
-    # 199, grmc 0.441 / 0.418 / 0.422, moco 0.452 / 0.428 / 0.421); at the paper's
-    # 1e-4 it was still rising at 150. 150 steps keep ~25 steps of plateau and fit the budget.
+    # chosen on the validation scenes: at Adam 1e-3 every init's validation d1 with 10 labels
+    # levels off by steps 100-125; 150 steps keep a short plateau and fit the budget
+    # (docs/studies/2026-12-21-demo-settings.md).
     finetune_steps: PositiveInt = 150
     # None: every budget trains ``finetune_steps``. An integer: each budget trains that many epochs of
     # its labeled set, as the paper does (20 for DenseDepth), and never fewer than ``finetune_steps``
     # steps, so a larger budget is not scored after fewer updates per label than a smaller one.
     # 16 rather than the paper's and --profile cpu's 20: the whole pool then trains 2000 steps instead of
-    # 2500, which is what fits the demo's 15 minutes; on the validation scenes random init reached
-    # 0.607 / 0.643 there (seeds 0 / 1), against 0.639 / 0.642 after 20 epochs and a prior of 0.431.
-    # The 1 % budget trains its 150 steps either way.
+    # 2500, which is what fits the demo's 15 minutes, and random init still climbs well above the prior
+    # there (docs/studies/2026-12-21-demo-settings.md). The 1 % budget trains its 150 steps either way.
     finetune_epochs: Annotated[int | None, Bound(ge=1)] = 16
     finetune_batch_size: PositiveInt = 8
     finetune_lr: Positive = 1e-3
@@ -156,12 +153,12 @@ class DemoSettings:
     val_every: PositiveInt = 25
     val_images: PositiveInt = 32
     # one kernel per Adam step instead of torch's per-tensor loop on the CPU: the
-    # same update, ~20 % of a one-thread fine-tuning step saved (DepthModel.fused_adam)
+    # same update, faster (DepthModel.fused_adam; docs/performance.md)
     fused_adam: bool = True
     # Lightning's precision of every pretraining and fine-tuning run; scoring always runs in float32.
-    # bfloat16 convolutions with float32 weights: ~1.5x faster per step on a CPU with AVX512-BF16 or
-    # AMX and on GPUs since Ampere, and random init learned alike on the whole pool (validation scenes,
-    # seed 0: d1 0.635 against 0.639 in float32). On an older CPU, 32-true is the faster choice.
+    # bfloat16 convolutions with float32 weights: faster per step on a CPU with AVX512-BF16 or AMX and
+    # on GPUs since Ampere, and random init learns alike (docs/studies/2026-12-21-demo-settings.md).
+    # On an older CPU, 32-true is the faster choice.
     # (the half-precision ones keep float32 weights; "-true" ones would not)
     precision: Literal["32-true", "bf16-mixed", "16-mixed"] = "bf16-mixed"
     frozen_readout: bool = False
@@ -172,9 +169,9 @@ class DemoSettings:
     device: str = "cpu"
     keep_checkpoints: Literal["all", "figures"] = "figures"
     # cells in worker processes (None / 0: one per usable core, at most 8; 1 on a GPU), each with
-    # ``threads`` torch threads (None: 1 on the CPU, torch's default on a GPU). Two one-thread
-    # processes train these small models ~1.35x faster than one two-thread process, and one thread
-    # per cell makes the numbers independent of the machine's core count.
+    # ``threads`` torch threads (None: 1 on the CPU, torch's default on a GPU). One-thread processes
+    # side by side train these small models faster than one process with more threads, and one thread
+    # per cell makes the numbers independent of the machine's core count (docs/reproducibility.md).
     jobs: Annotated[int | None, Bound(ge=0)] = None
     threads: Annotated[int | None, Bound(ge=1)] = None
     progress: bool = True

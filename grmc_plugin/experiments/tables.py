@@ -114,7 +114,7 @@ def _header_lines(s: BenchmarkSettings, eval_desc: Mapping[str, str]) -> list[st
         + ("; the frozen readout trains the head alone, at the smallest budget" if s.frozen_readout else "") + ".",
         "Protocol: " + ("the paper's (RGB query in [0, 1], lr x0.1 every 30 epochs, DenseDepth loss without its "
                         "gradient term, predictions clipped at 0.1 m), for every method alike."
-                        if s.protocol == "paper" else "ours (README, \"The paper's protocol\", lists where it differs)."),
+                        if s.protocol == "paper" else "ours (docs/protocol.md lists where it differs)."),
         f"Test set: {eval_desc.get('test', '-')}.",
         "",
     ]
