@@ -601,6 +601,22 @@ def test_demo_verdict_compares_every_protocol_with_the_image_blind_prior():
     assert "frozen, 10 labels: random is significantly worse than prior" in text
 
 
+def test_demo_verdict_pairs_every_other_init_with_random_grmc_and_the_prior():
+    s = DemoSettings(labels=(10,), seeds=(0, 1, 2), curve_methods=("random", "grmc", "densecl"),
+                     pretrain_methods=("grmc", "densecl")).resolved()
+
+    def rows(method, vals):
+        return [dict(method=method, labels=10, seed=k, d1=v, protocol="finetune") for k, v in enumerate(vals)]
+
+    results = rows("random", (0.50, 0.52, 0.49)) + rows("grmc", (0.51, 0.50, 0.52)) + rows(
+        "densecl", (0.60, 0.61, 0.62)) + [dict(method="prior", labels=10, seed=k, d1=0.45, protocol="prior")
+                                          for k in range(3)]
+    found = {(c["method"], c["baseline"]): c for c in ex.demo_verdict(results, s)["comparisons"]}
+    assert {("densecl", "random"), ("densecl", "grmc"), ("densecl", "prior")} <= set(found)
+    assert found["densecl", "grmc"]["mean"] == pytest.approx(0.1, abs=1e-9)  # seed by seed: 0.09, 0.11, 0.10
+    assert "densecl is significantly better than grmc" in ex.demo_verdict(results, s)["text"]
+
+
 def test_label_mean_prior_is_the_geometric_mean_of_the_labeled_depths():
     from grmc_plugin.errors import DataFormatError
     from grmc_plugin.experiments.prior import LabelMeanPrior

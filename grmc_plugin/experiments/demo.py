@@ -358,6 +358,16 @@ COMPARISONS = (("grmc", "random"), ("grmc", "moco"), ("moco", "random"),
                ("grmc", "prior"), ("moco", "prior"), ("random", "prior"))
 
 
+def comparisons_for(methods: Sequence[str]) -> list[tuple[str, str]]:
+    """:data:`COMPARISONS`, then every other fine-tuned init against random, grmc and the prior.
+
+        >>> comparisons_for(["random", "grmc", "densecl"])[-3:]
+        [('densecl', 'random'), ('densecl', 'grmc'), ('densecl', 'prior')]
+    """
+    others = [m for m in methods if m not in ("random", "grmc", "moco", "prior")]
+    return [*COMPARISONS, *((m, baseline) for m in others for baseline in ("random", "grmc", "prior"))]
+
+
 def demo_verdict(results: Sequence[Mapping[str, Any]], s: DemoSettings) -> dict[str, Any]:
     """Paired comparisons (by fine-tuning seed) in d1 at the smallest budget, each with its 95 % interval.
 
@@ -372,7 +382,7 @@ def demo_verdict(results: Sequence[Mapping[str, Any]], s: DemoSettings) -> dict[
             return {r["seed"]: r["d1"] for r in results if r["method"] == method and r["labels"] == labels
                     and r.get("protocol", "finetune") in (protocol, "prior")}
 
-        for method, baseline in COMPARISONS:
+        for method, baseline in comparisons_for(s.methods):
             ours, base = d1(method), d1(baseline)
             if not (set(ours) & set(base)):
                 continue
