@@ -20,7 +20,7 @@ import torch
 from grmc_plugin._version import __version__
 from grmc_plugin.errors import ConfigError
 
-__all__ = ["resolve_device", "accelerator_for", "progress_bar", "cpu_model", "cpu_record", "numerics_environment", "run_environment",
+__all__ = ["resolve_device", "accelerator_for", "fast_precision", "progress_bar", "cpu_model", "cpu_record", "numerics_environment", "run_environment",
            "environment_text"]
 
 
@@ -35,6 +35,21 @@ def resolve_device(name: str) -> str:
     if name == "cuda" and not torch.cuda.is_available():
         raise ConfigError("--device cuda was requested but torch sees no CUDA device")
     return name
+
+
+def fast_precision(device: str) -> str:
+    """The faster of ``"bf16-mixed"`` and ``"32-true"`` for training on ``device``.
+
+    bfloat16 pays only where the hardware has it: a CPU with AVX512-BF16 or
+    AMX, a GPU that supports it. Elsewhere torch emulates it, and a CPU step
+    is many times slower than in float32.
+    """
+    if resolve_device(device) == "cuda":
+        return "bf16-mixed" if torch.cuda.is_bf16_supported() else "32-true"
+    cpu = getattr(torch, "cpu", None)
+    native = any(bool(getattr(cpu, name, lambda: False)()) for name in ("_is_avx512_bf16_supported",
+                                                                         "_is_amx_tile_supported"))
+    return "bf16-mixed" if native else "32-true"
 
 
 def accelerator_for(device: str) -> str:

@@ -659,10 +659,23 @@ def test_demo_precision_reaches_every_run_config_only_when_set():
     fp32 = demo_settings_from_args(args).resolved()  # cells of float32 runs keep their recorded configs
     assert "precision" not in demo_finetune_config(fp32, "finetune", "random", 10, 0, Path("r"))["trainer"]
     assert "precision" not in demo_pretrain_config(fp32, "grmc", 0, Path("r"), Path("f"))["trainer"]
-    bf16 = DemoSettings().resolved()  # the default
+    bf16 = DemoSettings(precision="bf16-mixed").resolved()
     for protocol in ("finetune", "frozen"):
         assert demo_finetune_config(bf16, protocol, "random", 10, 0, Path("r"))["trainer"]["precision"] == "bf16-mixed"
     assert demo_pretrain_config(bf16, "grmc", 0, Path("r"), Path("f"))["trainer"]["precision"] == "bf16-mixed"
+
+
+@pytest.mark.parametrize("native, expected", [(True, "bf16-mixed"), (False, "32-true")])
+def test_demo_precision_auto_picks_bfloat16_only_where_the_cpu_has_it(monkeypatch, native, expected):
+    import torch
+
+    from grmc_plugin.runtime import fast_precision
+
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: native)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+    assert fast_precision("cpu") == expected
+    s = DemoSettings().resolved()  # the default, "auto", resolved to what the run records
+    assert s.precision == expected and DemoSettings(precision="32-true").resolved().precision == "32-true"
 
 
 def test_demo_runs_only_the_whole_pool_inits_and_seeds_at_a_whole_pool_budget():

@@ -28,6 +28,7 @@ from grmc_plugin.experiments.method_view import method_view
 from grmc_plugin.experiments.presets import load_preset, with_preset
 from grmc_plugin.methods.base import method_arguments
 from grmc_plugin.registry import get_method, list_methods
+from grmc_plugin.runtime import fast_precision
 
 __all__ = ["PRECISIONS", "DemoSettings"]
 
@@ -156,11 +157,12 @@ class DemoSettings:
     # same update, faster (DepthModel.fused_adam; docs/performance.md)
     fused_adam: bool = True
     # Lightning's precision of every pretraining and fine-tuning run; scoring always runs in float32.
-    # bfloat16 convolutions with float32 weights: faster per step on a CPU with AVX512-BF16 or AMX and
-    # on GPUs since Ampere, and random init learns alike (docs/studies/2026-12-21-demo-settings.md).
-    # On an older CPU, 32-true is the faster choice.
+    # bfloat16 convolutions with float32 weights are faster per step on a CPU with AVX512-BF16 or AMX
+    # and on GPUs since Ampere, and random init learns alike (docs/studies/2026-12-21-demo-settings.md);
+    # without them torch emulates bfloat16 and a step is many times slower. "auto" picks the faster
+    # for the device (runtime.fast_precision) and the run records which.
     # (the half-precision ones keep float32 weights; "-true" ones would not)
-    precision: Literal["32-true", "bf16-mixed", "16-mixed"] = "bf16-mixed"
+    precision: Literal["auto", "32-true", "bf16-mixed", "16-mixed"] = "auto"
     frozen_readout: bool = False
     seeds: Sequence[int] = (0, 1, 2)  # three keep every init at both budgets near the 15-minute target
     test_images: PositiveInt = 100
@@ -191,6 +193,8 @@ class DemoSettings:
         for key in ("input_size", "labels", "seeds", "pretrain_seeds"):
             values[key] = _int_tuple(key, values[key])
         values["labels"] = tuple(sorted(values["labels"]))
+        if values["precision"] == "auto":
+            values["precision"] = fast_precision(values["device"])
         out = DemoSettings(**values)
         out.validate()
         return out
