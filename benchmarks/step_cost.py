@@ -44,7 +44,14 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_pretrain_step import machine_lines, make_step, pick_device, source_images, sync  # noqa: E402
+from bench_pretrain_step import (  # noqa: E402
+    machine_lines,
+    make_step,
+    pick_device,
+    source_images,
+    sync,
+    time_interleaved,
+)
 
 MOCO_SETTINGS = dict(queue_size=512, key_momentum=0.99, bn_splits=4)
 VARIANTS: dict[str, tuple[str, dict[str, Any]]] = {
@@ -136,27 +143,6 @@ def build(names: list[str], arch: str, batch_size: int, input_size: tuple[int, i
         batches[name] = [tuple(t.to(device) for t in batch) for batch in built]
         models[name] = model
     return models, batches
-
-
-def time_interleaved(steps: dict[str, Callable[[tuple], float]], batches: dict[str, list], rounds: int,
-                     warmup: int, device: torch.device) -> dict[str, dict[str, list[float]]]:
-    """Wall and CPU seconds per step of every variant, one step each per round, the order alternating."""
-    names = list(steps)
-    out: dict[str, dict[str, list[float]]] = {n: {"wall": [], "cpu": []} for n in names}
-    for r in range(warmup + rounds):
-        for name in (names if r % 2 == 0 else names[::-1]):
-            batch = batches[name][r % len(batches[name])]
-            sync(device)
-            c0, t0 = time.process_time(), time.perf_counter()
-            loss = steps[name](batch)
-            sync(device)
-            dt, dc = time.perf_counter() - t0, time.process_time() - c0
-            if not np.isfinite(loss):
-                raise RuntimeError(f"{name}: non-finite loss {loss}")
-            if r >= warmup:
-                out[name]["wall"].append(dt)
-                out[name]["cpu"].append(dc)
-    return out
 
 
 # ----------------------------------------------------------------------------- main
