@@ -27,14 +27,12 @@ from __future__ import annotations
 
 import copy
 import math
-from typing import Annotated, Any, Callable, Mapping, Sequence
+from typing import Annotated, Any, Mapping, Sequence
 
 import torch
 from lightly.loss import NTXentLoss
 from lightly.models.modules import DenseCLProjectionHead
 from lightly.models.utils import (
-    batch_shuffle,
-    batch_unshuffle,
     deactivate_requires_grad,
     select_most_similar,
     update_momentum,
@@ -44,15 +42,15 @@ from torch import nn
 
 from grmc_plugin.checks import check_range
 from grmc_plugin.declared import Bound, HueFraction, NonNegative, Probability
-from grmc_plugin.errors import CheckpointError, ConfigError
+from grmc_plugin.errors import ConfigError
 from grmc_plugin.methods.dense import feature_grid, features_and_pooled
 from grmc_plugin.methods.moco import MoCoV2PairTransform, ViewPairCollate, crops_following_aspect
-from grmc_plugin.methods.moco_base import MoCoBase, split_pair_batch
+from grmc_plugin.methods.moco_base import MoCoBase, bank_state, restore_bank, split_pair_batch
 from grmc_plugin.methods.views import Fraction
 from grmc_plugin.registry import register_method
 from grmc_plugin.transforms import IMAGENET_MEAN, IMAGENET_STD, size2
 
-__all__ = ["DenseCL", "DenseCLPairTransform", "bank_state", "restore_bank"]
+__all__ = ["DenseCL", "DenseCLPairTransform"]
 
 Encoded = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
 
@@ -82,23 +80,6 @@ class DenseCLPairTransform(MoCoV2PairTransform):
         if keep_aspect and crops_following_aspect(self.transform, self.input_size) == 0:
             raise RuntimeError("lightly's DenseCLTransform no longer exposes its RandomResizedCrop, so keep_aspect "
                                "cannot be applied; set keep_aspect=False or pin lightly==1.6")
-
-
-def bank_state(bank: nn.Module) -> dict[str, Any]:
-    """A lightly memory bank (a non-persistent buffer) as checkpoint entries."""
-    return {"bank": bank.bank.detach().cpu().clone(), "ptr": int(bank.bank_ptr)}
-
-
-def restore_bank(bank: nn.Module, saved: Mapping[str, Any] | None, key: str) -> None:
-    """Put :func:`bank_state`'s entries back; a missing or differently sized bank is one line naming ``key``."""
-    if saved is None:
-        raise CheckpointError(f"checkpoint has no {key!r}: it was not written by this method")
-    if tuple(saved["bank"].shape) != tuple(bank.bank.shape):
-        raise CheckpointError(f"checkpoint {key} has shape {tuple(saved['bank'].shape)}, this model expects "
-                              f"{tuple(bank.bank.shape)} (queue_size or proj_out_dim differ)")
-    with torch.no_grad():
-        bank.bank.copy_(saved["bank"].to(bank.bank.device))
-        bank.bank_ptr.fill_(int(saved["ptr"]))
 
 
 @register_method("densecl")
@@ -202,32 +183,12 @@ class DenseCL(MoCoBase):
         locations = dense.flatten(2).transpose(1, 2)
         return head(pooled), locations, dense_head(locations)
 
-    def _grouped_outputs(self, encoder: Callable[[torch.Tensor], Encoded], x: torch.Tensor) -> Encoded:
-        """MoCoBase's ``bn_splits`` groups, for an encoder with several outputs."""
-        splits = self._splits()
-        if splits == 1 or x.shape[0] % splits:
-            return encoder(x)
-        parts = [encoder(chunk) for chunk in x.chunk(splits)]
-        return tuple(torch.cat(outputs) for outputs in zip(*parts))  # type: ignore[return-value]
+    # MoCoBase groups them over bn_splits and shuffles / unshuffles the keys, each output alike
+    def query_forward(self, x: torch.Tensor) -> Encoded:
+        return self._encode(self.backbone, self.projection_head, self.dense_head, x)
 
-    def encode_query(self, query: torch.Tensor) -> Encoded:  # type: ignore[override]
-        return self._grouped_outputs(
-            lambda x: self._encode(self.backbone, self.projection_head, self.dense_head, x), query)
-
-    @torch.no_grad()
-    def encode_key(self, key: torch.Tensor) -> Encoded:  # type: ignore[override]
-        distributed = self._distributed()
-        shuffle = None
-        if self.hparams.shuffle_bn and distributed:
-            key, shuffle = batch_shuffle(key, distributed=True)
-        elif self.hparams.shuffle_bn:
-            shuffle = self._key_permutation(key.shape[0], key.device)
-            key = key[shuffle]
-        out = self._grouped_outputs(lambda x: self._encode(
-            self.backbone_momentum, self.projection_head_momentum, self.dense_head_momentum, x), key)
-        if shuffle is not None:
-            out = tuple(batch_unshuffle(t, shuffle, distributed=distributed) for t in out)  # type: ignore[assignment]
-        return out
+    def key_forward(self, x: torch.Tensor) -> Encoded:
+        return self._encode(self.backbone_momentum, self.projection_head_momentum, self.dense_head_momentum, x)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """The global query embedding of images ``x``, as ``moco``'s forward."""

@@ -39,7 +39,7 @@ from grmc_plugin.declared import Bound, MultipleOf
 from grmc_plugin.errors import CheckpointError, ConfigError
 from grmc_plugin.methods.base import PretrainMethod
 
-__all__ = ["MoCoBase", "split_pair_batch"]
+__all__ = ["MoCoBase", "split_pair_batch", "bank_state", "restore_bank"]
 
 
 def split_pair_batch(batch: Sequence[Any]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -61,6 +61,23 @@ def split_pair_batch(batch: Sequence[Any]) -> tuple[torch.Tensor, torch.Tensor]:
             raise ValueError(f"a lightly-layout batch holds exactly two views (query, key), got {len(first)}")
         return first[0], first[1]
     return first, batch[1]
+
+
+def bank_state(bank: nn.Module) -> dict[str, Any]:
+    """A lightly memory bank (a non-persistent buffer, so not in the state_dict) as checkpoint entries."""
+    return {"bank": bank.bank.detach().cpu().clone(), "ptr": int(bank.bank_ptr)}
+
+
+def restore_bank(bank: nn.Module, saved: Mapping[str, Any] | None, key: str, writer: str = "this method") -> None:
+    """Put :func:`bank_state`'s entries back; a missing or differently sized bank is one line naming ``key``."""
+    if saved is None:
+        raise CheckpointError(f"checkpoint has no {key!r}: it was not written by {writer}")
+    if tuple(saved["bank"].shape) != tuple(bank.bank.shape):
+        raise CheckpointError(f"checkpoint {key} has shape {tuple(saved['bank'].shape)}, this model expects "
+                              f"{tuple(bank.bank.shape)} (queue_size or proj_out_dim differ)")
+    with torch.no_grad():
+        bank.bank.copy_(saved["bank"].to(bank.bank.device))
+        bank.bank_ptr.fill_(int(saved["ptr"]))
 
 
 #: why the queue is a whole number of batches
@@ -169,15 +186,30 @@ class MoCoBase(PretrainMethod):
     def _splits(self) -> int:
         return 1 if self._distributed() else int(self.hparams.bn_splits)
 
-    def _grouped(self, encoder: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor) -> torch.Tensor:
-        """``encoder`` over ``bn_splits`` groups of the batch, each with its own BatchNorm statistics."""
+    def _grouped(self, encoder: Callable[[torch.Tensor], Any], x: torch.Tensor) -> Any:
+        """``encoder`` over ``bn_splits`` groups of the batch, each with its own BatchNorm statistics.
+
+        An encoder may return a tensor or a tuple of tensors (DenseCL's global,
+        location and dense outputs); each output is concatenated over the groups.
+        """
         splits = self._splits()
         if splits == 1 or x.shape[0] % splits:
             return encoder(x)
-        return torch.cat([encoder(chunk) for chunk in x.chunk(splits)])
+        parts = [encoder(chunk) for chunk in x.chunk(splits)]
+        if isinstance(parts[0], tuple):
+            return tuple(torch.cat(outputs) for outputs in zip(*parts))
+        return torch.cat(parts)
 
-    def encode_query(self, query: torch.Tensor) -> torch.Tensor:
-        return self._grouped(lambda x: self.projection_head(self.backbone(x)), query)
+    def query_forward(self, x: torch.Tensor) -> Any:
+        """The query encoder's output(s) for one BatchNorm group (a subclass with more heads overrides both)."""
+        return self.projection_head(self.backbone(x))
+
+    def key_forward(self, x: torch.Tensor) -> Any:
+        """The key encoder's output(s) for one BatchNorm group, the momentum twin of :meth:`query_forward`."""
+        return self.projection_head_momentum(self.backbone_momentum(x))
+
+    def encode_query(self, query: torch.Tensor) -> Any:
+        return self._grouped(self.query_forward, query)
 
     def _key_permutation(self, n: int, device: torch.device) -> torch.Tensor:
         """The single-device key shuffle, drawn from its own generator.
@@ -193,15 +225,17 @@ class MoCoBase(PretrainMethod):
         return torch.randperm(n, generator=generator).to(device)
 
     @torch.no_grad()
-    def encode_key(self, key: torch.Tensor) -> torch.Tensor:
+    def encode_key(self, key: torch.Tensor) -> Any:
         distributed = self._distributed()
         if self.hparams.shuffle_bn and distributed:
             key, shuffle = batch_shuffle(key, distributed=True)
         elif self.hparams.shuffle_bn:
             shuffle = self._key_permutation(key.shape[0], key.device)
             key = key[shuffle]
-        out = self._grouped(lambda x: self.projection_head_momentum(self.backbone_momentum(x)), key)
+        out = self._grouped(self.key_forward, key)
         if self.hparams.shuffle_bn:
+            if isinstance(out, tuple):
+                return tuple(batch_unshuffle(t, shuffle, distributed=distributed) for t in out)
             out = batch_unshuffle(out, shuffle, distributed=distributed)
         return out
 
@@ -269,22 +303,9 @@ class MoCoBase(PretrainMethod):
     # continues with exactly the same negatives.
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         super().on_save_checkpoint(checkpoint)
-        bank = self.criterion.memory_bank
-        checkpoint["grmc_queue"] = {"bank": bank.bank.detach().cpu().clone(), "ptr": int(bank.bank_ptr)}
+        checkpoint["grmc_queue"] = bank_state(self.criterion.memory_bank)
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         super().on_load_checkpoint(checkpoint)
-        saved = checkpoint.get("grmc_queue")
-        if saved is None:
-            raise CheckpointError(
-                "checkpoint has no 'grmc_queue': it was not written by a MoCo-style grmc_plugin method"
-            )
-        bank = self.criterion.memory_bank
-        if tuple(saved["bank"].shape) != tuple(bank.bank.shape):
-            raise CheckpointError(
-                f"checkpoint queue has shape {tuple(saved['bank'].shape)}, this model expects {tuple(bank.bank.shape)} "
-                "(queue_size or proj_out_dim differ)"
-            )
-        with torch.no_grad():
-            bank.bank.copy_(saved["bank"].to(bank.bank.device))
-            bank.bank_ptr.fill_(int(saved["ptr"]))
+        restore_bank(self.criterion.memory_bank, checkpoint.get("grmc_queue"), "grmc_queue",
+                     writer="a MoCo-style grmc_plugin method")
