@@ -244,5 +244,7 @@ def _describe(hint: Any) -> str:
     if origin in (list, tuple, collections.abc.Sequence):
         plural = {int: "integers", float: "numbers", str: "strings", bool: "true/false values"}
         return f"a list of {plural.get(args[0], _describe(args[0])) if args else 'values'}"
+    if origin in (dict, collections.abc.Mapping):
+        return "a mapping of names to values"
     names = {bool: "true or false", int: "an integer", float: "a number", str: "a string", type(None): "null"}
     return names.get(hint, getattr(hint, "__name__", str(hint)))

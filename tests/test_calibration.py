@@ -143,10 +143,10 @@ def test_demo_methods_flag_fine_tunes_those_inits_at_every_budget_and_pretrains_
     # every method that trains is pretrained, with the shared settings its constructor takes
     s = settings("--methods", "random", "grmc", "rotation", "exemplar")
     assert s.pretrain_methods == ("grmc", "rotation", "exemplar")
-    assert "queue_size" in s.pretrain_model("grmc") and "queue_size" not in s.pretrain_model("rotation")
-    assert s.pretrain_model("exemplar")["num_exemplars"] == s.unlabeled_images  # Exemplar's seeds: the whole set
-    assert {k: v for k, v in s.pretrain_model("grmc").items() if k != "queue_size"} == {
-        k: v for k, v in s.pretrain_model("moco").items() if k != "queue_size"}
+    assert "queue_size" in s.pretrain_arguments("grmc") and "queue_size" not in s.pretrain_arguments("rotation")
+    assert s.pretrain_arguments("exemplar")["num_exemplars"] == s.unlabeled_images  # Exemplar's seeds: the whole set
+    assert {k: v for k, v in s.pretrain_arguments("grmc").items() if k != "queue_size"} == {
+        k: v for k, v in s.pretrain_arguments("moco").items() if k != "queue_size"}
 
 
 @pytest.mark.slow

@@ -8,6 +8,7 @@ new key cannot go unchecked silently. Then the flags of ``grmc evaluate``,
 """
 
 import collections.abc
+import dataclasses
 import inspect
 import typing
 
@@ -402,7 +403,10 @@ def test_demo_tiny_keeps_explicit_values_and_fills_the_rest():
 
     preset = {k: tuple(v) if isinstance(v, list) else v for k, v in load_preset("demo", "tiny").items()}
     tiny = _demo_settings("--tiny").resolved()
-    assert {k: getattr(tiny, k) for k in preset} == preset  # nothing given: the whole preset
+    for key, value in preset.items():  # nothing given: the whole preset (a section's keys over the default's)
+        got = getattr(tiny, key)
+        assert ({k: got[k] for k in value} if isinstance(value, dict) else got) == value, key
+    assert tiny.pretrain_model["key_momentum"] == DemoSettings().pretrain_model["key_momentum"]  # kept
     # a value equal to the default is the caller's too (it used to be replaced by the preset's (0, 1))
     assert _demo_settings("--tiny", "--seeds", "0", "1", "2").resolved().seeds == (0, 1, 2)
     assert DemoSettings(tiny=True, seeds=(0, 1, 2)).resolved().seeds == (0, 1, 2)
@@ -435,7 +439,7 @@ def test_demo_tiny_validates_explicit_values(flags, key):
 
 @pytest.mark.parametrize("field, value", [
     ("labels", "abc"), ("labels", [1.5]), ("seeds", 3), ("input_size", [32.0, 32]), ("pretrain_batch_size", 0),
-    ("queue_size", 0), ("bn_splits", 0), ("num_workers", -1), ("arch", "nosuch"), ("jobs", 1.5), ("threads", 0),
+    ("num_workers", -1), ("arch", "nosuch"), ("jobs", 1.5), ("threads", 0),
     ("fused_adam", "yes"), ("pretrain_lr", -0.1), ("finetune_lr", "1e-3"), ("finetune_lr", True)])
 def test_demo_settings_refuse_bad_values_in_one_line(field, value):
     from grmc_plugin.errors import ConfigError
@@ -445,6 +449,36 @@ def test_demo_settings_refuse_bad_values_in_one_line(field, value):
     with pytest.raises(ConfigError, match=field) as info:
         DemoSettings(**{field: value}).resolved()
     assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("key, value, rule", [
+    ("queue_size", 0, "a positive integer"), ("bn_splits", 0, "a positive integer"),
+    ("key_momentum", 1.5, r"in \[0, 1\]"), ("proj_batch_norm", "yes", "true or false"),
+    ("queue_sise", 8, "no registered pretraining method takes"),
+    ("lr", 0.1, "every method gets the same lr; set pretrain_lr")])
+def test_demo_pretrain_model_refuses_bad_keys_in_one_line(key, value, rule):
+    from grmc_plugin.errors import ConfigError
+    from grmc_plugin.experiments.demo import DemoSettings
+
+    with pytest.raises(ConfigError, match=rf"pretrain_model\.{key}\b.*{rule}") as info:
+        DemoSettings(pretrain_model={key: value}).resolved()
+    assert "\n" not in str(info.value)
+
+
+def test_pretrain_model_layers_key_by_key(tmp_path):
+    import yaml
+
+    config = tmp_path / "demo.yaml"
+    config.write_text(yaml.safe_dump({"pretrain_model": {"queue_size": 64, "bn_splits": 2}}))
+    s = _demo_settings("--config", str(config), "--set", "pretrain_model.bn_splits=null").resolved()
+    # default < --config < --set, each key alone; null leaves the key to the method's default
+    assert s.pretrain_model == {"queue_size": 64, "key_momentum": 0.99, "bn_splits": None, "proj_batch_norm": True}
+    assert "bn_splits" not in s.pretrain_arguments("grmc") and s.pretrain_arguments("grmc")["queue_size"] == 64
+    assert dataclasses.replace(s).pretrain_model == s.pretrain_model  # a copy keeps the dropped key dropped
+    b = benchmark_settings("--profile", "cpu", "--queue-size", "1024").resolved()
+    assert b.pretrain_model == {"queue_size": 1024, "key_momentum": 0.99, "bn_splits": 4, "proj_batch_norm": True}
+    with pytest.raises(ConfigError, match="pretrain_model must be a mapping of names to values"):
+        benchmark_settings("--set", "pretrain_model=3")
 
 
 def test_demo_lr_flags_reach_every_method_and_init(tmp_path):
@@ -544,14 +578,17 @@ def test_every_flag_given_at_its_default_survives_every_preset(command):
     from grmc_plugin.experiments.benchmark import BenchmarkSettings
     from grmc_plugin.experiments.demo_settings import DemoSettings
 
+    from grmc_plugin.experiments.benchmark import flag_values
+
     cls = BenchmarkSettings if command == "benchmark" else DemoSettings
     # a field's value where no other preset applies: the dataclass default, or the synthetic preset's
-    defaults = cls().resolved()
+    named = flag_values if command == "benchmark" else dataclasses.asdict  # by flag: --queue-size is a key
+    defaults = named(cls().resolved())
     checked = 0
     for action in _flag_actions(command):
         if action.dest in _RENAMED:
             continue
-        default = getattr(defaults, action.dest)
+        default = defaults[action.dest]
         words = _as_flags(action, default)
         if words is None:  # a None default (the preset's or the head's) cannot be given on the command line
             continue
@@ -559,7 +596,7 @@ def test_every_flag_given_at_its_default_survives_every_preset(command):
             # the preset layer alone: a value of one preset need not fit another's (the default labels
             # do not fit --tiny's 20 training scenes); test_print_config_... resolves whole runs
             s = benchmark_settings(*preset, *words) if command == "benchmark" else _demo_settings(*preset, *words)
-            got = getattr(s, action.dest)
+            got = named(s)[action.dest]
             want = tuple(default) if isinstance(default, (list, tuple)) else default
             got = tuple(got) if isinstance(got, (list, tuple)) else got
             assert got == want, (command, preset, words)

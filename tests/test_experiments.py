@@ -642,7 +642,7 @@ def test_demo_settings_are_validated():
     with pytest.raises(ConfigError, match="labels"):
         DemoSettings(labels=(0,)).resolved()
     with pytest.raises(ConfigError, match="queue_size"):
-        DemoSettings(queue_size=100, pretrain_batch_size=32).resolved()
+        DemoSettings(pretrain_model={"queue_size": 100}, pretrain_batch_size=32).resolved()
     with pytest.raises(ConfigError, match="eval_split"):
         DemoSettings(eval_split="train").resolved()
     with pytest.raises(ConfigError, match="finetune_lr_schedule"):

@@ -36,6 +36,7 @@ from grmc_plugin.experiments.grid import (
     pretrain_encoders,
     prior_rows,
 )
+from grmc_plugin.experiments.method_view import check_pretrain_section
 from grmc_plugin.experiments.paper import HEADS, LABEL_FRACTIONS, TABLE1_METHODS
 from grmc_plugin.experiments.parallel import fill_cells, job_count, torch_threads, usable_cores
 from grmc_plugin.experiments.presets import load_preset, with_preset
@@ -46,7 +47,7 @@ from grmc_plugin.report import plot_label_efficiency, plot_training_curves
 from grmc_plugin.report.curves import latest_metrics_csv
 from grmc_plugin.runtime import numerics_environment, progress_bar
 
-__all__ = ["BenchmarkSettings", "run_benchmark"]
+__all__ = ["BenchmarkSettings", "run_benchmark", "flag_values", "section_flags"]
 
 #: ``--protocol``: ours (the defaults), or the paper's and its authors' code where they differ: the RGB
 #: query in [0, 1], lr x0.1 every 30 epochs, no BatchNorm in the MoCo projection head (set in
@@ -63,14 +64,37 @@ _PROTOCOLS: dict[str, dict[str, Any]] = {
 # settings
 # ======================================================================================
 #: the settings with no flag of their own (--set or --config sets them); the others are named as flags
-WITHOUT_FLAG = ("keep_checkpoints", "key_momentum", "pretrain_lr_schedule", "bn_splits", "proj_batch_norm",
-                "probe_every", "fused_adam", "synthetic_unlabeled", "synthetic_train", "synthetic_test",
-                "checkpoint_every")
+WITHOUT_FLAG = ("keep_checkpoints", "pretrain_lr_schedule", "pretrain_model", "probe_every", "fused_adam",
+                "synthetic_unlabeled", "synthetic_train", "synthetic_test", "checkpoint_every")
+#: the ``pretrain_model`` keys that have a flag of their own
+SECTION_FLAGS = {"queue_size": "--queue-size"}
+#: the constructor arguments every pretrained method gets alike, and the setting that holds each
+PRETRAIN_BUDGET = {"arch": "--arch", "input_size": "--input-size", "batch_size": "--pretrain-batch-size",
+                   "lr_schedule": "pretrain_lr_schedule"}
 
 
 def settings_label(key: str) -> str:
     """How an error names a setting: its ``grmc benchmark`` flag, or the key where it has none."""
     return key if key in WITHOUT_FLAG else "--" + key.replace("_", "-")
+
+
+def section_label(key: str) -> str:
+    """How an error names a ``pretrain_model`` key: its flag, or ``pretrain_model.<key>``."""
+    return SECTION_FLAGS.get(key, f"pretrain_model.{key}")
+
+
+def flag_values(s: "BenchmarkSettings") -> dict[str, Any]:
+    """``s`` as the flags name it: its fields, and each ``pretrain_model`` key that has a flag (by its dest)."""
+    return {**dataclasses.asdict(s), **{key: s.pretrain_model.get(key) for key in SECTION_FLAGS}}
+
+
+def section_flags(flags: Mapping[str, Any]) -> dict[str, Any]:
+    """Parsed flags with each ``pretrain_model`` key's flag (``--queue-size``) moved into that section."""
+    out = {k: v for k, v in flags.items() if k not in SECTION_FLAGS}
+    given = {k: flags[k] for k in SECTION_FLAGS if k in flags}
+    if given:
+        out["pretrain_model"] = {**out.get("pretrain_model", {}), **given}
+    return out
 
 
 @with_preset
@@ -120,11 +144,11 @@ class BenchmarkSettings:
     keep_checkpoints: bool | None = None
     input_size: Sequence[int] | None = None
     pretrain_batch_size: Annotated[int | None, Bound(ge=1)] = None
-    queue_size: Annotated[int | None, Bound(ge=1)] = None
-    key_momentum: float | None = None
+    # the ``model:`` keys of a grmc pretrain config that are not the budget above: each goes to every
+    # pretrained method whose constructor takes it (the presets: the MoCo family's queue, key momentum,
+    # shuffle-BN groups and projection BatchNorm); a key set to None is dropped, the method's default
+    pretrain_model: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     pretrain_lr_schedule: str | None = None
-    bn_splits: int | None = None
-    proj_batch_norm: bool | None = None
     probe_every: int | None = None
     pretrain_steps: Annotated[int | None, Bound(ge=1)] = None
     pretrain_epochs: Annotated[int | None, Bound(ge=1)] = None
@@ -150,6 +174,9 @@ class BenchmarkSettings:
     jobs: Annotated[int | None, Bound(ge=0)] = None
     threads: Annotated[int | None, Bound(ge=1)] = None
     protocol: Literal["ours", "paper"] = "ours"
+
+    #: the fields that every layer (preset, --config, flags, --set) updates key by key
+    SECTIONS = ("pretrain_model",)
 
     @property
     def preset(self) -> str:
@@ -192,8 +219,8 @@ class BenchmarkSettings:
             for ours, theirs in (("epochs", "steps"), ("steps", "epochs")):
                 if f"{stage}_{ours}" in given and f"{stage}_{theirs}" not in given:
                     values[f"{stage}_{theirs}"] = None
-        if self.protocol == "paper":
-            values["proj_batch_norm"] = False  # the paper's head: two FC layers with ReLU, no BatchNorm
+        if self.protocol == "paper":  # the paper's head: two FC layers with ReLU, no BatchNorm
+            values["pretrain_model"] = {**values.get("pretrain_model", {}), "proj_batch_norm": False}
         return values
 
     def resolved(self) -> "BenchmarkSettings":
@@ -240,6 +267,7 @@ class BenchmarkSettings:
         # would blame --queue-size for a bad batch, and before a non-positive count reaches the cells
         check_values({f.name: getattr(self, f.name) for f in dataclasses.fields(self)},
                      declarations(BenchmarkSettings), label=settings_label)
+        check_pretrain_section(self.pretrain_model, section_label, PRETRAIN_BUDGET)
         if self.input_size is not None:
             check_size(self.input_size, "--input-size", minimum=16)
         if self.protocol == "paper" and self.pretrain_lr_schedule not in (None, "step"):

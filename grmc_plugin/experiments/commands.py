@@ -27,7 +27,7 @@ import yaml
 
 from grmc_plugin.cli_format import HelpFormatter, examples, show_defaults
 from grmc_plugin.declared import choices
-from grmc_plugin.experiments.benchmark import BenchmarkSettings, run_benchmark
+from grmc_plugin.experiments.benchmark import BenchmarkSettings, flag_values, run_benchmark, section_flags
 from grmc_plugin.experiments.demo import run_demo
 from grmc_plugin.experiments.demo_settings import PRECISIONS, DemoSettings
 from grmc_plugin.experiments.presets import layered_values
@@ -147,7 +147,7 @@ def benchmark_settings_from_args(args: argparse.Namespace) -> BenchmarkSettings:
     flags = _given_flags(args)
     if "imagenet_weights" in flags:
         flags["imagenet_weights"] = _imagenet_arg(flags["imagenet_weights"])
-    return _settings_from_args(BenchmarkSettings, args, flags, "benchmark")
+    return _settings_from_args(BenchmarkSettings, args, section_flags(flags), "benchmark")
 
 
 def cmd_benchmark(args: argparse.Namespace) -> int:
@@ -175,9 +175,9 @@ def add_benchmark_parser(subparsers: argparse._SubParsersAction) -> argparse.Arg
                         "grmc benchmark --profile cpu --out runs/cpu_study",
                         "grmc benchmark --nyu nyu_data.zip --nyu-test nyu_test.zip --make3d make3d/ --device cuda"))
     _benchmark_arguments(p)
-    show_defaults(p, dataclasses.asdict(BenchmarkSettings()),
-                  {"--profile cpu": dataclasses.asdict(BenchmarkSettings(profile="cpu")),
-                   "--nyu": dataclasses.asdict(BenchmarkSettings(nyu="nyu_data.zip"))})
+    show_defaults(p, flag_values(BenchmarkSettings()),
+                  {"--profile cpu": flag_values(BenchmarkSettings(profile="cpu")),
+                   "--nyu": flag_values(BenchmarkSettings(nyu="nyu_data.zip"))})
     p.set_defaults(func=cmd_benchmark)
     return p
 

@@ -149,7 +149,7 @@ def demo_pretrain_config(s: DemoSettings, method: str, seed: int, run_dir: Path,
     steps, every = steps_multiple(s.pretrain_steps, s.pretrain_steps)
     return {
         "method": method,
-        "model": s.pretrain_model(method),
+        "model": s.pretrain_arguments(method),
         "data": {"path": str(folder), "num_workers": s.num_workers},
         "trainer": {"run_dir": str(run_dir), "max_steps": steps, "max_epochs": 10**6, "seed": seed,
                     "device": s.device, "progress_bar": False, "checkpoint_every_n_steps": every,

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Annotated, Any, Literal, Sequence
+from typing import Annotated, Any, Literal, Mapping, Sequence
 
 import numpy as np
 
@@ -24,13 +24,17 @@ from grmc_plugin.declared import (
 )
 from grmc_plugin.errors import ConfigError
 from grmc_plugin.experiments.cells import epoch_steps, paired_pretrain_seed
-from grmc_plugin.experiments.method_view import method_view
+from grmc_plugin.experiments.method_view import check_pretrain_section, method_view
 from grmc_plugin.experiments.presets import load_preset, with_preset
 from grmc_plugin.methods.base import method_arguments
 from grmc_plugin.registry import get_method, list_methods
 from grmc_plugin.runtime import fast_precision
 
 __all__ = ["PRECISIONS", "DemoSettings"]
+
+#: the constructor arguments every pretrained method gets alike, and the field that holds each
+_PRETRAIN_BUDGET = {"arch": "arch", "input_size": "input_size", "batch_size": "pretrain_batch_size",
+                    "lr": "pretrain_lr", "lr_schedule": "pretrain_lr_schedule"}
 
 
 
@@ -97,21 +101,23 @@ class DemoSettings:
     # two pretraining seeds of each method within the demo's budget
     pretrain_steps: PositiveInt = 125
     pretrain_batch_size: PositiveInt = 32
-    queue_size: PositiveInt = 512  # 16 batches of keys: recent enough to come from a similar key encoder
-    # The paper's 0.999 suits 10^5 steps; after 125 steps it would leave the key
-    # encoder 88 % at its random init. 0.99 keeps ~28 %.
-    key_momentum: float = 0.99
     pretrain_lr: Positive = 0.015  # the paper's SGD lr
     # A cosine decay to 0 within ~150 steps lets the key encoder catch up with a
     # query encoder whose embeddings have not spread out: positives' and
     # negatives' similarities converge at the end (docs/studies/2026-12-21-demo-settings.md).
     pretrain_lr_schedule: str = "constant"
-    bn_splits: PositiveInt = 4  # single-device shuffle-BN: 4 groups of 8 with their own BN statistics
-    # Without BatchNorm in the projection head the queries of a batch nearly collapse
-    # (a shared component dominates pooled ReLU features) and the loss rises; with it
-    # the queries stay apart and grmc's loss falls after the queue fills
-    # (docs/studies/2026-12-21-demo-settings.md).
-    proj_batch_norm: bool = True
+    # The ``model:`` keys of a grmc pretrain config beyond the budget above, each given to every
+    # pretrained method whose constructor takes it (None: the method's default). The MoCo family's:
+    # - queue_size 512: 16 batches of keys, recent enough to come from a similar key encoder;
+    # - key_momentum 0.99: the paper's 0.999 suits 10^5 steps; after 125 steps it would leave the key
+    #   encoder 88 % at its random init, 0.99 keeps ~28 %;
+    # - bn_splits 4: single-device shuffle-BN, 4 groups of 8 with their own BN statistics;
+    # - proj_batch_norm: without BatchNorm in the projection head the queries of a batch nearly
+    #   collapse (a shared component dominates pooled ReLU features) and the loss rises; with it the
+    #   queries stay apart and grmc's loss falls after the queue fills
+    #   (docs/studies/2026-12-21-demo-settings.md).
+    pretrain_model: Mapping[str, Any] = dataclasses.field(default_factory=lambda: dict(
+        queue_size=512, key_momentum=0.99, bn_splits=4, proj_batch_norm=True))
     # One pretraining run per method: every fine-tuning seed starts from it, so the seeds' spread is the
     # fine-tuning's alone (``--pretrain-seeds 0 1`` adds the pretraining's; grmc benchmark --profile cpu
     # has two). A second seed did not fit beside the whole pool.
@@ -179,6 +185,9 @@ class DemoSettings:
     progress: bool = True
     tiny: bool = False
 
+    #: the fields that every layer (--tiny, --config, flags, --set) updates key by key
+    SECTIONS = ("pretrain_model",)
+
     def preset_values(self, given: frozenset[str]) -> dict[str, Any]:
         """With ``tiny``: ``grmc_plugin/configs/presets/demo_tiny.yaml``, for every field the caller did not pass.
 
@@ -214,28 +223,28 @@ class DemoSettings:
         if self.unlabeled_images < self.pretrain_batch_size:
             raise ConfigError(f"unlabeled_images ({self.unlabeled_images}) must be >= the pretraining batch "
                               f"({self.pretrain_batch_size})")
+        check_pretrain_section(self.pretrain_model, lambda key: f"pretrain_model.{key}", _PRETRAIN_BUDGET)
         for method in self.pretrain_methods:  # the rules live with the method (check_arguments)
             cls = get_method(method)
             try:
-                cls.check_arguments({**method_arguments(cls), **self.pretrain_model(method)})
+                cls.check_arguments({**method_arguments(cls), **self.pretrain_arguments(method)})
             except ConfigError as err:
                 raise ConfigError(f"pretraining {method}: {err}") from None
 
-    def pretrain_model(self, method: str) -> dict[str, Any]:
-        """The constructor arguments ``method`` is pretrained with: the shared settings it takes.
+    def pretrain_arguments(self, method: str) -> dict[str, Any]:
+        """The constructor arguments ``method`` is pretrained with.
 
         Every method gets the same architecture, input, batch, lr and schedule;
-        the MoCo settings (queue, key momentum, shuffle-BN groups, projection
-        BatchNorm) go to each method whose constructor takes them, and a method
-        that sizes itself by the unlabeled set (Exemplar's seed images) gets
-        that size, as in ``grmc benchmark``.
+        each ``pretrain_model`` key (the MoCo family's queue, key momentum,
+        shuffle-BN groups, projection BatchNorm) goes to each method whose
+        constructor takes it, and a method that sizes itself by the unlabeled
+        set (Exemplar's seed images) gets that size, as in ``grmc benchmark``.
         """
-        shared = {"arch": self.arch, "input_size": list(self.input_size), "batch_size": self.pretrain_batch_size,
-                  "queue_size": self.queue_size, "key_momentum": self.key_momentum, "lr": self.pretrain_lr,
-                  "lr_schedule": self.pretrain_lr_schedule, "bn_splits": self.bn_splits,
-                  "proj_batch_norm": self.proj_batch_norm}
+        budget = {"arch": self.arch, "input_size": list(self.input_size), "batch_size": self.pretrain_batch_size,
+                  "lr": self.pretrain_lr, "lr_schedule": self.pretrain_lr_schedule}
         view = method_view(method)
-        return {**{k: v for k, v in shared.items() if view.takes(k)}, **view.dataset_arguments(self.unlabeled_images)}
+        return {**budget, **view.section_arguments(self.pretrain_model),
+                **view.dataset_arguments(self.unlabeled_images)}
 
     @property
     def protocols(self) -> tuple[str, ...]:

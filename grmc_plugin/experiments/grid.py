@@ -51,12 +51,8 @@ def benchmark_pretrain_config(s: BenchmarkSettings, method: str, arch: str, seed
     view = method_view(method)
     model: dict[str, Any] = {"arch": arch, "batch_size": s.pretrain_batch_size}
     model["input_size"] = list(s.input_size) if s.input_size is not None else [480, 640]
-    # the MoCo settings go to every method whose constructor takes them (grmc, moco, a plug-in's)
-    shared = {"queue_size": s.queue_size, "key_momentum": s.key_momentum,
-              "bn_splits": int(s.bn_splits) if s.bn_splits else None,
-              "proj_batch_norm": bool(s.proj_batch_norm) if s.proj_batch_norm is not None else None}
-    model.update({k: v for k, v in shared.items()
-                  if view.takes(k) and (v is not None or k in ("queue_size", "key_momentum"))})
+    # the section's keys go to every method whose constructor takes them (grmc, moco, a plug-in's)
+    model.update(view.section_arguments(s.pretrain_model))
     if s.pretrain_lr_schedule:
         model["lr_schedule"] = s.pretrain_lr_schedule
     model.update(_protocol_pretrain(s, view, model, num_unlabeled))  # the same for every method

@@ -9,12 +9,16 @@ order, lowest first::
 
 A value the caller gave wins over the preset even when it equals the default:
 the preset fills only the fields the caller did not pass (:func:`with_preset`),
-so ``--profile cpu --seeds 0`` runs one seed.
+so ``--profile cpu --seeds 0`` runs one seed. A *section* (a field the class
+lists in ``SECTIONS``, such as ``pretrain_model``) is a mapping that every
+layer updates key by key, as ``grmc pretrain``'s ``--set model.queue_size=...``
+updates its config: ``--set pretrain_model.queue_size=1024`` changes that key
+and keeps the preset's others; a key set to ``null`` is left to the method's default.
 
 Example::
 
     >>> sorted(load_preset("demo", "tiny"))[:3]
-    ['bn_splits', 'finetune_batch_size', 'finetune_epochs']
+    ['finetune_batch_size', 'finetune_epochs', 'finetune_steps']
     >>> preset_names("benchmark")
     ['cpu', 'nyu', 'quick', 'synthetic']
 """
@@ -32,7 +36,7 @@ from grmc_plugin.config import load_yaml
 from grmc_plugin.declared import check_values, declarations
 from grmc_plugin.errors import ConfigError
 
-__all__ = ["PRESET_DIR", "with_preset", "preset_names", "load_preset", "layered_values"]
+__all__ = ["PRESET_DIR", "with_preset", "preset_names", "load_preset", "layered_values", "sections_of"]
 
 #: where the preset files live (shipped with the package)
 PRESET_DIR = Path(__file__).resolve().parents[1] / "configs" / "presets"
@@ -50,11 +54,12 @@ def with_preset(cls: type[T]) -> type[T]:
     values it was made from, preset included.
     """
     init = cls.__init__
+    fields = {f.name: f for f in dataclasses.fields(cls)}
 
     @functools.wraps(init)
     def __init__(self: Any, *args: Any, **kwargs: Any) -> None:
         init(self, *args, **kwargs)
-        names = [f.name for f in dataclasses.fields(cls)]
+        names = list(fields)
         given = frozenset(names[:len(args)]) | frozenset(kwargs)
         preset = self.preset_values(given)
         unknown = sorted(set(preset) - set(names))
@@ -63,12 +68,42 @@ def with_preset(cls: type[T]) -> type[T]:
         for key, value in preset.items():
             if key not in given:
                 setattr(self, key, value)
+        for key in sections_of(cls):  # defaults < preset < the caller's, key by key
+            layers = [_field_default(fields[key]), preset.get(key), getattr(self, key) if key in given else None]
+            setattr(self, key, merge_sections(key, *layers))
         for name in names:  # YAML, the command line and callers give lists: hold every sequence as a tuple
             if isinstance(getattr(self, name), list):
                 setattr(self, name, tuple(getattr(self, name)))
 
     cls.__init__ = __init__  # type: ignore[method-assign]
     return cls
+
+
+def sections_of(cls: type) -> tuple[str, ...]:
+    """The fields of ``cls`` that layer key by key (its ``SECTIONS``)."""
+    return tuple(getattr(cls, "SECTIONS", ()))
+
+
+def merge_sections(name: str, *layers: Mapping[str, Any] | None) -> dict[str, Any]:
+    """One section from its layers, lowest first: later keys win.
+
+    A ``None`` value stays, so that it keeps overriding the layers below when
+    the settings are copied; it means "not given" to the method (its default).
+    """
+    merged: dict[str, Any] = {}
+    for layer in layers:
+        if layer is None:
+            continue
+        if not isinstance(layer, Mapping) or not all(isinstance(k, str) for k in layer):
+            raise ConfigError(f"{name} must be a mapping of names to values, got {layer!r}")
+        merged.update(layer)
+    return merged
+
+
+def _field_default(f: dataclasses.Field) -> Any:
+    if f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
+        return f.default_factory()  # type: ignore[misc]
+    return None if f.default is dataclasses.MISSING else f.default
 
 
 def preset_names(command: str) -> list[str]:
@@ -92,20 +127,41 @@ def layered_values(cls: type, config: str | None, flags: Mapping[str, Any], sets
     preset comes below all of them when the settings are resolved.
     """
     names = [f.name for f in dataclasses.fields(cls)]
+    sections = sections_of(cls)
     values: dict[str, Any] = {}
     layers: list[tuple[str, Mapping[str, Any]]] = []
     if config:
         layers.append((str(config), load_yaml(config)))
     layers.append(("command line", flags))
-    layers.append(("--set", dict(_parse_set(text, command) for text in sets)))
+    layers.append(("--set", _nest(dict(_parse_set(text, command) for text in sets), sections)))
     for source, layer in layers:
         unknown = sorted(set(layer) - set(names))
         if unknown:
             raise ConfigError(f"{source}: unknown {command} setting(s) {unknown}; valid keys: {', '.join(names)}")
         # types only: the bounds are checked once the preset is in, by the class's validate()
         check_values(layer, declarations(cls), command, source, bounds=False)
-        values.update(layer)
+        for key, value in layer.items():
+            values[key] = {**values.get(key, {}), **_section(f"{source}: {command}.{key}", value)} if (
+                key in sections) else value
     return values
+
+
+def _section(name: str, value: Any) -> dict[str, Any]:
+    if not isinstance(value, Mapping) or not all(isinstance(k, str) for k in value):
+        raise ConfigError(f"{name} must be a mapping of names to values, got {value!r}")
+    return dict(value)
+
+
+def _nest(sets: dict[str, Any], sections: Sequence[str]) -> dict[str, Any]:
+    """``{"pretrain_model.queue_size": 1024}`` -> ``{"pretrain_model": {"queue_size": 1024}}`` (sections only)."""
+    out: dict[str, Any] = {}
+    for key, value in sets.items():
+        head, dot, rest = key.partition(".")
+        if dot and head in sections and rest:
+            out[head] = {**out.get(head, {}), rest: value}
+        else:
+            out[key] = value
+    return out
 
 
 def _parse_set(text: str, command: str) -> tuple[str, Any]:

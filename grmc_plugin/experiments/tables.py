@@ -78,7 +78,7 @@ def benchmark_markdown(rows: Rows, s: BenchmarkSettings, eval_desc: Mapping[str,
 
 
 def _header_lines(s: BenchmarkSettings, eval_desc: Mapping[str, str]) -> list[str]:
-    seeds = list(s.seeds)
+    seeds, model = list(s.seeds), s.pretrain_model
     lines = ["# GRMC benchmark: the paper's Tables I-III", ""]
     if s.smoke:
         lines += ["**Smoke run** (`--quick`): every cell runs a few steps on tiny images to check the pipeline; "
@@ -97,12 +97,12 @@ def _header_lines(s: BenchmarkSettings, eval_desc: Mapping[str, str]) -> list[st
         "",
         f"Preset `{s.preset}`; seeds {' '.join(map(str, seeds))} (mean ± sample std over seeds where there are "
         f"several); pretraining {pre}.",
-        f"Pretraining: input {_size_text(s.input_size)}, batch {s.pretrain_batch_size}, queue {s.queue_size}, key "
-        f"momentum {s.key_momentum}, " + (f"{s.pretrain_steps} steps" if s.pretrain_steps else
-                                          f"{s.pretrain_epochs} epochs")
+        f"Pretraining: input {_size_text(s.input_size)}, batch {s.pretrain_batch_size}, queue {model.get('queue_size')}, "
+        f"key momentum {model.get('key_momentum')}, " + (f"{s.pretrain_steps} steps" if s.pretrain_steps else
+                                                         f"{s.pretrain_epochs} epochs")
         + (f", lr schedule {s.pretrain_lr_schedule}" if s.pretrain_lr_schedule else "")
-        + (f", shuffle-BN as {s.bn_splits} groups" if s.bn_splits else "")
-        + (", no BatchNorm in the projection head" if s.proj_batch_norm is False else
+        + (f", shuffle-BN as {model['bn_splits']} groups" if model.get("bn_splits") else "")
+        + (", no BatchNorm in the projection head" if model.get("proj_batch_norm") is False else
            ", BatchNorm in the projection head")  # None: the methods' default, which has it
         + (f", online depth probe every {s.probe_every} steps" if s.probe_every else "") + ".",
         f"Fine-tuning: {'fused ' if s.fused_adam else ''}Adam lr {s.finetune_lr:g}"
@@ -382,6 +382,7 @@ def demo_markdown(results: Rows, s: DemoSettings) -> str:
 
 def demo_notes(s: DemoSettings, timing: Mapping[str, Any], verdict: Mapping[str, Any], eval_name: str) -> str:
     """The text above the demo's table: data, verdict, settings and timing."""
+    model = s.pretrain_model
     lines = [
         "Synthetic indoor scenes (`grmc_plugin.data.synthetic`), not NYU Depth v2: the numbers are not comparable "
         "with the paper's.",
@@ -394,9 +395,10 @@ def demo_notes(s: DemoSettings, timing: Mapping[str, Any], verdict: Mapping[str,
         "",
         f"- encoder `{s.arch}`, head `{s.head}`, input {s.input_size[0]}x{s.input_size[1]}",
         f"- pretraining ({', '.join(s.pretrain_methods)}; identical MoCo settings): {s.unlabeled_images} unlabeled "
-        f"images, {s.pretrain_steps} steps, batch {s.pretrain_batch_size}, queue {s.queue_size}, key momentum "
-        f"{s.key_momentum}, SGD lr {s.pretrain_lr} ({s.pretrain_lr_schedule}), shuffle-BN as {s.bn_splits} groups, "
-        f"projection head {'with' if s.proj_batch_norm else 'without'} BatchNorm; "
+        f"images, {s.pretrain_steps} steps, batch {s.pretrain_batch_size}, queue {model.get('queue_size')}, key "
+        f"momentum {model.get('key_momentum')}, SGD lr {s.pretrain_lr} ({s.pretrain_lr_schedule}), shuffle-BN as "
+        f"{model.get('bn_splits')} groups, projection head {'with' if model.get('proj_batch_norm') else 'without'} "
+        "BatchNorm; "
         f"pretraining seeds {', '.join(map(str, s.pretrain_seeds))}; online depth probe every {s.probe_every} steps "
         "on the synthetic validation scenes",
         f"- fine-tuning (every init alike): labels {', '.join(map(str, s.labels))} of {s.train_images} training "

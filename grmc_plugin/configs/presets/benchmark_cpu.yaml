@@ -15,11 +15,12 @@ label_fractions: [0.01, 0.1, 1.0]
 whole_pool_methods: [random]
 input_size: [48, 64]
 pretrain_batch_size: 32
-queue_size: 512
-key_momentum: 0.99
+pretrain_model:
+  queue_size: 512
+  key_momentum: 0.99
+  bn_splits: 4
+  proj_batch_norm: true
 pretrain_lr_schedule: constant
-bn_splits: 4
-proj_batch_norm: true
 probe_every: 50
 pretrain_steps: 300
 pretrain_epochs: null

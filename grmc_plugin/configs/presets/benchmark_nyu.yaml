@@ -4,8 +4,10 @@
 # One device emulates shuffle-BN with 8 groups of 8 (bn_splits; ignored under DDP).
 input_size: null
 pretrain_batch_size: 64
-queue_size: 16384
-key_momentum: 0.999
+pretrain_model:
+  queue_size: 16384
+  key_momentum: 0.999
+  bn_splits: 8
 pretrain_steps: null
 pretrain_epochs: 200
 finetune_batch_size: 4
@@ -14,4 +16,3 @@ finetune_epochs: 20
 finetune_lr: 1.0e-4
 num_workers: 8
 checkpoint_every: 2000
-bn_splits: 8

@@ -4,8 +4,10 @@
 arch: resnet18
 input_size: [32, 32]
 pretrain_batch_size: 8
-queue_size: 16
-key_momentum: 0.99
+pretrain_model:
+  queue_size: 16
+  key_momentum: 0.99
+  bn_splits: 2
 pretrain_steps: 3
 pretrain_epochs: null
 finetune_batch_size: 4
@@ -20,4 +22,3 @@ checkpoint_every: 500
 share_pretraining: true
 keep_checkpoints: false
 threads: 1
-bn_splits: 2

@@ -3,8 +3,7 @@ input_size: [32, 32]
 unlabeled_images: 8
 pretrain_steps: 2
 pretrain_batch_size: 4
-queue_size: 8
-bn_splits: 2
+pretrain_model: {queue_size: 8, bn_splits: 2}
 probe_every: 1
 train_images: 20
 labels: [2, 4]
