@@ -36,7 +36,8 @@ from grmc_plugin.config import load_yaml
 from grmc_plugin.declared import check_values, declarations
 from grmc_plugin.errors import ConfigError
 
-__all__ = ["PRESET_DIR", "with_preset", "preset_names", "load_preset", "layered_values", "sections_of"]
+__all__ = ["PRESET_DIR", "with_preset", "preset_names", "load_preset", "layered_values", "sections_of",
+           "merge_sections"]
 
 #: where the preset files live (shipped with the package)
 PRESET_DIR = Path(__file__).resolve().parents[1] / "configs" / "presets"
@@ -141,15 +142,9 @@ def layered_values(cls: type, config: str | None, flags: Mapping[str, Any], sets
         # types only: the bounds are checked once the preset is in, by the class's validate()
         check_values(layer, declarations(cls), command, source, bounds=False)
         for key, value in layer.items():
-            values[key] = {**values.get(key, {}), **_section(f"{source}: {command}.{key}", value)} if (
+            values[key] = merge_sections(f"{source}: {command}.{key}", values.get(key), value) if (
                 key in sections) else value
     return values
-
-
-def _section(name: str, value: Any) -> dict[str, Any]:
-    if not isinstance(value, Mapping) or not all(isinstance(k, str) for k in value):
-        raise ConfigError(f"{name} must be a mapping of names to values, got {value!r}")
-    return dict(value)
 
 
 def _nest(sets: dict[str, Any], sections: Sequence[str]) -> dict[str, Any]:
