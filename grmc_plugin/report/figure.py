@@ -9,7 +9,7 @@ Example::
 
     >>> from grmc_plugin.report.figure import method_color
     >>> method_color("grmc-resnet18"), method_color("my-method", 1)
-    ('#d62728', '#9467bd')
+    ('#d62728', '#aec7e8')
 """
 
 from __future__ import annotations
@@ -33,8 +33,15 @@ _KNOWN_COLORS = {
     "imagenet": "#2ca02c",
     "moco": "#1f77b4",
     "grmc": "#d62728",
+    "rotation": "#9467bd",
+    "exemplar": "#8c564b",
+    "densecl": "#17becf",
+    "vicregl": "#bcbd22",
+    "detcon": "#ff7f0e",
+    "prior": "#222222",  # image-blind: dark, apart from every init
 }
-_OTHER_COLORS = ("#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22")
+# a plug-in's methods, by position (none of the fixed ones, so nothing shares a colour with them)
+_OTHER_COLORS = ("#e377c2", "#aec7e8", "#98df8a", "#ffbb78", "#c5b0d5", "#c49c94")
 
 
 def matplotlib_classes() -> tuple[Any, Any]:
@@ -72,7 +79,7 @@ def save_figure(fig: Any, path: Path) -> Path:
 
 
 def method_color(name: str, index: int = 0) -> str:
-    """The colour a method gets in every figure (fixed for random/imagenet/moco/grmc)."""
+    """The colour a method gets in every figure (fixed for the built-in methods and the prior)."""
     key = name.lower()
     for known, color in _KNOWN_COLORS.items():
         if key == known or key.startswith(known + "-") or key.startswith(known + "_"):
