@@ -366,7 +366,8 @@ def test_benchmark_calibrated_protocol_flags_reach_each_fine_tuning_cell(tmp_pat
         "lr": 3e-4, "lr_schedule": "cosine", "decoder_width": 0.25, "freeze_encoder": True}
     assert benchmark_finetune_config(s, "random", "resnet18", "densedepth", 0, tmp_path / "f", 0.01, 2)["trainer"][
         "max_steps"] == 7  # 2 epochs of 2 labels would be 2 steps
-    for flags, flag in ((["--decoder-width", "0"], "--decoder-width"), (["--finetune-min-steps", "0"],
+    for flags, flag in ((["--decoder-width", "0"], "--decoder-width"), (["--decoder-width", "9"], r"--decoder-width .*8\]"),
+                        (["--finetune-min-steps", "0"],
                                                                         "--finetune-min-steps"),
                         (["--whole-pool-methods", "nope"], "whole_pool_methods"),
                         (["--finetune-min-steps", "5"], "give --finetune-epochs with it")):  # quick: 3 steps
@@ -440,7 +441,8 @@ def test_demo_tiny_validates_explicit_values(flags, key):
 @pytest.mark.parametrize("field, value", [
     ("labels", "abc"), ("labels", [1.5]), ("seeds", 3), ("input_size", [32.0, 32]), ("pretrain_batch_size", 0),
     ("num_workers", -1), ("arch", "nosuch"), ("jobs", 1.5), ("threads", 0),
-    ("fused_adam", "yes"), ("pretrain_lr", -0.1), ("finetune_lr", "1e-3"), ("finetune_lr", True)])
+    ("fused_adam", "yes"), ("pretrain_lr", -0.1), ("finetune_lr", "1e-3"), ("finetune_lr", True),
+    ("decoder_width", 10.0), ("decoder_width", "wide"), ("encoder_lr_scale", 0.0)])  # DepthModel's ranges
 def test_demo_settings_refuse_bad_values_in_one_line(field, value):
     from grmc_plugin.errors import ConfigError
     from grmc_plugin.experiments.demo import DemoSettings

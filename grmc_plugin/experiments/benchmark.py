@@ -24,7 +24,7 @@ from typing import Annotated, Any, Literal, Mapping, Sequence
 
 from grmc_plugin.checks import check_seeds, check_size, check_timm_arch
 from grmc_plugin.declared import Bound, Positive, check_values, declarations
-from grmc_plugin.depth import list_heads
+from grmc_plugin.depth import DepthModel, list_heads
 from grmc_plugin.errors import ConfigError
 from grmc_plugin.experiments.cells import Cells
 from grmc_plugin.experiments.grid import (
@@ -159,7 +159,7 @@ class BenchmarkSettings:
     finetune_lr_schedule: Literal["constant", "cosine"] | None = None  # "constant" (None) or "cosine" decay over each cell's steps
     # with finetune_epochs: the fewest steps of any budget (a tiny budget's epochs are a few steps)
     finetune_min_steps: Annotated[int | None, Bound(ge=1)] = None
-    decoder_width: Annotated[float | None, Bound(gt=0, le=8)] = None  # depth head channels / deepest encoder channels (None: the head's 0.5)
+    decoder_width: float | None = None  # DepthModel.decoder_width, which bounds it (None: the head's 0.5)
     # also train the head alone on every frozen encoder at the smallest budget (the frozen-encoder protocol)
     frozen_readout: bool | None = None
     # Adam's update as one kernel per step (DepthModel.fused_adam); None: off, except in --profile cpu
@@ -268,6 +268,8 @@ class BenchmarkSettings:
         check_values({f.name: getattr(self, f.name) for f in dataclasses.fields(self)},
                      declarations(BenchmarkSettings), label=settings_label)
         check_pretrain_section(self.pretrain_model, section_label, PRETRAIN_BUDGET)
+        if self.decoder_width is not None:  # DepthModel declares its range
+            check_values({"decoder_width": self.decoder_width}, declarations(DepthModel), label=settings_label)
         if self.input_size is not None:
             check_size(self.input_size, "--input-size", minimum=16)
         if self.protocol == "paper" and self.pretrain_lr_schedule not in (None, "step"):

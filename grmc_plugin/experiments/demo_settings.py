@@ -22,6 +22,7 @@ from grmc_plugin.declared import (
     choices,
     declarations,
 )
+from grmc_plugin.depth import DepthModel
 from grmc_plugin.errors import ConfigError
 from grmc_plugin.experiments.cells import epoch_steps, paired_pretrain_seed
 from grmc_plugin.experiments.method_view import check_pretrain_section, method_view
@@ -153,10 +154,10 @@ class DemoSettings:
     # decayed to ~0 at the last step, so a run is scored where it settled, not wherever its last
     # batches left it ("constant" keeps the lr)
     finetune_lr_schedule: Literal["constant", "cosine"] = "cosine"
-    # the depth head's channels / the deepest encoder channels (DepthModel.decoder_width)
-    decoder_width: Positive = 0.5
-    # the encoder's share of finetune_lr in the fine-tuned protocol (DepthModel.encoder_lr_scale)
-    encoder_lr_scale: Positive = 1.0
+    # the depth head's channels / the deepest encoder channels (DepthModel.decoder_width, which bounds it)
+    decoder_width: float = 0.5
+    # the encoder's share of finetune_lr in the fine-tuned protocol (DepthModel.encoder_lr_scale, likewise)
+    encoder_lr_scale: float = 1.0
     val_every: PositiveInt = 25
     val_images: PositiveInt = 32
     # one kernel per Adam step instead of torch's per-tensor loop on the CPU: the
@@ -224,6 +225,8 @@ class DemoSettings:
             raise ConfigError(f"unlabeled_images ({self.unlabeled_images}) must be >= the pretraining batch "
                               f"({self.pretrain_batch_size})")
         check_pretrain_section(self.pretrain_model, lambda key: f"pretrain_model.{key}", _PRETRAIN_BUDGET)
+        check_values({"decoder_width": self.decoder_width, "encoder_lr_scale": self.encoder_lr_scale},
+                     declarations(DepthModel))  # the fine-tuned model's own ranges
         for method in self.pretrain_methods:  # the rules live with the method (check_arguments)
             cls = get_method(method)
             try:
