@@ -25,10 +25,13 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
+from grmc_plugin.declared import choices
+from grmc_plugin.depth import DepthModel
 from grmc_plugin.errors import GrmcError
 from grmc_plugin.experiments.calibration import calibration_check
 from grmc_plugin.experiments.demo import run_demo
 from grmc_plugin.experiments.demo_settings import PRECISIONS, DemoSettings
+from grmc_plugin.experiments.finetune_view import finetune_value
 from grmc_plugin.io import atomic_write, atomic_write_json
 
 
@@ -41,9 +44,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="fine-tuning seeds of the ladder")
     p.add_argument("--epochs", type=int, default=20, help="epochs of each budget's labels")
     p.add_argument("--min-steps", type=int, default=d.finetune_steps, help="fewest steps of any budget")
-    p.add_argument("--lr-schedule", choices=["constant", "cosine"], default="cosine")
+    p.add_argument("--lr-schedule", choices=choices(DepthModel, "lr_schedule"),
+                   default=finetune_value(d.finetune_model, "lr_schedule"))
     p.add_argument("--lr", type=float, default=d.finetune_lr, help="Adam lr")
-    p.add_argument("--decoder-width", type=float, default=d.decoder_width,
+    p.add_argument("--decoder-width", type=float, default=finetune_value(d.finetune_model, "decoder_width"),
                    help="depth head channels / deepest encoder channels")
     p.add_argument("--input-size", nargs=2, type=int, default=list(d.input_size), metavar=("H", "W"))
     p.add_argument("--train-images", type=int, default=d.train_images, help="the pool of labeled training scenes")
@@ -63,7 +67,7 @@ def _settings(args: argparse.Namespace, out: Path, labels: Sequence[int], seeds:
                         whole_pool_methods=None, whole_pool_seeds=None,
                         labels=tuple(labels), seeds=tuple(seeds), pretrain_seeds=(0,), eval_split="validation",
                         finetune_epochs=args.epochs, finetune_steps=args.min_steps, finetune_lr=args.lr,
-                        finetune_lr_schedule=args.lr_schedule, decoder_width=args.decoder_width,
+                        finetune_model={"lr_schedule": args.lr_schedule, "decoder_width": args.decoder_width},
                         input_size=tuple(args.input_size), precision=args.precision,
                         train_images=args.train_images, test_images=args.val_scenes, jobs=jobs,
                         threads=threads, progress=not args.no_progress)

@@ -71,10 +71,13 @@ def test_run_commands_show_the_configs_own_defaults(cls, table, name):
 
 @pytest.mark.parametrize("cls, name", [(BenchmarkSettings, "benchmark"), (DemoSettings, "demo")])
 def test_experiment_commands_show_the_settings_defaults(cls, name):
-    from grmc_plugin.experiments.benchmark import flag_values
+    from grmc_plugin.experiments import benchmark, demo_settings
+    from grmc_plugin.experiments.presets import flag_values
 
     parser = _subcommands()[name]
-    defaults = (flag_values if cls is BenchmarkSettings else dataclasses.asdict)(cls())
+    # by flag: --queue-size and --finetune-lr-schedule show keys of their sections
+    defaults = flag_values(cls(), (benchmark if cls is BenchmarkSettings else demo_settings).SECTION_FLAGS)
+    assert "finetune_lr_schedule" in defaults
     checked = 0
     for action in parser._actions:
         if action.dest in defaults and action.nargs != 0 and shown_default(defaults[action.dest]) is not None:

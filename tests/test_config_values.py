@@ -9,6 +9,7 @@ new key cannot go unchecked silently. Then the flags of ``grmc evaluate``,
 
 import collections.abc
 import dataclasses
+import functools
 import inspect
 import typing
 
@@ -379,6 +380,26 @@ def test_benchmark_calibrated_protocol_flags_reach_each_fine_tuning_cell(tmp_pat
     assert benchmark_settings_from_args(off).resolved().frozen_readout is False
 
 
+def test_benchmark_finetune_model_keys_reach_every_fine_tuned_cell_and_layer_key_by_key(tmp_path):
+    from grmc_plugin.experiments.grid import benchmark_finetune_config
+
+    s = benchmark_settings("--profile", "cpu", "--set", "finetune_model.encoder_lr_scale=0.3", "--decoder-width",
+                           "1").resolved()
+    # the profile's keys stay beside the two given: the flag's and --set's
+    assert s.finetune_model == {"lr_schedule": "cosine", "fused_adam": True, "encoder_lr_scale": 0.3,
+                                "decoder_width": 1}
+    model = benchmark_finetune_config(s, "grmc", "resnet18", "densedepth", 0, tmp_path / "f", 0.1, 100)["model"]
+    assert (model["encoder_lr_scale"], model["decoder_width"], model["fused_adam"]) == (0.3, 1, True)
+    frozen = benchmark_finetune_config(s, "grmc", "resnet18", "densedepth", 0, tmp_path / "f", 0.01, 10, frozen=True)
+    assert "encoder_lr_scale" not in frozen["model"] and frozen["model"]["decoder_width"] == 1  # a frozen encoder has no lr
+    for sets, message in ((["finetune_model.lr=0.1"], "each cell's lr comes from --finetune-lr"),
+                          (["finetune_model.decoder_widht=1"], "DepthModel takes no 'decoder_widht'"),
+                          (["finetune_model.lr_schedule=step"], "--finetune-lr-schedule must be one of")):
+        with pytest.raises(ConfigError, match=message) as info:
+            benchmark_settings("--profile", "cpu", *(w for text in sets for w in ("--set", text))).resolved()
+        assert "\n" not in str(info.value)
+
+
 def test_benchmark_negative_pretrain_batch_size_blames_that_flag(tmp_path, capsys, monkeypatch):
     # The queue check used to blame --queue-size ("must be a multiple of the pretraining batch (-3)").
     import grmc_plugin.experiments.benchmark as benchmark
@@ -441,8 +462,7 @@ def test_demo_tiny_validates_explicit_values(flags, key):
 @pytest.mark.parametrize("field, value", [
     ("labels", "abc"), ("labels", [1.5]), ("seeds", 3), ("input_size", [32.0, 32]), ("pretrain_batch_size", 0),
     ("num_workers", -1), ("arch", "nosuch"), ("jobs", 1.5), ("threads", 0),
-    ("fused_adam", "yes"), ("pretrain_lr", -0.1), ("finetune_lr", "1e-3"), ("finetune_lr", True),
-    ("decoder_width", 10.0), ("decoder_width", "wide"), ("encoder_lr_scale", 0.0)])  # DepthModel's ranges
+    ("pretrain_lr", -0.1), ("finetune_lr", "1e-3"), ("finetune_lr", True), ("finetune_model", [1])])
 def test_demo_settings_refuse_bad_values_in_one_line(field, value):
     from grmc_plugin.errors import ConfigError
     from grmc_plugin.experiments.demo import DemoSettings
@@ -464,6 +484,20 @@ def test_demo_pretrain_model_refuses_bad_keys_in_one_line(key, value, rule):
 
     with pytest.raises(ConfigError, match=rf"pretrain_model\.{key}\b.*{rule}") as info:
         DemoSettings(pretrain_model={key: value}).resolved()
+    assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("key, value, rule", [  # DepthModel's own declarations
+    ("fused_adam", "yes", "true or false"), ("decoder_width", 10.0, r"\(0, 8\]"), ("decoder_width", "wide", "number"),
+    ("encoder_lr_scale", 0.0, "positive"), ("lr_schedule", "step", "one of"),
+    ("decoder_widht", 0.25, "DepthModel takes no 'decoder_widht'"),
+    ("lr", 0.1, "each cell's lr comes from finetune_lr"), ("freeze_encoder", True, "from frozen_readout")])
+def test_demo_finetune_model_refuses_bad_keys_in_one_line(key, value, rule):
+    from grmc_plugin.errors import ConfigError
+    from grmc_plugin.experiments.demo import DemoSettings
+
+    with pytest.raises(ConfigError, match=rf"finetune_model\.{key}\b.*{rule}") as info:
+        DemoSettings(finetune_model={key: value}).resolved()
     assert "\n" not in str(info.value)
 
 
@@ -580,11 +614,13 @@ def test_every_flag_given_at_its_default_survives_every_preset(command):
     from grmc_plugin.experiments.benchmark import BenchmarkSettings
     from grmc_plugin.experiments.demo_settings import DemoSettings
 
-    from grmc_plugin.experiments.benchmark import flag_values
+    from grmc_plugin.experiments import benchmark, demo_settings
+    from grmc_plugin.experiments.presets import flag_values
 
     cls = BenchmarkSettings if command == "benchmark" else DemoSettings
     # a field's value where no other preset applies: the dataclass default, or the synthetic preset's
-    named = flag_values if command == "benchmark" else dataclasses.asdict  # by flag: --queue-size is a key
+    section_flags = (benchmark if command == "benchmark" else demo_settings).SECTION_FLAGS
+    named = functools.partial(flag_values, section_flags=section_flags)  # by flag: --queue-size is a section key
     defaults = named(cls().resolved())
     checked = 0
     for action in _flag_actions(command):

@@ -234,9 +234,9 @@ def test_cpu_profile_plans_table2_with_five_seeds_on_two_pretraining_seeds():
         "freeze_encoder"] is True
     other = benchmark_finetune_config(BenchmarkSettings(quick=True).resolved(), "random", "resnet18", "densedepth", 0,
                                       Path("r"), 0.01, 2)
-    assert "fused_adam" not in other["model"]
-    with pytest.raises(ConfigError, match="fused_adam"):
-        BenchmarkSettings(profile="cpu", fused_adam="yes").resolved()
+    assert "fused_adam" not in other["model"] and "lr_schedule" not in other["model"]
+    with pytest.raises(ConfigError, match=r"finetune_model\.fused_adam must be true or false"):
+        BenchmarkSettings(profile="cpu", finetune_model={"fused_adam": "yes"}).resolved()
     # explicit choices still win over the profile's
     assert BenchmarkSettings(profile="cpu", seeds=(3, 4)).resolved().seeds == (3, 4)
     # also where the choice equals the common default: --seeds 0 ran 5 seeds, --tables 1 2 3 ran table 2
@@ -245,7 +245,11 @@ def test_cpu_profile_plans_table2_with_five_seeds_on_two_pretraining_seeds():
     assert BenchmarkSettings().resolved().seeds == (0,) and BenchmarkSettings().resolved().tables == (1, 2, 3)
     with pytest.raises(ConfigError, match="--finetune-lr"):
         BenchmarkSettings(profile="cpu", finetune_lr=-1.0).resolved()
-    assert BenchmarkSettings(profile="cpu", fused_adam=False).resolved().fused_adam is False
+    # a key given replaces the profile's one key; DepthModel's default is left out of the cells' configs
+    plain = BenchmarkSettings(profile="cpu", finetune_model={"fused_adam": False}).resolved()
+    assert plain.finetune_model == {"lr_schedule": "cosine", "fused_adam": False}
+    model = benchmark_finetune_config(plain, "random", "resnet18", "densedepth", 0, Path("r"), 0.01, 10)["model"]
+    assert "fused_adam" not in model and model["lr_schedule"] == "cosine"
     with pytest.raises(ConfigError, match="profile"):
         BenchmarkSettings(profile="cpu", quick=True).resolved()
 
@@ -433,7 +437,7 @@ def test_demo_runs_end_to_end_and_writes_every_figure(tmp_path, monkeypatch):
     monkeypatch.setattr(registry, "_PLUGINS", [])  # plug-ins earlier tests imported from their own tmp dirs
     # two worker processes (the default on a 2-core machine), one torch thread per cell
     result = run_demo(DemoSettings(out=str(tmp_path / "demo"), tiny=True, progress=False, frozen_readout=True,
-                                   jobs=2, finetune_lr_schedule="cosine"))
+                                   jobs=2, finetune_model={"lr_schedule": "cosine"}))
     report = Path(result["report_dir"])
     assert report == tmp_path / "demo" / "report"
     names = {p.name for p in map(Path, result["figures"].values())}
@@ -485,7 +489,7 @@ def test_demo_runs_end_to_end_and_writes_every_figure(tmp_path, monkeypatch):
             assert cell["config"]["model"]["fused_adam"] is True, marker
             assert cell["config"]["model"]["lr_schedule"] == "cosine", marker
     again = run_demo(DemoSettings(out=str(tmp_path / "demo"), tiny=True, progress=False, frozen_readout=True,
-                                  finetune_lr_schedule="cosine"))
+                                  finetune_model={"lr_schedule": "cosine"}))
     assert again["trained"] == 0 and again["skipped"] == 2 + 18
     assert [r["d1"] for r in again["results"]] == [r["d1"] for r in result["results"]]
     # the report names its set-up (the full run's is kept with its timing), a rerun's only where they differ
@@ -495,7 +499,7 @@ def test_demo_runs_end_to_end_and_writes_every_figure(tmp_path, monkeypatch):
     assert f"- software and CPU: {environment_text(env)}" in again_md and "another set-up" not in again_md
     # the cells in one process, one after the other: the workers' numbers to the last bit
     serial = run_demo(DemoSettings(out=str(tmp_path / "serial"), tiny=True, progress=False, jobs=1,
-                                   finetune_lr_schedule="cosine"))
+                                   finetune_model={"lr_schedule": "cosine"}))
     assert serial["timing"]["jobs"] == 1 and serial["trained"] == 2 + 12
     ours = {(r["method"], r["labels"], r["seed"]): r for r in result["results"] if r["protocol"] != "frozen"}
     for row in serial["results"]:
@@ -538,10 +542,11 @@ def test_demo_keeps_a_full_run_timing_written_before_a_setting_existed(tmp_path)
     s = DemoSettings().resolved()
     settings = jsonable(dataclasses.asdict(s))
     full = {"wall_s": 873.1}
-    old = {k: v for k, v in settings.items() if k != "encoder_lr_scale"}  # a results.json from before the key
+    old = {k: v for k, v in settings.items() if k != "finetune_model"}  # a results.json from before the key
     (tmp_path / "results.json").write_text(json.dumps({"settings": old, "timing": {"full_run": full}}))
     assert _previous_full_run(tmp_path / "results.json", s) == full  # it ran at the default
-    assert _previous_full_run(tmp_path / "results.json", dataclasses.replace(s, encoder_lr_scale=0.3)) is None
+    other_model = {**s.finetune_model, "encoder_lr_scale": 0.3}
+    assert _previous_full_run(tmp_path / "results.json", dataclasses.replace(s, finetune_model=other_model)) is None
     other = {**settings, "finetune_lr": 3e-4}
     (tmp_path / "results.json").write_text(json.dumps({"settings": other, "timing": {"full_run": full}}))
     assert _previous_full_run(tmp_path / "results.json", s) is None
@@ -645,8 +650,8 @@ def test_demo_settings_are_validated():
         DemoSettings(pretrain_model={"queue_size": 100}, pretrain_batch_size=32).resolved()
     with pytest.raises(ConfigError, match="eval_split"):
         DemoSettings(eval_split="train").resolved()
-    with pytest.raises(ConfigError, match="finetune_lr_schedule"):
-        DemoSettings(finetune_lr_schedule="step").resolved()
+    with pytest.raises(ConfigError, match=r"finetune_model\.lr_schedule must be one of"):
+        DemoSettings(finetune_model={"lr_schedule": "step"}).resolved()
     with pytest.raises(ConfigError, match="precision must be one of"):
         DemoSettings(precision="bf16-true").resolved()  # would train bfloat16 weights
 

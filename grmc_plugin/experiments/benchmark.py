@@ -20,11 +20,11 @@ import importlib.util
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, Literal, Mapping, Sequence
+from typing import Annotated, Any, Callable, Literal, Mapping, Sequence
 
 from grmc_plugin.checks import check_seeds, check_size, check_timm_arch
 from grmc_plugin.declared import Bound, Positive, check_values, declarations
-from grmc_plugin.depth import DepthModel, list_heads
+from grmc_plugin.depth import list_heads
 from grmc_plugin.errors import ConfigError
 from grmc_plugin.experiments.cells import Cells
 from grmc_plugin.experiments.grid import (
@@ -39,6 +39,7 @@ from grmc_plugin.experiments.grid import (
 from grmc_plugin.experiments.method_view import check_pretrain_section
 from grmc_plugin.experiments.paper import HEADS, LABEL_FRACTIONS, TABLE1_METHODS
 from grmc_plugin.experiments.parallel import fill_cells, job_count, torch_threads, usable_cores
+from grmc_plugin.experiments.finetune_view import check_finetune_section
 from grmc_plugin.experiments.presets import load_preset, with_preset
 from grmc_plugin.experiments.tables import benchmark_markdown
 from grmc_plugin.io import atomic_write, atomic_write_json, write_csv
@@ -47,7 +48,7 @@ from grmc_plugin.report import plot_label_efficiency, plot_training_curves
 from grmc_plugin.report.curves import latest_metrics_csv
 from grmc_plugin.runtime import numerics_environment, progress_bar
 
-__all__ = ["BenchmarkSettings", "run_benchmark", "flag_values", "section_flags"]
+__all__ = ["BenchmarkSettings", "run_benchmark", "SECTION_FLAGS"]
 
 #: ``--protocol``: ours (the defaults), or the paper's and its authors' code where they differ: the RGB
 #: query in [0, 1], lr x0.1 every 30 epochs, no BatchNorm in the MoCo projection head (set in
@@ -64,13 +65,18 @@ _PROTOCOLS: dict[str, dict[str, Any]] = {
 # settings
 # ======================================================================================
 #: the settings with no flag of their own (--set or --config sets them); the others are named as flags
-WITHOUT_FLAG = ("keep_checkpoints", "pretrain_lr_schedule", "pretrain_model", "probe_every", "fused_adam",
+WITHOUT_FLAG = ("keep_checkpoints", "pretrain_lr_schedule", "pretrain_model", "finetune_model", "probe_every",
                 "synthetic_unlabeled", "synthetic_train", "synthetic_test", "checkpoint_every")
-#: the ``pretrain_model`` keys that have a flag of their own
-SECTION_FLAGS = {"queue_size": "--queue-size"}
+#: the section keys that have a flag of their own: the flag's dest -> (section, key)
+SECTION_FLAGS = {"queue_size": ("pretrain_model", "queue_size"),
+                 "finetune_lr_schedule": ("finetune_model", "lr_schedule"),
+                 "decoder_width": ("finetune_model", "decoder_width")}
 #: the constructor arguments every pretrained method gets alike, and the setting that holds each
 PRETRAIN_BUDGET = {"arch": "--arch", "input_size": "--input-size", "batch_size": "--pretrain-batch-size",
                    "lr_schedule": "pretrain_lr_schedule"}
+#: the DepthModel arguments that the grid sets per cell, and the setting that holds each
+FINETUNE_BUDGET = {"encoder": "--methods", "arch": "--arch", "head": "--heads", "lr": "--finetune-lr",
+                   "freeze_encoder": "--frozen-readout"}
 
 
 def settings_label(key: str) -> str:
@@ -78,23 +84,10 @@ def settings_label(key: str) -> str:
     return key if key in WITHOUT_FLAG else "--" + key.replace("_", "-")
 
 
-def section_label(key: str) -> str:
-    """How an error names a ``pretrain_model`` key: its flag, or ``pretrain_model.<key>``."""
-    return SECTION_FLAGS.get(key, f"pretrain_model.{key}")
-
-
-def flag_values(s: "BenchmarkSettings") -> dict[str, Any]:
-    """``s`` as the flags name it: its fields, and each ``pretrain_model`` key that has a flag (by its dest)."""
-    return {**dataclasses.asdict(s), **{key: s.pretrain_model.get(key) for key in SECTION_FLAGS}}
-
-
-def section_flags(flags: Mapping[str, Any]) -> dict[str, Any]:
-    """Parsed flags with each ``pretrain_model`` key's flag (``--queue-size``) moved into that section."""
-    out = {k: v for k, v in flags.items() if k not in SECTION_FLAGS}
-    given = {k: flags[k] for k in SECTION_FLAGS if k in flags}
-    if given:
-        out["pretrain_model"] = {**out.get("pretrain_model", {}), **given}
-    return out
+def section_label(section: str) -> Callable[[str], str]:
+    """How an error names a key of ``section``: its flag (``--queue-size``), or ``<section>.<key>``."""
+    flags = {where: "--" + dest.replace("_", "-") for dest, where in SECTION_FLAGS.items()}
+    return lambda key: flags.get((section, key), f"{section}.{key}")
 
 
 @with_preset
@@ -156,14 +149,14 @@ class BenchmarkSettings:
     finetune_steps: Annotated[int | None, Bound(ge=1)] = None
     finetune_epochs: Annotated[int | None, Bound(ge=1)] = None
     finetune_lr: Positive = 1e-4
-    finetune_lr_schedule: Literal["constant", "cosine"] | None = None  # "constant" (None) or "cosine" decay over each cell's steps
+    # the ``model:`` keys of a grmc finetune config that the grid does not set per cell: DepthModel's
+    # lr_schedule ("cosine": decay over each cell's steps), decoder_width, encoder_lr_scale, fused_adam
+    # (Adam's update as one kernel per step), loss, ...; None or absent: DepthModel's default
+    finetune_model: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     # with finetune_epochs: the fewest steps of any budget (a tiny budget's epochs are a few steps)
     finetune_min_steps: Annotated[int | None, Bound(ge=1)] = None
-    decoder_width: float | None = None  # DepthModel.decoder_width, which bounds it (None: the head's 0.5)
     # also train the head alone on every frozen encoder at the smallest budget (the frozen-encoder protocol)
     frozen_readout: bool | None = None
-    # Adam's update as one kernel per step (DepthModel.fused_adam); None: off, except in --profile cpu
-    fused_adam: bool | None = None
     synthetic_unlabeled: int | None = None
     synthetic_train: int | None = None
     synthetic_test: int | None = None
@@ -176,7 +169,7 @@ class BenchmarkSettings:
     protocol: Literal["ours", "paper"] = "ours"
 
     #: the fields that every layer (preset, --config, flags, --set) updates key by key
-    SECTIONS = ("pretrain_model",)
+    SECTIONS = ("pretrain_model", "finetune_model")
 
     @property
     def preset(self) -> str:
@@ -267,9 +260,8 @@ class BenchmarkSettings:
         # would blame --queue-size for a bad batch, and before a non-positive count reaches the cells
         check_values({f.name: getattr(self, f.name) for f in dataclasses.fields(self)},
                      declarations(BenchmarkSettings), label=settings_label)
-        check_pretrain_section(self.pretrain_model, section_label, PRETRAIN_BUDGET)
-        if self.decoder_width is not None:  # DepthModel declares its range
-            check_values({"decoder_width": self.decoder_width}, declarations(DepthModel), label=settings_label)
+        check_pretrain_section(self.pretrain_model, section_label("pretrain_model"), PRETRAIN_BUDGET)
+        check_finetune_section(self.finetune_model, section_label("finetune_model"), FINETUNE_BUDGET)
         if self.input_size is not None:
             check_size(self.input_size, "--input-size", minimum=16)
         if self.protocol == "paper" and self.pretrain_lr_schedule not in (None, "step"):

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import sys
 from pathlib import Path
@@ -27,10 +28,12 @@ import yaml
 
 from grmc_plugin.cli_format import HelpFormatter, examples, show_defaults
 from grmc_plugin.declared import choices
-from grmc_plugin.experiments.benchmark import BenchmarkSettings, flag_values, run_benchmark, section_flags
+from grmc_plugin.depth import DepthModel
+from grmc_plugin.experiments import benchmark, demo_settings
+from grmc_plugin.experiments.benchmark import BenchmarkSettings, run_benchmark
 from grmc_plugin.experiments.demo import run_demo
 from grmc_plugin.experiments.demo_settings import PRECISIONS, DemoSettings
-from grmc_plugin.experiments.presets import layered_values
+from grmc_plugin.experiments.presets import flag_values, flags_into_sections, layered_values
 from grmc_plugin.registry import get_method, list_methods
 
 __all__ = ["add_benchmark_parser", "add_demo_parser", "benchmark_settings_from_args", "demo_settings_from_args"]
@@ -92,10 +95,10 @@ def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--finetune-epochs", type=int, help="fine-tuning epochs of each cell's labels (instead of steps)")
     p.add_argument("--finetune-min-steps", type=int, help="with --finetune-epochs: the fewest steps of any budget")
     p.add_argument("--finetune-lr", type=float, help="fine-tuning Adam lr")
-    p.add_argument("--finetune-lr-schedule", choices=choices(BenchmarkSettings, "finetune_lr_schedule"),
-                   help="constant, or cosine decay over each cell's steps (unset: constant)")
+    p.add_argument("--finetune-lr-schedule", choices=choices(DepthModel, "lr_schedule"),
+                   help="constant, or cosine decay over each cell's steps (finetune_model.lr_schedule)")
     p.add_argument("--decoder-width", type=float,
-                   help="depth head channels / deepest encoder channels (unset: DepthModel's 0.5)")
+                   help="depth head channels / deepest encoder channels (finetune_model.decoder_width)")
     p.add_argument("--frozen-readout", action=argparse.BooleanOptionalAction,
                    help="also train the head alone on every frozen encoder at the smallest budget")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="where every run trains")
@@ -147,7 +150,8 @@ def benchmark_settings_from_args(args: argparse.Namespace) -> BenchmarkSettings:
     flags = _given_flags(args)
     if "imagenet_weights" in flags:
         flags["imagenet_weights"] = _imagenet_arg(flags["imagenet_weights"])
-    return _settings_from_args(BenchmarkSettings, args, section_flags(flags), "benchmark")
+    return _settings_from_args(BenchmarkSettings, args, flags_into_sections(flags, benchmark.SECTION_FLAGS),
+                               "benchmark")
 
 
 def cmd_benchmark(args: argparse.Namespace) -> int:
@@ -175,9 +179,9 @@ def add_benchmark_parser(subparsers: argparse._SubParsersAction) -> argparse.Arg
                         "grmc benchmark --profile cpu --out runs/cpu_study",
                         "grmc benchmark --nyu nyu_data.zip --nyu-test nyu_test.zip --make3d make3d/ --device cuda"))
     _benchmark_arguments(p)
-    show_defaults(p, flag_values(BenchmarkSettings()),
-                  {"--profile cpu": flag_values(BenchmarkSettings(profile="cpu")),
-                   "--nyu": flag_values(BenchmarkSettings(nyu="nyu_data.zip"))})
+    by_flag = functools.partial(flag_values, section_flags=benchmark.SECTION_FLAGS)
+    show_defaults(p, by_flag(BenchmarkSettings()), {"--profile cpu": by_flag(BenchmarkSettings(profile="cpu")),
+                                                   "--nyu": by_flag(BenchmarkSettings(nyu="nyu_data.zip"))})
     p.set_defaults(func=cmd_benchmark)
     return p
 
@@ -193,11 +197,11 @@ def _demo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pretrain-lr", type=float, help="SGD lr of every pretraining method")
     p.add_argument("--finetune-steps", type=int, help="fine-tuning steps of every budget (see --finetune-epochs)")
     p.add_argument("--finetune-lr", type=float, help="Adam lr of every init's fine-tuning")
-    p.add_argument("--finetune-lr-schedule", choices=choices(DemoSettings, "finetune_lr_schedule"),
-                   help="fine-tuning lr schedule")
+    p.add_argument("--finetune-lr-schedule", choices=choices(DepthModel, "lr_schedule"),
+                   help="fine-tuning lr schedule (finetune_model.lr_schedule)")
     p.add_argument("--encoder-lr-scale", type=float,
                    help="fine-tuning: the encoder's lr is --finetune-lr x this, the head's --finetune-lr "
-                        "(every init; not the frozen readout)")
+                        "(every init; not the frozen readout; finetune_model.encoder_lr_scale)")
     p.add_argument("--finetune-epochs", type=int,
                    help="train each budget this many epochs of its labels, at least --finetune-steps steps "
                         "(unset: --finetune-steps for every budget)")
@@ -237,7 +241,7 @@ def demo_settings_from_args(args: argparse.Namespace) -> DemoSettings:
                      pretrain_methods=tuple(m for m in known if get_method(m).requires_training))
     if flags.get("whole_pool_methods") == ["all"]:
         flags["whole_pool_methods"] = None
-    return _settings_from_args(DemoSettings, args, flags, "demo")
+    return _settings_from_args(DemoSettings, args, flags_into_sections(flags, demo_settings.SECTION_FLAGS), "demo")
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -267,7 +271,7 @@ def add_demo_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
                         "grmc demo --methods random grmc moco densecl --out runs/demo_dense",
                         "grmc demo --tiny --out /tmp/demo_smoke"))
     _demo_arguments(p)
-    defaults = dataclasses.asdict(DemoSettings())
+    defaults = flag_values(DemoSettings(), demo_settings.SECTION_FLAGS)
     show_defaults(p, {**defaults, "methods": defaults["curve_methods"]})
     p.set_defaults(func=cmd_demo)
     return p

@@ -40,6 +40,7 @@ from grmc_plugin.experiments.claim import claim_check
 from grmc_plugin.experiments.demo_report import demo_figures, write_demo_index
 from grmc_plugin.experiments.demo_settings import DemoSettings
 from grmc_plugin.experiments.efficiency import EfficiencyInterval, efficiency_per_budget
+from grmc_plugin.experiments.finetune_view import finetune_arguments
 from grmc_plugin.experiments.method_view import method_view
 from grmc_plugin.experiments.paper import VALIDATION_SPLIT
 from grmc_plugin.experiments.parallel import job_count, run_in_workers, torch_threads, worker_state
@@ -195,12 +196,8 @@ def demo_finetune_config(s: DemoSettings, protocol: str, encoder: str, labels: i
     log_every, val_every = max(1, min(10, steps // 5)), s.val_every_for(labels)
     return {
         "model": {"encoder": encoder, "arch": s.arch, "head": s.head, "lr": s.finetune_lr,
-                  "freeze_encoder": protocol == "frozen", "fused_adam": s.fused_adam,
-                  # only when set: the cells of runs without it keep their recorded settings
-                  **({"lr_schedule": s.finetune_lr_schedule} if s.finetune_lr_schedule != "constant" else {}),
-                  **({"decoder_width": s.decoder_width} if s.decoder_width != 0.5 else {}),
-                  **({"encoder_lr_scale": s.encoder_lr_scale}
-                     if s.encoder_lr_scale != 1 and protocol != "frozen" else {})},
+                  "freeze_encoder": protocol == "frozen",
+                  **finetune_arguments(s.finetune_model, frozen=protocol == "frozen")},
         "data": {"num_labels": labels, "subset_seed": seed, "batch_size": s.finetune_batch_size,
                  "num_workers": 0, "synthetic_images": s.train_images, "synthetic_size": list(s.input_size),
                  "val_data": "synthetic", "val_images": s.val_images},

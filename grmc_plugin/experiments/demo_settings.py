@@ -22,20 +22,26 @@ from grmc_plugin.declared import (
     choices,
     declarations,
 )
-from grmc_plugin.depth import DepthModel
 from grmc_plugin.errors import ConfigError
 from grmc_plugin.experiments.cells import epoch_steps, paired_pretrain_seed
+from grmc_plugin.experiments.finetune_view import check_finetune_section
 from grmc_plugin.experiments.method_view import check_pretrain_section, method_view
 from grmc_plugin.experiments.presets import load_preset, with_preset
 from grmc_plugin.methods.base import method_arguments
 from grmc_plugin.registry import get_method, list_methods
 from grmc_plugin.runtime import fast_precision
 
-__all__ = ["PRECISIONS", "DemoSettings"]
+__all__ = ["PRECISIONS", "SECTION_FLAGS", "DemoSettings"]
 
 #: the constructor arguments every pretrained method gets alike, and the field that holds each
 _PRETRAIN_BUDGET = {"arch": "arch", "input_size": "input_size", "batch_size": "pretrain_batch_size",
                     "lr": "pretrain_lr", "lr_schedule": "pretrain_lr_schedule"}
+#: the DepthModel arguments that the demo sets per run, and the field that holds each
+_FINETUNE_BUDGET = {"encoder": "curve_methods", "arch": "arch", "head": "head", "lr": "finetune_lr",
+                    "freeze_encoder": "frozen_readout"}
+#: the section keys that have a ``grmc demo`` flag of their own: the flag's dest -> (section, key)
+SECTION_FLAGS = {"finetune_lr_schedule": ("finetune_model", "lr_schedule"),
+                 "encoder_lr_scale": ("finetune_model", "encoder_lr_scale")}
 
 
 
@@ -151,18 +157,18 @@ class DemoSettings:
     finetune_epochs: Annotated[int | None, Bound(ge=1)] = 16
     finetune_batch_size: PositiveInt = 8
     finetune_lr: Positive = 1e-3
-    # decayed to ~0 at the last step, so a run is scored where it settled, not wherever its last
-    # batches left it ("constant" keeps the lr)
-    finetune_lr_schedule: Literal["constant", "cosine"] = "cosine"
-    # the depth head's channels / the deepest encoder channels (DepthModel.decoder_width, which bounds it)
-    decoder_width: float = 0.5
-    # the encoder's share of finetune_lr in the fine-tuned protocol (DepthModel.encoder_lr_scale, likewise)
-    encoder_lr_scale: float = 1.0
+    # The ``model:`` keys of a grmc finetune config that the demo does not set per run, each given to
+    # every fine-tuned init (None or absent: DepthModel's default, which also checks each value;
+    # e.g. decoder_width, the head's channels / the deepest encoder channels, or encoder_lr_scale, the
+    # encoder's share of finetune_lr, never given to the frozen readout). The demo's:
+    # - lr_schedule cosine: decayed to ~0 at the last step, so a run is scored where it settled, not
+    #   wherever its last batches left it ("constant" keeps the lr);
+    # - fused_adam: one kernel per Adam step instead of torch's per-tensor loop on the CPU, the same
+    #   update, faster (docs/performance.md).
+    finetune_model: Mapping[str, Any] = dataclasses.field(default_factory=lambda: dict(
+        lr_schedule="cosine", fused_adam=True))
     val_every: PositiveInt = 25
     val_images: PositiveInt = 32
-    # one kernel per Adam step instead of torch's per-tensor loop on the CPU: the
-    # same update, faster (DepthModel.fused_adam; docs/performance.md)
-    fused_adam: bool = True
     # Lightning's precision of every pretraining and fine-tuning run; scoring always runs in float32.
     # bfloat16 convolutions with float32 weights are faster per step on a CPU with AVX512-BF16 or AMX
     # and on GPUs since Ampere, and random init learns alike (docs/studies/2026-12-21-demo-settings.md);
@@ -187,7 +193,7 @@ class DemoSettings:
     tiny: bool = False
 
     #: the fields that every layer (--tiny, --config, flags, --set) updates key by key
-    SECTIONS = ("pretrain_model",)
+    SECTIONS = ("pretrain_model", "finetune_model")
 
     def preset_values(self, given: frozenset[str]) -> dict[str, Any]:
         """With ``tiny``: ``grmc_plugin/configs/presets/demo_tiny.yaml``, for every field the caller did not pass.
@@ -225,8 +231,7 @@ class DemoSettings:
             raise ConfigError(f"unlabeled_images ({self.unlabeled_images}) must be >= the pretraining batch "
                               f"({self.pretrain_batch_size})")
         check_pretrain_section(self.pretrain_model, lambda key: f"pretrain_model.{key}", _PRETRAIN_BUDGET)
-        check_values({"decoder_width": self.decoder_width, "encoder_lr_scale": self.encoder_lr_scale},
-                     declarations(DepthModel))  # the fine-tuned model's own ranges
+        check_finetune_section(self.finetune_model, lambda key: f"finetune_model.{key}", _FINETUNE_BUDGET)
         for method in self.pretrain_methods:  # the rules live with the method (check_arguments)
             cls = get_method(method)
             try:

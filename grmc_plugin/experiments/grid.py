@@ -35,6 +35,7 @@ from grmc_plugin.experiments.cells import (
     synthetic_prior_scores,
 )
 from grmc_plugin.experiments.efficiency import fraction_key
+from grmc_plugin.experiments.finetune_view import finetune_arguments
 from grmc_plugin.experiments.method_view import MethodView, method_view
 from grmc_plugin.experiments.paper import SHIFT_DESCRIPTION, SHIFT_SPLIT, TABLE2_METHODS, TABLE3_METHODS, arch_for
 from grmc_plugin.methods.base import method_arguments
@@ -131,15 +132,9 @@ def benchmark_finetune_config(s: BenchmarkSettings, encoder: str, arch: str, hea
     trainer.update(max_steps=steps, max_epochs=10**6, checkpoint_every_n_steps=every,
                    log_every_n_steps=max(1, min(10, steps // 5)))
     model = {"encoder": encoder, "arch": arch, "head": head, "lr": float(s.finetune_lr)}
-    # each only when set: the cells of runs without it keep their recorded settings
-    if s.fused_adam:
-        model["fused_adam"] = True
-    if s.finetune_lr_schedule not in (None, "constant"):
-        model["lr_schedule"] = s.finetune_lr_schedule
-    if s.decoder_width is not None:
-        model["decoder_width"] = float(s.decoder_width)
     if frozen:
         model["freeze_encoder"] = True
+    model.update(finetune_arguments(s.finetune_model, frozen))
     model.update(s.protocol_switches["finetune"].get(head, {}))
     return {"model": model, "data": data, "trainer": trainer}
 

@@ -37,7 +37,7 @@ from grmc_plugin.declared import check_values, declarations
 from grmc_plugin.errors import ConfigError
 
 __all__ = ["PRESET_DIR", "with_preset", "preset_names", "load_preset", "layered_values", "sections_of",
-           "merge_sections"]
+           "merge_sections", "flags_into_sections", "flag_values"]
 
 #: where the preset files live (shipped with the package)
 PRESET_DIR = Path(__file__).resolve().parents[1] / "configs" / "presets"
@@ -99,6 +99,25 @@ def merge_sections(name: str, *layers: Mapping[str, Any] | None) -> dict[str, An
             raise ConfigError(f"{name} must be a mapping of names to values, got {layer!r}")
         merged.update(layer)
     return merged
+
+
+def flags_into_sections(flags: Mapping[str, Any], section_flags: Mapping[str, tuple[str, str]]) -> dict[str, Any]:
+    """Parsed flags with each section key's flag moved into its section.
+
+    ``section_flags`` maps a flag's dest to the ``(section, key)`` it sets
+    (``{"queue_size": ("pretrain_model", "queue_size")}``).
+    """
+    out = {k: v for k, v in flags.items() if k not in section_flags}
+    for dest, (section, key) in section_flags.items():
+        if dest in flags:
+            out[section] = {**out.get(section, {}), key: flags[dest]}
+    return out
+
+
+def flag_values(settings: Any, section_flags: Mapping[str, tuple[str, str]]) -> dict[str, Any]:
+    """``settings`` as its flags name it: its fields, and each section key that has a flag (by the flag's dest)."""
+    return {**dataclasses.asdict(settings),
+            **{dest: getattr(settings, section).get(key) for dest, (section, key) in section_flags.items()}}
 
 
 def _field_default(f: dataclasses.Field) -> Any:

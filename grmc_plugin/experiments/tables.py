@@ -21,6 +21,7 @@ from grmc_plugin.experiments.efficiency import (
     format_percent,
     fraction_key,
 )
+from grmc_plugin.experiments.finetune_view import finetune_arguments, finetune_value
 from grmc_plugin.experiments.grid import table2_fractions
 from grmc_plugin.experiments.paper import (
     HEAD_TITLES,
@@ -79,6 +80,7 @@ def benchmark_markdown(rows: Rows, s: BenchmarkSettings, eval_desc: Mapping[str,
 
 def _header_lines(s: BenchmarkSettings, eval_desc: Mapping[str, str]) -> list[str]:
     seeds, model = list(s.seeds), s.pretrain_model
+    ft = finetune_arguments(s.finetune_model, frozen=False)  # the keys that differ from DepthModel's defaults
     lines = ["# GRMC benchmark: the paper's Tables I-III", ""]
     if s.smoke:
         lines += ["**Smoke run** (`--quick`): every cell runs a few steps on tiny images to check the pipeline; "
@@ -105,10 +107,11 @@ def _header_lines(s: BenchmarkSettings, eval_desc: Mapping[str, str]) -> list[st
         + (", no BatchNorm in the projection head" if model.get("proj_batch_norm") is False else
            ", BatchNorm in the projection head")  # None: the methods' default, which has it
         + (f", online depth probe every {s.probe_every} steps" if s.probe_every else "") + ".",
-        f"Fine-tuning: {'fused ' if s.fused_adam else ''}Adam lr {s.finetune_lr:g}"
-        + (f" ({s.finetune_lr_schedule} decay)" if s.finetune_lr_schedule not in (None, "constant") else "")
+        f"Fine-tuning: {'fused ' if finetune_value(ft, 'fused_adam') else ''}Adam lr {s.finetune_lr:g}"
+        + (f" ({ft['lr_schedule']} decay)" if "lr_schedule" in ft else "")
         + f", batch {s.finetune_batch_size}, " + _finetune_length(s)
-        + (f", decoder width {s.decoder_width:g}" if s.decoder_width is not None else "")
+        + (f", decoder width {ft['decoder_width']:g}" if "decoder_width" in ft else "")
+        + (f", the encoder at {ft['encoder_lr_scale']:g} x that lr" if "encoder_lr_scale" in ft else "")
         + (f"; on the whole pool only {', '.join(s.whole_pool_methods)}" if s.whole_pool_methods and 1.0 in
            table2_fractions(s) else "")
         + ("; the frozen readout trains the head alone, at the smallest budget" if s.frozen_readout else "") + ".",
@@ -383,6 +386,7 @@ def demo_markdown(results: Rows, s: DemoSettings) -> str:
 def demo_notes(s: DemoSettings, timing: Mapping[str, Any], verdict: Mapping[str, Any], eval_name: str) -> str:
     """The text above the demo's table: data, verdict, settings and timing."""
     model = s.pretrain_model
+    ft = finetune_arguments(s.finetune_model, frozen=False)  # the keys that differ from DepthModel's defaults
     lines = [
         "Synthetic indoor scenes (`grmc_plugin.data.synthetic`), not NYU Depth v2: the numbers are not comparable "
         "with the paper's.",
@@ -403,9 +407,10 @@ def demo_notes(s: DemoSettings, timing: Mapping[str, Any], verdict: Mapping[str,
         "on the synthetic validation scenes",
         f"- fine-tuning (every init alike): labels {', '.join(map(str, s.labels))} of {s.train_images} training "
         f"scenes (the same labeled subset for every init of a seed), {_length_text(s)}, batch "
-        f"{s.finetune_batch_size}, {'fused ' if s.fused_adam else ''}Adam lr {s.finetune_lr:g} "
-        f"({s.finetune_lr_schedule})" + (f", decoder width {s.decoder_width:g}" if s.decoder_width != 0.5 else "")
-        + (f", the encoder at {s.encoder_lr_scale:g} x that lr" if s.encoder_lr_scale != 1 else "") + "; "
+        f"{s.finetune_batch_size}, {'fused ' if finetune_value(ft, 'fused_adam') else ''}Adam lr {s.finetune_lr:g} "
+        f"({finetune_value(ft, 'lr_schedule')})"
+        + (f", decoder width {ft['decoder_width']:g}" if "decoder_width" in ft else "")
+        + (f", the encoder at {ft['encoder_lr_scale']:g} x that lr" if "encoder_lr_scale" in ft else "") + "; "
         f"seeds {', '.join(map(str, s.seeds))}; "
         f"validation d1 every {s.val_every} steps on {s.val_images} validation scenes"
         + ("; the frozen readout trains the head alone with the same settings" if s.frozen_readout else ""),

@@ -29,9 +29,10 @@ finetune_steps: null
 finetune_epochs: 20
 finetune_min_steps: 150
 finetune_lr: 1.0e-3
-finetune_lr_schedule: cosine
+finetune_model:
+  lr_schedule: cosine
+  fused_adam: true
 frozen_readout: true
-fused_adam: true
 synthetic_unlabeled: 2400
 synthetic_train: 1000
 synthetic_test: 100
