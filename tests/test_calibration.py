@@ -17,6 +17,7 @@ from grmc_plugin.experiments.demo import demo_finetune_config, demo_verdict
 from grmc_plugin.experiments.demo_settings import DemoSettings
 from grmc_plugin.experiments.efficiency import efficiency_interval
 from grmc_plugin.experiments.stats import paired_difference
+from helpers import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -150,11 +151,11 @@ def test_demo_methods_flag_fine_tunes_those_inits_at_every_budget_and_pretrains_
 
 
 @pytest.mark.slow
-def test_calibrate_script_runs_random_and_the_prior_and_writes_its_table(tmp_path):
+def test_calibrate_script_runs_random_and_the_prior_and_writes_its_table(tmp_path, capsys):
     out = tmp_path / "cal"
     cmd = [sys.executable, str(ROOT / "benchmarks" / "calibrate.py"), "--out", str(out), "--labels", "2", "4",
            "--seeds", "0", "1", "--epochs", "2", "--min-steps", "2", "--input-size", "32", "32",
-           "--train-images", "8", "--val-scenes", "4", "--no-progress"]
+           "--train-images", "8", "--val-scenes", "4", "--no-progress", "--jobs", "1"]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert done.returncode == 0, done.stderr[-2000:]
     saved = json.loads((out / "calibration.json").read_text())
@@ -162,29 +163,30 @@ def test_calibrate_script_runs_random_and_the_prior_and_writes_its_table(tmp_pat
     assert set(saved["criteria"]) == {"a", "b", "c", "d"} and "Instrument:" in done.stdout
     assert (out / "calibration.md").read_text().startswith("# Calibration")
     assert not (out / "ladder" / "data").exists()  # nothing is pretrained, so no unlabeled scenes are rendered
-    bad = subprocess.run(cmd[:2] + ["--out", str(out), "--labels", "20", "--train-images", "8", "--no-pool"],
-                         capture_output=True, text=True, timeout=120, cwd=tmp_path)
-    assert bad.returncode == 2 and "labels must be counts in [1, train_images=8]" in bad.stderr
+    # a bad value: one line, exit 2 (in this process: the script's main, without another interpreter start)
+    calibrate = load_script(ROOT / "benchmarks" / "calibrate.py")
+    assert calibrate.main(["--out", str(out), "--labels", "20", "--train-images", "8", "--no-pool"]) == 2
+    assert "labels must be counts in [1, train_images=8]" in capsys.readouterr().err
 
 
 @pytest.mark.slow
-def test_ablation_script_reruns_the_studys_pretraining_cell_with_one_setting_changed(tmp_path):
+def test_ablation_script_reruns_the_studys_pretraining_cell_with_one_setting_changed(tmp_path, capsys):
     from grmc_plugin.experiments.benchmark import BenchmarkSettings, run_benchmark
 
     study = tmp_path / "study"
     run_benchmark(BenchmarkSettings(quick=True, out=str(study), tables=(2,), methods=("random", "grmc"),
                                     table2_methods=("random", "grmc"), label_fractions=(0.05,), probe_every=1,
                                     progress=False))
-    cmd = [sys.executable, str(ROOT / "benchmarks" / "ablate_pretraining.py"), "--study", str(study), "--out",
-           str(tmp_path / "abl"), "--seeds", "0", "--variants", "query01", "--jobs", "1"]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
-    assert done.returncode == 0, done.stderr[-2000:]
+    # the script's main in this process (each variant's pretraining is its own grmc pretrain process)
+    ablate = load_script(ROOT / "benchmarks" / "ablate_pretraining.py")
+    assert ablate.main(["--study", str(study), "--out", str(tmp_path / "abl"), "--seeds", "0", "--variants",
+                        "query01", "--jobs", "1"]) == 0
+    done = capsys.readouterr()
     cfg = json.loads((study / "pretrain" / "grmc-resnet18-seed0" / "cell.json").read_text())["config"]
     variant = yaml.safe_load((tmp_path / "abl" / "grmc-query01-seed0" / "ablation.yaml").read_text())
     assert variant["model"].pop("input_standardize") is False and cfg["model"].pop("input_standardize", True)
     assert variant["model"] == cfg["model"] and variant["trainer"]["seed"] == cfg["trainer"]["seed"] == 0
     assert (tmp_path / "abl" / "grmc-query01-seed0" / "encoder.json").is_file()
-    assert "| study (seed 0) |" in done.stdout and "| query01 (seed 0) |" in done.stdout
-    missing = subprocess.run(cmd[:2] + ["--study", str(tmp_path / "nothing")], capture_output=True, text=True,
-                             timeout=120, cwd=tmp_path)
-    assert missing.returncode != 0 and "is not a finished pretraining cell" in missing.stderr
+    assert "| study (seed 0) |" in done.out and "| query01 (seed 0) |" in done.out
+    with pytest.raises(SystemExit, match="is not a finished pretraining cell"):
+        ablate.main(["--study", str(tmp_path / "nothing")])

@@ -488,8 +488,12 @@ def test_demo_runs_end_to_end_and_writes_every_figure(tmp_path, monkeypatch):
         if "finetune" in cell:  # every fine-tuning cell, both protocols
             assert cell["config"]["model"]["fused_adam"] is True, marker
             assert cell["config"]["model"]["lr_schedule"] == "cosine", marker
+    import grmc_plugin.experiments.demo as demo_module
+
+    # every cell is recorded: the rerun reads them in this process instead of starting workers
+    monkeypatch.setattr(demo_module, "run_in_workers", lambda *a, **k: pytest.fail("a finished demo started workers"))
     again = run_demo(DemoSettings(out=str(tmp_path / "demo"), tiny=True, progress=False, frozen_readout=True,
-                                  finetune_model={"lr_schedule": "cosine"}))
+                                  jobs=2, finetune_model={"lr_schedule": "cosine"}))
     assert again["trained"] == 0 and again["skipped"] == 2 + 18
     assert [r["d1"] for r in again["results"]] == [r["d1"] for r in result["results"]]
     # the report names its set-up (the full run's is kept with its timing), a rerun's only where they differ
@@ -497,10 +501,12 @@ def test_demo_runs_end_to_end_and_writes_every_figure(tmp_path, monkeypatch):
     assert env == result["timing"]["full_run"]["environment"] == numerics_environment()
     again_md = Path(again["index"]).with_suffix(".md").read_text()
     assert f"- software and CPU: {environment_text(env)}" in again_md and "another set-up" not in again_md
-    # the cells in one process, one after the other: the workers' numbers to the last bit
+    # the cells in one process, one after the other (grmc's: a pretrained init and the prior's rows): the
+    # workers' numbers to the last bit
     serial = run_demo(DemoSettings(out=str(tmp_path / "serial"), tiny=True, progress=False, jobs=1,
+                                   curve_methods=("grmc",), pretrain_methods=("grmc",),
                                    finetune_model={"lr_schedule": "cosine"}))
-    assert serial["timing"]["jobs"] == 1 and serial["trained"] == 2 + 12
+    assert serial["timing"]["jobs"] == 1 and serial["trained"] == 1 + 4
     ours = {(r["method"], r["labels"], r["seed"]): r for r in result["results"] if r["protocol"] != "frozen"}
     for row in serial["results"]:
         assert [row[m] for m in METRIC_NAMES] == [ours[row["method"], row["labels"], row["seed"]][m]

@@ -86,8 +86,9 @@ def run_demo(settings: DemoSettings | None = None) -> dict[str, Any]:
                                            num_workers=min(2, s.num_workers))
         eval_set, eval_name = _demo_eval_set(s)
         advance_progress(progress)
-        ran_in_workers = _fill_in_workers(s, cells, folder, runs, jobs, threads) if jobs > 1 else 0
-        cells.progress = None if jobs > 1 else progress  # the workers advanced the bar for every cell
+        in_workers = jobs > 1 and not _all_recorded(s, runs)
+        ran_in_workers = _fill_in_workers(s, cells, folder, runs, jobs, threads) if in_workers else 0
+        cells.progress = None if in_workers else progress  # the workers advanced the bar for every cell
         with torch_threads(threads):  # every cell when jobs == 1; else none is left to train
             encoders, pretrain_dirs = _demo_pretrain(s, cells, folder)
             results = _demo_finetune(s, cells, out, runs, encoders, eval_set)
@@ -169,6 +170,18 @@ def _pretrain_dir(s: DemoSettings, method: str, seed: int) -> Path:
     return Path(s.out) / "pretrain" / method / f"seed{seed}"
 
 
+def _finetune_dir(s: DemoSettings, run: tuple[str, str, int, int]) -> Path:
+    protocol, method, labels, seed = run
+    return Path(s.out) / protocol / method / f"labels{labels}" / f"seed{seed}"
+
+
+def _all_recorded(s: DemoSettings, runs: Sequence[tuple[str, str, int, int]]) -> bool:
+    """Whether every cell has its ``cell.json``: then worker processes would only read them (the serial
+    pass reads them faster, and raises the same error for a cell recorded with other settings)."""
+    dirs = [_pretrain_dir(s, m, seed) for seed in s.pretrain_seeds for m in s.pretrain_methods]
+    return all((d / "cell.json").is_file() for d in (*dirs, *(_finetune_dir(s, run) for run in runs)))
+
+
 def _pretrain_run(s: DemoSettings, cells: Cells, folder: Path, method: str, seed: int) -> str:
     """Pretrain ``method`` with ``seed`` (or find it finished); returns its encoder."""
     cells.note(f"pretrain {method}, seed {seed}")
@@ -217,7 +230,7 @@ def _finetune_run(s: DemoSettings, cells: Cells, run: tuple[str, str, int, int],
     """Fine-tune and evaluate one ``(protocol, method, labels, seed)`` run (or find it finished); its result row."""
     protocol, method, labels, seed = run
     cells.note(f"{protocol} {method}, {labels} labels, seed {seed}")
-    run_dir = Path(s.out) / protocol / method / f"labels{labels}" / f"seed{seed}"
+    run_dir = _finetune_dir(s, run)
     key = _encoder_key(s, method, seed)
     encoder = method_view(method).depth_encoder() if key is None else encoders[key]
     cfg = demo_finetune_config(s, protocol, encoder, labels, seed, run_dir)
