@@ -94,7 +94,7 @@ def test_loss_falls_when_overfitting_a_fixed_batch_and_the_encoder_learns(name, 
     before = params(model.backbone)
     optimizer = torch.optim.SGD([p for p in model.parameters() if p.requires_grad], lr=0.05, momentum=0.9)
     losses = []
-    for step in range(25):
+    for step in range(15):  # the last 5 losses' mean, over the first: densecl 0.07, detcon 0.27, vicregl 0.62
         loss = model.training_step(batch, step)
         optimizer.zero_grad()
         loss.backward()

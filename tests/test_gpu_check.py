@@ -7,11 +7,11 @@ GPU would trigger, is tested with a fake measurement.
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
+import io
 import math
-import os
 import re
-import subprocess
 import sys
 from pathlib import Path
 
@@ -44,14 +44,16 @@ def gpu_check():
 
 
 @pytest.fixture(scope="module")
-def tiny_report(tmp_path_factory) -> tuple[str, str]:
+def tiny_report(gpu_check, tmp_path_factory) -> tuple[str, str]:
+    from grmc_plugin.experiments.parallel import torch_threads
+
+    # the script's main in this process (another interpreter would only add its start-up), on one thread,
+    # as the suite's two workers share two cores
     out = tmp_path_factory.mktemp("gpu_check") / "report.md"
-    env = dict(os.environ, OMP_NUM_THREADS="1", CUDA_VISIBLE_DEVICES="")
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH", "")) if p)
-    proc = subprocess.run([sys.executable, str(SCRIPT), "--device", "cpu", "--tiny", "--out", str(out)],
-                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
-    assert proc.returncode == 0, f"{proc.stdout[-3000:]}\n{proc.stderr[-6000:]}"
-    return proc.stdout, out.read_text()
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed), torch_threads(1):
+        gpu_check.main(["--device", "cpu", "--tiny", "--out", str(out)])
+    return printed.getvalue(), out.read_text()
 
 
 @pytest.mark.slow
