@@ -415,3 +415,9 @@ def test_imagenet_runs_record_the_weights_hash_and_the_timm_tag(tmp_path):
     assert (arch, info["weights_sha256"], info["timm_pretrained_tag"]) == ("resnet18.tv_in1k", sha, "tv_in1k")
     meta = get_method("imagenet")(arch="resnet18.tv_in1k", backbone_weights=str(file)).export_metadata()
     assert (meta["weights_sha256"], meta["timm_pretrained_tag"]) == (sha, "tv_in1k")
+
+
+def test_moco_refuses_a_hue_jitter_beyond_half_the_circle_before_building_anything():
+    with pytest.raises(ConfigError, match=r"cj_strength x cj_hue must be <= 0\.5") as info:
+        MoCoV2.check_arguments({**method_arguments(MoCoV2), "cj_strength": 2.0, "cj_hue": 0.3})
+    assert "\n" not in str(info.value)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import inspect
 import math
 import re
 
@@ -64,6 +63,10 @@ def test_densecl_takes_the_shared_moco_settings_and_defaults():
         assert method_view("densecl").takes(key)
     ours, moco = method_arguments(DenseCL), method_arguments(MoCoBase)
     assert all(ours[k] == v for k, v in moco.items())  # the same MoCo settings as grmc and moco
+    from grmc_plugin.methods import MoCoV2
+
+    # and moco's augmentation arguments, declared once in MoCoV2, with their defaults
+    assert issubclass(DenseCL, MoCoV2) and all(ours[k] == v for k, v in method_arguments(MoCoV2).items())
     assert method_view("detcon").takes("proj_batch_norm") and not method_view("vicregl").takes("queue_size")
     # with the paper's MoCo v2 settings the global head is lightly's DenseCLProjectionHead, layer for layer
     from lightly.models.modules import DenseCLProjectionHead
@@ -242,8 +245,12 @@ TIED = [
 
 
 def _own_arguments(cls):
-    return [n for n, p in inspect.signature(cls.__init__).parameters.items()
-            if n != "self" and p.kind not in (p.VAR_KEYWORD, p.VAR_POSITIONAL)]
+    """The arguments beyond the shared base's (MoCoBase's or PretrainMethod's): densecl's include the
+    MoCo v2 augmentation it inherits from moco, whose rules must reach it too."""
+    from grmc_plugin.methods import MoCoBase, PretrainMethod
+
+    base = MoCoBase if issubclass(cls, MoCoBase) else PretrainMethod
+    return [n for n in method_arguments(cls) if n not in method_arguments(base)]
 
 
 def test_every_new_argument_has_a_bad_value_below():

@@ -26,8 +26,7 @@ Example::
 from __future__ import annotations
 
 import copy
-import math
-from typing import Annotated, Any, Mapping, Sequence
+from typing import Any, Sequence
 
 import torch
 from lightly.loss import NTXentLoss
@@ -40,12 +39,9 @@ from lightly.models.utils import (
 from lightly.transforms import DenseCLTransform
 from torch import nn
 
-from grmc_plugin.checks import check_range
-from grmc_plugin.declared import Bound, HueFraction, NonNegative, Probability
-from grmc_plugin.errors import ConfigError
 from grmc_plugin.methods.dense import feature_grid, features_and_pooled
-from grmc_plugin.methods.moco import MoCoV2PairTransform, ViewPairCollate, crops_following_aspect
-from grmc_plugin.methods.moco_base import MoCoBase, bank_state, restore_bank, split_pair_batch
+from grmc_plugin.methods.moco import MoCoV2, MoCoV2PairTransform, crops_following_aspect
+from grmc_plugin.methods.moco_base import bank_state, restore_bank, split_pair_batch
 from grmc_plugin.methods.views import Fraction
 from grmc_plugin.registry import register_method
 from grmc_plugin.transforms import IMAGENET_MEAN, IMAGENET_STD, size2
@@ -83,7 +79,7 @@ class DenseCLPairTransform(MoCoV2PairTransform):
 
 
 @register_method("densecl")
-class DenseCL(MoCoBase):
+class DenseCL(MoCoV2):
     """DenseCL (Wang et al. 2021): MoCo v2's global contrast plus a dense one over feature-map locations.
 
     Each location of the query's last feature map is projected by a
@@ -116,39 +112,14 @@ class DenseCL(MoCoBase):
       batch 64 and K 16384 1.3 GB of float32 logits plus their gradient);
     * the crop's aspect range follows W/H (``keep_aspect``, as ``moco``).
 
-    Args (besides :class:`MoCoBase`'s):
+    Args (besides :class:`~grmc_plugin.methods.moco.MoCoV2`'s, whose augmentation arguments and rules
+    drive lightly's ``DenseCLTransform``, the same as ``MoCoV2Transform``):
         dense_weight: lambda of the dense loss, in [0, 1] (0.5).
-        min_scale, cj_prob, cj_strength, cj_bright, cj_contrast, cj_sat, cj_hue,
-        random_gray_scale, gaussian_blur, sigmas, hflip_prob, keep_aspect:
-            lightly's ``DenseCLTransform`` (= ``MoCoV2Transform``), as ``moco``.
     """
 
-    @classmethod
-    def check_arguments(cls, args: Mapping[str, Any]) -> None:
-        """Every declared rule (the base's), then the ones that tie augmentation values together."""
-        super().check_arguments(args)
-        if args["cj_strength"] * args["cj_hue"] > 0.5:
-            raise ConfigError(f"cj_strength x cj_hue must be <= 0.5 (the hue jitter, a fraction of the hue circle), "
-                              f"got {args['cj_strength']} x {args['cj_hue']}")
-        check_range("sigmas", args["sigmas"], 0.0, math.inf, positive=True)
+    pair_transform_class = DenseCLPairTransform
 
-    def __init__(
-        self,
-        dense_weight: Fraction = 0.5,
-        min_scale: Annotated[float, Bound(gt=0, le=1)] = 0.2,  # a fraction of the image area
-        cj_prob: Probability = 0.8,
-        cj_strength: NonNegative = 1.0,
-        cj_bright: NonNegative = 0.4,
-        cj_contrast: NonNegative = 0.4,
-        cj_sat: NonNegative = 0.4,
-        cj_hue: HueFraction = 0.1,
-        random_gray_scale: Probability = 0.2,
-        gaussian_blur: Probability = 0.5,
-        sigmas: Sequence[float] = (0.1, 2.0),
-        hflip_prob: Probability = 0.5,
-        keep_aspect: bool = True,
-        **moco: Any,
-    ) -> None:
+    def __init__(self, dense_weight: Fraction = 0.5, **moco: Any) -> None:
         super().__init__(**moco)  # checks every argument first (check_arguments)
         hp = self.hparams
         channels, h, w = feature_grid(self.backbone, self.input_size)
@@ -160,15 +131,6 @@ class DenseCL(MoCoBase):
         self.dense_criterion = NTXentLoss(
             temperature=hp.temperature, memory_bank_size=(hp.queue_size, hp.proj_out_dim), gather_distributed=True
         )
-        self.pair_transform = DenseCLPairTransform(
-            self.input_size, min_scale=min_scale, cj_prob=cj_prob, cj_strength=cj_strength, cj_bright=cj_bright,
-            cj_contrast=cj_contrast, cj_sat=cj_sat, cj_hue=cj_hue, random_gray_scale=random_gray_scale,
-            gaussian_blur=gaussian_blur, sigmas=sigmas, hflip_prob=hflip_prob, keep_aspect=keep_aspect,
-            mean=self.input_mean, std=self.input_std,
-        )
-
-    def collate_fn(self) -> ViewPairCollate:
-        return ViewPairCollate(self.pair_transform)
 
     @property
     def dense_queue(self) -> torch.Tensor:

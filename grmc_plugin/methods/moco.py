@@ -14,7 +14,7 @@ view is not squashed.
 from __future__ import annotations
 
 import math
-from typing import Annotated, Any, Callable, Sequence
+from typing import Annotated, Any, Callable, ClassVar, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -169,6 +169,18 @@ class MoCoV2(MoCoBase):
         True
     """
 
+    #: the (query, key) views; a subclass with other views of the same arguments sets its own
+    pair_transform_class: ClassVar[type] = MoCoV2PairTransform
+
+    @classmethod
+    def check_arguments(cls, args: Mapping[str, Any]) -> None:
+        """Every declared rule (the base's), then the ones that tie augmentation values together."""
+        super().check_arguments(args)
+        if args["cj_strength"] * args["cj_hue"] > 0.5:
+            raise ConfigError(f"cj_strength x cj_hue must be <= 0.5 (the hue jitter, a fraction of the hue circle), "
+                              f"got {args['cj_strength']} x {args['cj_hue']}")
+        check_range("sigmas", args["sigmas"], 0.0, math.inf, positive=True)
+
     def __init__(
         self,
         min_scale: Annotated[float, Bound(gt=0, le=1)] = 0.2,  # a fraction of the image area
@@ -185,10 +197,9 @@ class MoCoV2(MoCoBase):
         keep_aspect: bool = True,
         **moco: Any,
     ) -> None:
-        super().__init__(**moco)  # checks every declared argument first
-        check_range("sigmas", sigmas, 0.0, math.inf, positive=True)
+        super().__init__(**moco)  # checks every argument first (check_arguments)
         try:
-            self.pair_transform = MoCoV2PairTransform(
+            self.pair_transform = self.pair_transform_class(
                 self.input_size,
                 min_scale=min_scale,
                 cj_prob=cj_prob,
@@ -206,7 +217,7 @@ class MoCoV2(MoCoBase):
                 std=self.input_std,
             )
         except (ValueError, TypeError) as exc:  # torchvision rejects e.g. a negative jitter
-            raise ConfigError(f"moco augmentation: {exc}") from None
+            raise ConfigError(f"{self.method_name} augmentation: {exc}") from None
 
     def collate_fn(self) -> ViewPairCollate:
         return ViewPairCollate(self.pair_transform)
