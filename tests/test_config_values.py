@@ -501,6 +501,24 @@ def test_demo_finetune_model_refuses_bad_keys_in_one_line(key, value, rule):
     assert "\n" not in str(info.value)
 
 
+def test_demo_finetune_model_reaches_the_runs_and_the_report_key_by_key(tmp_path):
+    import collections
+
+    from grmc_plugin.experiments import tables
+    from grmc_plugin.experiments.demo import DemoSettings, demo_finetune_config
+
+    s = DemoSettings(finetune_model={"max_depth": 8.0, "decoder_width": 0.25}).resolved()
+    assert s.finetune_model == {"lr_schedule": "cosine", "fused_adam": True, "max_depth": 8.0, "decoder_width": 0.25}
+    model = demo_finetune_config(s, "finetune", "random", 10, 0, tmp_path)["model"]
+    assert (model["max_depth"], model["decoder_width"], model["lr_schedule"]) == (8.0, 0.25, "cosine")
+    notes = tables.demo_notes(s, collections.defaultdict(int, wall_s=1.0), {"text": "v"}, "test")
+    assert "fused Adam lr 0.001 (cosine), decoder width 0.25, DepthModel max_depth 8.0;" in notes
+    # a key set to DepthModel's default, or to null, is not written: the cells keep their recorded configs
+    plain = DemoSettings(finetune_model={"decoder_width": 0.5, "lr_schedule": None}).resolved()
+    assert "decoder_width" not in demo_finetune_config(plain, "finetune", "random", 10, 0, tmp_path)["model"]
+    assert "lr_schedule" not in demo_finetune_config(plain, "finetune", "random", 10, 0, tmp_path)["model"]
+
+
 def test_pretrain_model_layers_key_by_key(tmp_path):
     import yaml
 

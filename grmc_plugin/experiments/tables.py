@@ -112,6 +112,7 @@ def _header_lines(s: BenchmarkSettings, eval_desc: Mapping[str, str]) -> list[st
         + f", batch {s.finetune_batch_size}, " + _finetune_length(s)
         + (f", decoder width {ft['decoder_width']:g}" if "decoder_width" in ft else "")
         + (f", the encoder at {ft['encoder_lr_scale']:g} x that lr" if "encoder_lr_scale" in ft else "")
+        + _other_model_text(ft)
         + (f"; on the whole pool only {', '.join(s.whole_pool_methods)}" if s.whole_pool_methods and 1.0 in
            table2_fractions(s) else "")
         + ("; the frozen readout trains the head alone, at the smallest budget" if s.frozen_readout else "") + ".",
@@ -122,6 +123,13 @@ def _header_lines(s: BenchmarkSettings, eval_desc: Mapping[str, str]) -> list[st
         "",
     ]
     return lines
+
+
+def _other_model_text(ft: Mapping[str, Any]) -> str:
+    """The ``finetune_model`` keys that the settings line does not spell out (``loss``, ``max_depth``, ...)."""
+    named = ("fused_adam", "lr_schedule", "decoder_width", "encoder_lr_scale")
+    other = [f"{k} {v}" for k, v in ft.items() if k not in named]
+    return f", DepthModel {', '.join(other)}" if other else ""
 
 
 def _finetune_length(s: BenchmarkSettings) -> str:
@@ -410,7 +418,8 @@ def demo_notes(s: DemoSettings, timing: Mapping[str, Any], verdict: Mapping[str,
         f"{s.finetune_batch_size}, {'fused ' if finetune_value(ft, 'fused_adam') else ''}Adam lr {s.finetune_lr:g} "
         f"({finetune_value(ft, 'lr_schedule')})"
         + (f", decoder width {ft['decoder_width']:g}" if "decoder_width" in ft else "")
-        + (f", the encoder at {ft['encoder_lr_scale']:g} x that lr" if "encoder_lr_scale" in ft else "") + "; "
+        + (f", the encoder at {ft['encoder_lr_scale']:g} x that lr" if "encoder_lr_scale" in ft else "")
+        + _other_model_text(ft) + "; "
         f"seeds {', '.join(map(str, s.seeds))}; "
         f"validation d1 every {s.val_every} steps on {s.val_images} validation scenes"
         + ("; the frozen readout trains the head alone with the same settings" if s.frozen_readout else ""),
