@@ -72,12 +72,16 @@ def test_run_commands_show_the_configs_own_defaults(cls, table, name):
 @pytest.mark.parametrize("cls, name", [(BenchmarkSettings, "benchmark"), (DemoSettings, "demo")])
 def test_experiment_commands_show_the_settings_defaults(cls, name):
     from grmc_plugin.experiments import benchmark, demo_settings
+    from grmc_plugin.experiments.commands import _section_default
     from grmc_plugin.experiments.presets import flag_values
 
     parser = _subcommands()[name]
-    # by flag: --queue-size and --finetune-lr-schedule show keys of their sections
-    defaults = flag_values(cls(), (benchmark if cls is BenchmarkSettings else demo_settings).SECTION_FLAGS)
-    assert "finetune_lr_schedule" in defaults
+    # by flag: --queue-size and --finetune-lr-schedule show keys of their sections; a finetune_model key
+    # not given shows DepthModel's default, which every cell runs with
+    sections = (benchmark if cls is BenchmarkSettings else demo_settings).SECTION_FLAGS
+    defaults = flag_values(cls(), sections, _section_default)
+    assert defaults["finetune_lr_schedule"] == ("constant" if cls is BenchmarkSettings else "cosine")
+    assert defaults.get("decoder_width", 0.5) == 0.5 and defaults.get("encoder_lr_scale", 1.0) == 1.0
     checked = 0
     for action in parser._actions:
         if action.dest in defaults and action.nargs != 0 and shown_default(defaults[action.dest]) is not None:

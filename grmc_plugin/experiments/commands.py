@@ -33,6 +33,7 @@ from grmc_plugin.experiments import benchmark, demo_settings
 from grmc_plugin.experiments.benchmark import BenchmarkSettings, run_benchmark
 from grmc_plugin.experiments.demo import run_demo
 from grmc_plugin.experiments.demo_settings import PRECISIONS, DemoSettings
+from grmc_plugin.experiments.finetune_view import finetune_value
 from grmc_plugin.experiments.presets import flag_values, flags_into_sections, layered_values
 from grmc_plugin.registry import get_method, list_methods
 
@@ -108,6 +109,12 @@ def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", dest="progress", action="store_false", help="disable the progress bars")
 
 
+def _section_default(section: str, key: str) -> Any:
+    """What a section key that is not given runs with, where one value holds for every cell: DepthModel's
+    defaults (each pretraining method has its own, so a ``pretrain_model`` key shows none)."""
+    return finetune_value({}, key) if section == "finetune_model" else None
+
+
 def _add_jobs_flags(p: argparse.ArgumentParser, jobs_unset: str, threads_unset: str) -> None:
     p.add_argument("--jobs", type=int, help=f"cells run in N processes at once (0: one per usable core, at most 8; "
                    f"unset: {jobs_unset})")
@@ -179,7 +186,7 @@ def add_benchmark_parser(subparsers: argparse._SubParsersAction) -> argparse.Arg
                         "grmc benchmark --profile cpu --out runs/cpu_study",
                         "grmc benchmark --nyu nyu_data.zip --nyu-test nyu_test.zip --make3d make3d/ --device cuda"))
     _benchmark_arguments(p)
-    by_flag = functools.partial(flag_values, section_flags=benchmark.SECTION_FLAGS)
+    by_flag = functools.partial(flag_values, section_flags=benchmark.SECTION_FLAGS, unset=_section_default)
     show_defaults(p, by_flag(BenchmarkSettings()), {"--profile cpu": by_flag(BenchmarkSettings(profile="cpu")),
                                                    "--nyu": by_flag(BenchmarkSettings(nyu="nyu_data.zip"))})
     p.set_defaults(func=cmd_benchmark)
@@ -271,7 +278,7 @@ def add_demo_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
                         "grmc demo --methods random grmc moco densecl --out runs/demo_dense",
                         "grmc demo --tiny --out /tmp/demo_smoke"))
     _demo_arguments(p)
-    defaults = flag_values(DemoSettings(), demo_settings.SECTION_FLAGS)
+    defaults = flag_values(DemoSettings(), demo_settings.SECTION_FLAGS, _section_default)
     show_defaults(p, {**defaults, "methods": defaults["curve_methods"]})
     p.set_defaults(func=cmd_demo)
     return p

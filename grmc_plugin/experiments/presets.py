@@ -28,7 +28,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from pathlib import Path
-from typing import Any, Mapping, Sequence, TypeVar
+from typing import Any, Callable, Mapping, Sequence, TypeVar
 
 import yaml
 
@@ -114,10 +114,17 @@ def flags_into_sections(flags: Mapping[str, Any], section_flags: Mapping[str, tu
     return out
 
 
-def flag_values(settings: Any, section_flags: Mapping[str, tuple[str, str]]) -> dict[str, Any]:
-    """``settings`` as its flags name it: its fields, and each section key that has a flag (by the flag's dest)."""
-    return {**dataclasses.asdict(settings),
-            **{dest: getattr(settings, section).get(key) for dest, (section, key) in section_flags.items()}}
+def flag_values(settings: Any, section_flags: Mapping[str, tuple[str, str]],
+                unset: Callable[[str, str], Any] = lambda section, key: None) -> dict[str, Any]:
+    """``settings`` as its flags name it: its fields, and each section key that has a flag (by the flag's dest).
+
+    A key the section does not hold (or holds as ``None``) is ``unset(section, key)``: what it runs with.
+    """
+    def value(section: str, key: str) -> Any:
+        given = getattr(settings, section).get(key)
+        return unset(section, key) if given is None else given
+
+    return {**dataclasses.asdict(settings), **{dest: value(*where) for dest, where in section_flags.items()}}
 
 
 def _field_default(f: dataclasses.Field) -> Any:
