@@ -394,7 +394,10 @@ def test_benchmark_finetune_model_keys_reach_every_fine_tuned_cell_and_layer_key
     assert "encoder_lr_scale" not in frozen["model"] and frozen["model"]["decoder_width"] == 1  # a frozen encoder has no lr
     for sets, message in ((["finetune_model.lr=0.1"], "each cell's lr comes from --finetune-lr"),
                           (["finetune_model.decoder_widht=1"], "DepthModel takes no 'decoder_widht'"),
-                          (["finetune_model.lr_schedule=step"], "--finetune-lr-schedule must be one of")):
+                          (["finetune_model.lr_schedule=step"], "--finetune-lr-schedule must be one of"),
+                          # DepthModel.check_arguments: names, and rules between keys, before any cell runs
+                          (["finetune_model.min_depth=20"], "finetune_model: need 0 < min_depth < max_depth"),
+                          (["finetune_model.loss=nosuch"], "finetune_model: unknown depth loss 'nosuch'")):
         with pytest.raises(ConfigError, match=message) as info:
             benchmark_settings("--profile", "cpu", *(w for text in sets for w in ("--set", text))).resolved()
         assert "\n" not in str(info.value)

@@ -272,14 +272,7 @@ class DepthModel(pl.LightningModule):
         encoder_lr_scale: Positive = 1.0,
     ) -> None:
         super().__init__()
-        args = dict(locals())
-        check_values({k: v for k, v in args.items() if k not in ("self", "__class__")}, declarations(DepthModel))
-        get_head(head)  # fail on an unknown head before building a large encoder
-        if not min_depth < max_depth:
-            raise ConfigError(f"need 0 < min_depth < max_depth, got min_depth={min_depth}, max_depth={max_depth}")
-        if freeze_encoder and encoder_lr_scale != 1:
-            raise ConfigError(f"encoder_lr_scale={encoder_lr_scale!r} with freeze_encoder: true: a frozen encoder "
-                              "has no lr; set one or the other")
+        self.check_arguments({k: v for k, v in dict(locals()).items() if k not in ("self", "__class__")})
         encoder = os.fspath(encoder)
         if arch is None and (encoder == "random" or encoder.startswith(IMAGENET_PREFIX)):
             arch = default_arch_for(head)  # before save_hyperparameters: the checkpoint records it
@@ -295,6 +288,24 @@ class DepthModel(pl.LightningModule):
         self.net = DepthNet(enc, head=head, decoder_width=decoder_width, standardize=self.input_standardize)
         if freeze_encoder:
             self.net.encoder.requires_grad_(False)
+
+    @classmethod
+    def check_arguments(cls, args: Mapping[str, Any]) -> None:
+        """A one-line :class:`ConfigError` for the first bad constructor argument, before anything is built.
+
+        Every declared type and range, the head and loss names, and the rules that tie two arguments
+        together; ``grmc benchmark`` and ``grmc demo`` check their ``finetune_model`` section with it.
+        """
+        check_values(args, declarations(DepthModel))
+        get_head(args["head"])  # fail on an unknown head before building a large encoder
+        if args.get("loss") is not None:
+            get_loss(args["loss"])
+        if not args["min_depth"] < args["max_depth"]:
+            raise ConfigError(f"need 0 < min_depth < max_depth, got min_depth={args['min_depth']}, "
+                              f"max_depth={args['max_depth']}")
+        if args["freeze_encoder"] and args["encoder_lr_scale"] != 1:
+            raise ConfigError(f"encoder_lr_scale={args['encoder_lr_scale']!r} with freeze_encoder: true: a frozen "
+                              "encoder has no lr; set one or the other")
 
     # -- checkpoint: rebuild from the checkpoint's weights, not the encoder file --
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:

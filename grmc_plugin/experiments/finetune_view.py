@@ -53,6 +53,11 @@ def check_finetune_section(section: Mapping[str, Any], name: Callable[[str], str
             raise ConfigError(f"{name(key)}: DepthModel takes no {key!r} (finetune_model keys: {', '.join(known)})")
         if value is not None:
             check_values({key: value}, declarations(DepthModel), label=name)
+    given = {k: v for k, v in section.items() if v is not None}
+    try:  # the names (loss) and the rules between keys (min_depth < max_depth), before any cell runs
+        DepthModel.check_arguments({**_defaults(), **given})
+    except ConfigError as err:
+        raise ConfigError(f"finetune_model: {err}") from None
 
 
 def finetune_arguments(section: Mapping[str, Any], frozen: bool) -> dict[str, Any]:
