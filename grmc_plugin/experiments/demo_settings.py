@@ -248,8 +248,8 @@ class DemoSettings:
         constructor takes it, and a method that sizes itself by the unlabeled
         set (Exemplar's seed images) gets that size, as in ``grmc benchmark``.
         """
-        budget = {"arch": self.arch, "input_size": list(self.input_size), "batch_size": self.pretrain_batch_size,
-                  "lr": self.pretrain_lr, "lr_schedule": self.pretrain_lr_schedule}
+        budget = {arg: getattr(self, field) for arg, field in _PRETRAIN_BUDGET.items()}
+        budget["input_size"] = list(self.input_size)  # a config holds lists, as YAML writes them
         view = method_view(method)
         return {**budget, **view.section_arguments(self.pretrain_model),
                 **view.dataset_arguments(self.unlabeled_images)}
