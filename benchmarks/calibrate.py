@@ -43,11 +43,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--labels", nargs="+", type=int, default=[10, 30, 100, 300], help="the budget ladder (counts)")
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="fine-tuning seeds of the ladder")
     p.add_argument("--epochs", type=int, default=20, help="epochs of each budget's labels")
-    p.add_argument("--min-steps", type=int, default=d.finetune_steps, help="fewest steps of any budget")
+    model = d.finetune["model"]
+    p.add_argument("--min-steps", type=int, default=d.finetune["trainer"]["min_steps"],
+                   help="fewest steps of any budget")
     p.add_argument("--lr-schedule", choices=choices(DepthModel, "lr_schedule"),
-                   default=finetune_value(d.finetune_model, "lr_schedule"))
-    p.add_argument("--lr", type=float, default=d.finetune_lr, help="Adam lr")
-    p.add_argument("--decoder-width", type=float, default=finetune_value(d.finetune_model, "decoder_width"),
+                   default=finetune_value(model, "lr_schedule"))
+    p.add_argument("--lr", type=float, default=finetune_value(model, "lr"), help="Adam lr")
+    p.add_argument("--decoder-width", type=float, default=finetune_value(model, "decoder_width"),
                    help="depth head channels / deepest encoder channels")
     p.add_argument("--input-size", nargs=2, type=int, default=list(d.input_size), metavar=("H", "W"))
     p.add_argument("--train-images", type=int, default=d.train_images, help="the pool of labeled training scenes")
@@ -66,8 +68,9 @@ def _settings(args: argparse.Namespace, out: Path, labels: Sequence[int], seeds:
     return DemoSettings(out=str(out), curve_methods=("random",), smallest_only_methods=(), pretrain_methods=(),
                         whole_pool_methods=None, whole_pool_seeds=None,
                         labels=tuple(labels), seeds=tuple(seeds), pretrain_seeds=(0,), eval_split="validation",
-                        finetune_epochs=args.epochs, finetune_steps=args.min_steps, finetune_lr=args.lr,
-                        finetune_model={"lr_schedule": args.lr_schedule, "decoder_width": args.decoder_width},
+                        finetune={"model": {"lr": args.lr, "lr_schedule": args.lr_schedule,
+                                            "decoder_width": args.decoder_width},
+                                  "trainer": {"max_epochs": args.epochs, "min_steps": args.min_steps}},
                         input_size=tuple(args.input_size), precision=args.precision,
                         train_images=args.train_images, test_images=args.val_scenes, jobs=jobs,
                         threads=threads, progress=not args.no_progress)

@@ -34,7 +34,8 @@ from typing import Any, Sequence
 from grmc_plugin.experiments.stats import paired_difference
 
 # the settings that fix the scored scenes and the labeled subsets; the rest may differ between runs
-SCENE_SETTINGS = ("eval_split", "train_images", "test_images", "val_images", "input_size")
+# (a dotted path reads a section; a run written before the sections were nested holds its last key flat)
+SCENE_SETTINGS = ("eval_split", "train_images", "test_images", "finetune.data.val_images", "input_size")
 
 
 class CompareError(Exception):
@@ -89,9 +90,17 @@ def check_same_scenes(a: tuple[Path, dict[str, Any]], b: tuple[Path, dict[str, A
     """Refuse two runs whose seeds did not label and score the same scenes (``SCENE_SETTINGS``)."""
     sa, sb = a[1]["settings"], b[1]["settings"]
     for key in SCENE_SETTINGS:
-        if sa.get(key) != sb.get(key):
-            raise CompareError(f"{a[0]} and {b[0]} score different scenes: {key} is {sa.get(key)!r} and "
-                               f"{sb.get(key)!r}, so their seeds are not the same experiments")
+        va, vb = _setting(sa, key), _setting(sb, key)
+        if va != vb:
+            raise CompareError(f"{a[0]} and {b[0]} score different scenes: {key} is {va!r} and "
+                               f"{vb!r}, so their seeds are not the same experiments")
+
+
+def _setting(settings: dict[str, Any], path: str) -> Any:
+    value: Any = settings
+    for key in path.split("."):
+        value = value.get(key) if isinstance(value, dict) else None
+    return settings.get(path.rsplit(".", 1)[-1]) if value is None else value
 
 
 def compare(spec_a: str, spec_b: str, labels: int | None = None,

@@ -67,6 +67,8 @@ class TrainerConfig:
     run_dir: str = "runs/grmc"
     max_epochs: Annotated[int, Bound(ge=1)] = 200
     max_steps: int = -1  # -1: no limit (checked in validate)
+    # Lightning's: train at least this many steps, even past max_epochs (a few labels make short epochs)
+    min_steps: Annotated[int | None, Bound(ge=1)] = None
     device: Literal["auto", "cpu", "cuda", "gpu"] = "auto"
     devices: Annotated[int, Bound(ge=1)] = 1  # per node
     num_nodes: Annotated[int, Bound(ge=1)] = 1

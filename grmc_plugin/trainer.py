@@ -95,6 +95,7 @@ def build_trainer(t: TrainerConfig, run_dir: Path, extra_callbacks: list[pl.Call
         precision=t.precision,
         max_epochs=t.max_epochs,
         max_steps=t.max_steps,
+        min_steps=t.min_steps,
         log_every_n_steps=t.log_every_n_steps,
         enable_progress_bar=t.progress_bar,
         enable_model_summary=False,

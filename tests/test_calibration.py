@@ -115,18 +115,21 @@ def test_demo_verdict_prints_the_calibration_and_a_factor_per_budget():
     assert only["claim"] is None and only["calibration"] is not None and only["label_efficiency"] == []
 
 
-def test_finetune_epochs_sets_each_budgets_steps_and_never_fewer_than_finetune_steps():
-    s = DemoSettings(finetune_epochs=20, finetune_steps=150, finetune_batch_size=8, labels=(10, 100, 300)).resolved()
+def test_finetune_epochs_sets_each_budgets_steps_and_never_fewer_than_min_steps():
+    s = DemoSettings(finetune={"trainer": {"max_epochs": 20, "min_steps": 150}, "data": {"batch_size": 8}},
+                     labels=(10, 100, 300)).resolved()
     assert [s.finetune_steps_for(n) for n in (10, 100, 300, 305)] == [150, 260, 760, 780]
     cfg = demo_finetune_config(s, "finetune", "random", 300, 0, Path("r"))
     assert cfg["trainer"]["max_steps"] == 760 and cfg["trainer"]["val_every_n_steps"] == 126
-    fixed = DemoSettings(finetune_epochs=None).resolved()
-    assert fixed.finetune_steps_for(300) == fixed.finetune_steps == 150
+    # a length in steps replaces the default's epochs and their floor: every budget trains that many
+    fixed = DemoSettings(finetune={"trainer": {"max_steps": 150}}).resolved()
+    assert fixed.finetune["trainer"] == {"max_steps": 150, "max_epochs": None, "min_steps": None, "val_every_n_steps": 25}
+    assert fixed.finetune_steps_for(300) == fixed.finetune_steps_for(10) == 150
     assert demo_finetune_config(fixed, "finetune", "random", 300, 0, Path("r"))["trainer"]["val_every_n_steps"] == 25
     # the demo's defaults: 16 epochs, so its whole-pool budget trains longer than its 1 %
     assert [DemoSettings().resolved().finetune_steps_for(n) for n in DemoSettings().labels] == [150, 2000]
-    with pytest.raises(ConfigError, match="finetune_epochs"):
-        DemoSettings(finetune_epochs=0).resolved()
+    with pytest.raises(ConfigError, match="--finetune-epochs must be a positive integer"):
+        DemoSettings(finetune={"trainer": {"max_epochs": 0}}).resolved()
 
 
 def test_demo_methods_flag_fine_tunes_those_inits_at_every_budget_and_pretrains_those_that_train():
@@ -175,7 +178,8 @@ def test_ablation_script_reruns_the_studys_pretraining_cell_with_one_setting_cha
 
     study = tmp_path / "study"
     run_benchmark(BenchmarkSettings(quick=True, out=str(study), tables=(2,), methods=("random", "grmc"),
-                                    table2_methods=("random", "grmc"), label_fractions=(0.05,), probe_every=1,
+                                    table2_methods=("random", "grmc"), label_fractions=(0.05,),
+                                    pretrain={"probe": {"every_n_steps": 1}},
                                     progress=False))
     # the script's main in this process (each variant's pretraining is its own grmc pretrain process)
     ablate = load_script(ROOT / "benchmarks" / "ablate_pretraining.py")

@@ -76,6 +76,15 @@ def test_refuses_runs_that_are_not_comparable_naming_the_file(tmp_path, capsys):
     other = _run(tmp_path, "test", {("random", "finetune"): [0.5] * 5}, eval_split="validation")
     with pytest.raises(cr.CompareError, match="eval_split is 'test' and 'validation'"):
         cr.compare(f"{a}:grmc", f"{other}:random")
+    # the validation scenes live in the finetune section now; a run written with the flat key compares alike
+    flat = {k: v for k, v in json.loads((a / "report" / "results.json").read_text())["settings"].items()}
+    old = _run(tmp_path, "old", {("random", "finetune"): [0.4] * 5}, val_images=32,
+               finetune={k: v for k, v in flat["finetune"].items() if k != "data"})
+    assert cr.compare(f"{a}:grmc", f"{old}:random")
+    fewer = _run(tmp_path, "fewer", {("random", "finetune"): [0.4] * 5},
+                 finetune={**flat["finetune"], "data": {**flat["finetune"]["data"], "val_images": 8}})
+    with pytest.raises(cr.CompareError, match="finetune.data.val_images is 32 and 8"):
+        cr.compare(f"{a}:grmc", f"{fewer}:random")
     with pytest.raises(cr.CompareError, match=r"no moco / finetune cells with 100 labels; it has grmc / finetune"):
         cr.compare(f"{a}:moco", f"{a}:grmc")
     with pytest.raises(cr.CompareError, match="no such file"):

@@ -287,18 +287,20 @@ BAD_FLAGS = [
     ("demo-seeds-negative", [*DEMO, "--seeds", "-1"], "seeds"),
     ("demo-seeds-above-numpy", [*DEMO, "--seeds", str(2**32)], "seeds"),
     ("demo-pretrain-seeds-negative", [*DEMO, "--pretrain-seeds", "-1"], "pretrain_seeds"),
-    ("demo-pretrain-steps-0", [*DEMO, "--pretrain-steps", "0"], "pretrain_steps"),
-    ("demo-tiny-pretrain-steps-0", [*DEMO, "--tiny", "--pretrain-steps", "0"], "pretrain_steps"),
-    ("demo-finetune-steps-negative", [*DEMO, "--finetune-steps", "-1"], "finetune_steps"),
-    ("demo-finetune-epochs-0", [*DEMO, "--finetune-epochs", "0"], "finetune_epochs"),
+    ("demo-pretrain-steps-0", [*DEMO, "--pretrain-steps", "0"], "--pretrain-steps"),
+    ("demo-tiny-pretrain-steps-0", [*DEMO, "--tiny", "--pretrain-steps", "0"], "--pretrain-steps"),
+    ("demo-finetune-steps-negative", [*DEMO, "--finetune-steps", "-1"], "--finetune-steps"),
+    ("demo-finetune-epochs-0", [*DEMO, "--finetune-epochs", "0"], "--finetune-epochs"),
+    ("demo-finetune-min-steps-0", [*DEMO, "--finetune-min-steps", "0"], "--finetune-min-steps"),
+    ("demo-val-images-0", [*DEMO, "--set", "finetune.data.val_images=0"], "finetune.data.val_images"),
     ("demo-train-images-0", [*DEMO, "--train-images", "0"], "train_images"),
     ("demo-train-images-below-the-labels", [*DEMO, "--train-images", "50"], "labels"),
     ("demo-methods-unknown", [*DEMO, "--methods", "random", "nosuch"], "methods"),
     # a method sized by the unlabeled set: one image cannot make Exemplar's two classes
     ("demo-methods-exemplar-too-few-images", [*DEMO, "--methods", "exemplar", "--set", "unlabeled_images=1",
-                                              "--set", "pretrain_batch_size=1"], "num_exemplars"),
+                                              "--set", "pretrain.model.batch_size=1"], "num_exemplars"),
     ("demo-input-size-too-small", [*DEMO, "--input-size", "8", "8"], "input_size"),
-    ("demo-num-workers-negative", [*DEMO, "--num-workers", "-1"], "num_workers"),
+    ("demo-num-workers-negative", [*DEMO, "--num-workers", "-1"], "--num-workers"),
     ("demo-arch-unknown", [*DEMO, "--arch", "nosuch"], "arch"),
     ("demo-jobs-negative", [*DEMO, "--jobs", "-1"], "jobs"),
     ("demo-threads-0", [*DEMO, "--threads", "0"], "threads"),
@@ -342,8 +344,8 @@ def test_benchmark_pretrain_batch_size_sets_the_pretraining_batch_only(flag, tmp
     from grmc_plugin.experiments.grid import benchmark_finetune_config, benchmark_pretrain_config
 
     default, s = _benchmark_settings(), _benchmark_settings(flag, "16")
-    assert s.pretrain_batch_size == 16 != default.pretrain_batch_size
-    assert s.finetune_batch_size == default.finetune_batch_size != 16
+    assert s.pretrain["model"]["batch_size"] == 16 != default.pretrain["model"]["batch_size"]
+    assert s.finetune["data"]["batch_size"] == default.finetune["data"]["batch_size"] != 16
     for method in ("grmc", "moco", "rotation", "exemplar"):  # with and without a queue
         ours, theirs = (benchmark_pretrain_config(x, method, "resnet18", 0, tmp_path / "p", "data", 64) for x in (s, default))
         assert ours["model"]["batch_size"] == 16
@@ -351,7 +353,7 @@ def test_benchmark_pretrain_batch_size_sets_the_pretraining_batch_only(flag, tmp
         assert ours == theirs  # nothing else of pretraining changes
     ours, theirs = (benchmark_finetune_config(x, "random", "resnet18", "densedepth", 0, tmp_path / "f", 0.5, 100)
                     for x in (s, default))
-    assert ours == theirs and ours["data"]["batch_size"] == default.finetune_batch_size  # fine-tuning is untouched
+    assert ours == theirs and ours["data"]["batch_size"] == default.finetune["data"]["batch_size"]  # untouched
 
 
 def test_benchmark_calibrated_protocol_flags_reach_each_fine_tuning_cell(tmp_path):
@@ -360,7 +362,7 @@ def test_benchmark_calibrated_protocol_flags_reach_each_fine_tuning_cell(tmp_pat
     s = _benchmark_settings("--finetune-epochs", "2", "--finetune-min-steps", "7", "--finetune-lr", "3e-4",
                             "--finetune-lr-schedule", "cosine", "--decoder-width", "0.25", "--frozen-readout",
                             "--whole-pool-methods", "random")
-    assert (s.finetune_lr, s.frozen_readout, s.whole_pool_methods) == (3e-4, True, ("random",))
+    assert (s.finetune["model"]["lr"], s.frozen_readout, s.whole_pool_methods) == (3e-4, True, ("random",))
     cfg = benchmark_finetune_config(s, "random", "resnet18", "densedepth", 0, tmp_path / "f", 0.5, 100, frozen=True)
     assert cfg["trainer"]["max_steps"] == 2 * 25  # 2 epochs of 100 labels at batch 4, above the 7-step floor
     assert {k: cfg["model"][k] for k in ("lr", "lr_schedule", "decoder_width", "freeze_encoder")} == {
@@ -383,24 +385,65 @@ def test_benchmark_calibrated_protocol_flags_reach_each_fine_tuning_cell(tmp_pat
 def test_benchmark_finetune_model_keys_reach_every_fine_tuned_cell_and_layer_key_by_key(tmp_path):
     from grmc_plugin.experiments.grid import benchmark_finetune_config
 
-    s = benchmark_settings("--profile", "cpu", "--set", "finetune_model.encoder_lr_scale=0.3", "--decoder-width",
+    s = benchmark_settings("--profile", "cpu", "--set", "finetune.model.encoder_lr_scale=0.3", "--decoder-width",
                            "1").resolved()
     # the profile's keys stay beside the two given: the flag's and --set's
-    assert s.finetune_model == {"lr_schedule": "cosine", "fused_adam": True, "encoder_lr_scale": 0.3,
-                                "decoder_width": 1}
+    assert s.finetune["model"] == {"lr": 1e-3, "lr_schedule": "cosine", "fused_adam": True, "encoder_lr_scale": 0.3,
+                                   "decoder_width": 1}
+    assert s.finetune["trainer"]["max_epochs"] == 20  # the other subsections are the profile's
     model = benchmark_finetune_config(s, "grmc", "resnet18", "densedepth", 0, tmp_path / "f", 0.1, 100)["model"]
     assert (model["encoder_lr_scale"], model["decoder_width"], model["fused_adam"]) == (0.3, 1, True)
     frozen = benchmark_finetune_config(s, "grmc", "resnet18", "densedepth", 0, tmp_path / "f", 0.01, 10, frozen=True)
     assert "encoder_lr_scale" not in frozen["model"] and frozen["model"]["decoder_width"] == 1  # a frozen encoder has no lr
-    for sets, message in ((["finetune_model.lr=0.1"], "each cell's lr comes from --finetune-lr"),
-                          (["finetune_model.decoder_widht=1"], "DepthModel takes no 'decoder_widht'"),
-                          (["finetune_model.lr_schedule=step"], "--finetune-lr-schedule must be one of"),
+    for sets, message in ((["finetune.model.head=fcrn"], "each cell's head comes from --heads"),
+                          (["finetune.model.decoder_widht=1"], "DepthModel takes no 'decoder_widht'"),
+                          (["finetune.model.lr_schedule=step"], "--finetune-lr-schedule must be one of"),
+                          (["finetune.model.lr=0"], "--finetune-lr must be"),
                           # DepthModel.check_arguments: names, and rules between keys, before any cell runs
-                          (["finetune_model.min_depth=20"], "finetune_model: need 0 < min_depth < max_depth"),
-                          (["finetune_model.loss=nosuch"], "finetune_model: unknown depth loss 'nosuch'")):
+                          (["finetune.model.min_depth=20"], "finetune.model: need 0 < min_depth < max_depth"),
+                          (["finetune.model.loss=nosuch"], "finetune.model: unknown depth loss 'nosuch'"),
+                          # the other subsections: the keys the grid reads, each checked by its config class
+                          (["finetune.trainer.max_epochs=0"], "--finetune-epochs must be"),
+                          (["finetune.trainer.seed=3"], "the grid sets a cell's other trainer keys itself"),
+                          (["finetune.optimizer={}"], "finetune.optimizer: not a subsection the grid reads"),
+                          (["finetune.data.batch_size=two"], "--finetune-batch-size must be an integer"),
+                          (["pretrain.probe.every_n_steps=0"], "pretrain.probe.every_n_steps must be"),
+                          (["pretrain.trainer.checkpoint_every_n_steps=0"],
+                           "pretrain.trainer.checkpoint_every_n_steps must be")):
         with pytest.raises(ConfigError, match=message) as info:
             benchmark_settings("--profile", "cpu", *(w for text in sets for w in ("--set", text))).resolved()
         assert "\n" not in str(info.value)
+
+
+def test_a_length_in_steps_replaces_the_layers_below_in_epochs_and_back(tmp_path):
+    from grmc_plugin.experiments.grid import benchmark_finetune_config, benchmark_pretrain_config
+
+    # --profile cpu fine-tunes 20 epochs with a 150-step floor: steps given drop both
+    s = benchmark_settings("--profile", "cpu", "--finetune-steps", "50").resolved()
+    assert {k: s.finetune["trainer"][k] for k in ("max_steps", "max_epochs", "min_steps")} == {
+        "max_steps": 50, "max_epochs": None, "min_steps": None}
+    for fraction, labels in ((0.01, 10), (1.0, 1000)):
+        cfg = benchmark_finetune_config(s, "random", "resnet18", "densedepth", 0, tmp_path, fraction, labels)
+        assert cfg["trainer"]["max_steps"] == 50
+    # --quick pretrains 3 steps: epochs given drop them (epochs of the 16-image pool at batch 8)
+    q = benchmark_settings("--quick", "--pretrain-epochs", "2").resolved()
+    assert (q.pretrain["trainer"]["max_steps"], q.pretrain["trainer"]["max_epochs"]) == (None, 2)
+    assert benchmark_pretrain_config(q, "grmc", "resnet18", 0, tmp_path, "d", 16)["trainer"]["max_steps"] == 2 * 2
+    with pytest.raises(ConfigError, match="give --pretrain-steps or --pretrain-epochs, not both"):
+        benchmark_settings("--pretrain-steps", "3", "--pretrain-epochs", "2")
+    # a section given whole (a copy, a --config file) keeps its own length
+    assert dataclasses.replace(s).finetune == s.finetune
+
+
+def test_trainer_min_steps_is_lightnings(tmp_path):
+    from grmc_plugin.config import TrainerConfig
+    from grmc_plugin.trainer import build_trainer
+
+    trainer = build_trainer(TrainerConfig(device="cpu", run_dir=str(tmp_path), max_epochs=1, min_steps=7,
+                                          logger="none", progress_bar=False), tmp_path)
+    assert trainer.fit_loop.min_steps == 7 and trainer.fit_loop.max_epochs == 1
+    with pytest.raises(ConfigError, match="trainer.min_steps must be"):
+        TrainerConfig(min_steps=0).validate()
 
 
 def test_benchmark_negative_pretrain_batch_size_blames_that_flag(tmp_path, capsys, monkeypatch):
@@ -430,15 +473,18 @@ def test_demo_tiny_keeps_explicit_values_and_fills_the_rest():
     tiny = _demo_settings("--tiny").resolved()
     for key, value in preset.items():  # nothing given: the whole preset (a section's keys over the default's)
         got = getattr(tiny, key)
-        assert ({k: got[k] for k in value} if isinstance(value, dict) else got) == value, key
-    assert tiny.pretrain_model["key_momentum"] == DemoSettings().pretrain_model["key_momentum"]  # kept
+        if isinstance(value, dict):
+            got = {sub: {k: got[sub][k] for k in keys} for sub, keys in value.items()}
+        assert got == value, key
+    assert tiny.pretrain["model"]["key_momentum"] == DemoSettings().pretrain["model"]["key_momentum"]  # kept
     # a value equal to the default is the caller's too (it used to be replaced by the preset's (0, 1))
     assert _demo_settings("--tiny", "--seeds", "0", "1", "2").resolved().seeds == (0, 1, 2)
     assert DemoSettings(tiny=True, seeds=(0, 1, 2)).resolved().seeds == (0, 1, 2)
     s = _demo_settings("--tiny", "--labels", "3", "5", "--seeds", "7", "--pretrain-steps", "3",
                        "--pretrain-lr", "0.06").resolved()
-    assert (s.labels, s.seeds, s.pretrain_steps, s.pretrain_lr) == ((3, 5), (7,), 3, 0.06)
-    assert (s.input_size, s.train_images, s.finetune_steps) == ((32, 32), 20, 2)  # the rest from the preset
+    assert (s.labels, s.seeds, s.pretrain["trainer"]["max_steps"], s.pretrain["model"]["lr"]) == ((3, 5), (7,), 3, 0.06)
+    # the rest from the preset
+    assert (s.input_size, s.train_images, s.finetune["trainer"]["min_steps"]) == ((32, 32), 20, 2)
     assert DemoSettings(labels=(4, 2)).resolved().labels == (2, 4)  # sorted, as before
     assert DemoSettings(tiny=True).resolved().input_size == (32, 32)
 
@@ -447,12 +493,15 @@ def test_demo_tiny_keeps_explicit_values_and_fills_the_rest():
     (["--tiny", "--labels", "0"], "labels"),
     (["--tiny", "--labels", "21"], "labels"),  # more than the preset's 20 training scenes
     (["--tiny", "--seeds", "1", "1"], "seeds"),
-    (["--tiny", "--finetune-steps", "0"], "finetune_steps"),
+    (["--tiny", "--finetune-steps", "0"], "--finetune-steps"),
+    (["--tiny", "--finetune-min-steps", "0"], "--finetune-min-steps"),
+    (["--tiny", "--finetune-steps", "5", "--finetune-epochs", "2"], "give --finetune-steps or --finetune-epochs"),
+    (["--tiny", "--finetune-steps", "5", "--finetune-min-steps", "2"], "--finetune-min-steps is the floor"),
     (["--tiny", "--input-size", "8", "8"], "input_size"),
-    (["--tiny", "--pretrain-lr", "0"], "pretrain_lr"),
-    (["--tiny", "--pretrain-lr", "nan"], "pretrain_lr"),
-    (["--tiny", "--finetune-lr=-1e-3"], "finetune_lr"),
-    (["--tiny", "--encoder-lr-scale", "0"], "encoder_lr_scale"),
+    (["--tiny", "--pretrain-lr=-1"], "--pretrain-lr"),
+    (["--tiny", "--pretrain-lr", "nan"], "--pretrain-lr"),
+    (["--tiny", "--finetune-lr=-1e-3"], "--finetune-lr"),
+    (["--tiny", "--encoder-lr-scale", "0"], "--encoder-lr-scale"),
 ])
 def test_demo_tiny_validates_explicit_values(flags, key):
     from grmc_plugin.errors import ConfigError
@@ -462,16 +511,24 @@ def test_demo_tiny_validates_explicit_values(flags, key):
     assert "\n" not in str(info.value)
 
 
-@pytest.mark.parametrize("field, value", [
-    ("labels", "abc"), ("labels", [1.5]), ("seeds", 3), ("input_size", [32.0, 32]), ("pretrain_batch_size", 0),
-    ("num_workers", -1), ("arch", "nosuch"), ("jobs", 1.5), ("threads", 0),
-    ("pretrain_lr", -0.1), ("finetune_lr", "1e-3"), ("finetune_lr", True), ("finetune_model", [1])])
-def test_demo_settings_refuse_bad_values_in_one_line(field, value):
+@pytest.mark.parametrize("field, value, named", [
+    ("labels", "abc", "labels"), ("labels", [1.5], "labels"), ("seeds", 3, "seeds"),
+    ("input_size", [32.0, 32], "input_size"), ("pretrain", {"model": {"batch_size": 0}}, "pretrain.model.batch_size"),
+    ("pretrain", {"data": {"num_workers": -1}}, "--num-workers"), ("arch", "nosuch", "arch"),
+    ("jobs", 1.5, "jobs"), ("threads", 0, "threads"), ("pretrain", {"model": {"lr": -0.1}}, "--pretrain-lr"),
+    ("finetune", {"model": {"lr": "1e-3"}}, "--finetune-lr"), ("finetune", {"model": {"lr": True}}, "--finetune-lr"),
+    ("finetune", {"model": [1]}, "finetune.model"), ("finetune", [1], "finetune"),
+    ("finetune", {"data": {"val_images": 0}}, "finetune.data.val_images"),
+    ("finetune", {"trainer": {"val_every_n_steps": 0}}, "finetune.trainer.val_every_n_steps"),
+    ("pretrain", {"trainer": {"max_steps": None}}, "--pretrain-steps: the demo pretrains"),
+    ("pretrain", {"trainer": {"max_epochs": 3}}, "pretrain.trainer.max_epochs: the grid sets"),
+    ("unlabeled_images", 16, r"unlabeled_images \(16\) must be >= the pretraining batch \(32\)")])
+def test_demo_settings_refuse_bad_values_in_one_line(field, value, named):
     from grmc_plugin.errors import ConfigError
     from grmc_plugin.experiments.demo import DemoSettings
 
     # programmatic callers get the same one-line errors (no ZeroDivisionError / TypeError from the checks)
-    with pytest.raises(ConfigError, match=field) as info:
+    with pytest.raises(ConfigError, match=named) as info:
         DemoSettings(**{field: value}).resolved()
     assert "\n" not in str(info.value)
 
@@ -480,13 +537,13 @@ def test_demo_settings_refuse_bad_values_in_one_line(field, value):
     ("queue_size", 0, "a positive integer"), ("bn_splits", 0, "a positive integer"),
     ("key_momentum", 1.5, r"in \[0, 1\]"), ("proj_batch_norm", "yes", "true or false"),
     ("queue_sise", 8, "no registered pretraining method takes"),
-    ("lr", 0.1, "every method gets the same lr; set pretrain_lr")])
+    ("input_size", [8, 8], "every method gets the same input_size; set input_size")])
 def test_demo_pretrain_model_refuses_bad_keys_in_one_line(key, value, rule):
     from grmc_plugin.errors import ConfigError
     from grmc_plugin.experiments.demo import DemoSettings
 
-    with pytest.raises(ConfigError, match=rf"pretrain_model\.{key}\b.*{rule}") as info:
-        DemoSettings(pretrain_model={key: value}).resolved()
+    with pytest.raises(ConfigError, match=rf"(pretrain\.model\.{key}|--queue-size)\b.*{rule}") as info:
+        DemoSettings(pretrain={"model": {key: value}}).resolved()
     assert "\n" not in str(info.value)
 
 
@@ -494,13 +551,18 @@ def test_demo_pretrain_model_refuses_bad_keys_in_one_line(key, value, rule):
     ("fused_adam", "yes", "true or false"), ("decoder_width", 10.0, r"\(0, 8\]"), ("decoder_width", "wide", "number"),
     ("encoder_lr_scale", 0.0, "positive"), ("lr_schedule", "step", "one of"),
     ("decoder_widht", 0.25, "DepthModel takes no 'decoder_widht'"),
-    ("lr", 0.1, "each cell's lr comes from finetune_lr"), ("freeze_encoder", True, "from frozen_readout")])
+    ("head", "fcrn", "each cell's head comes from head"), ("freeze_encoder", True, "from frozen_readout")])
 def test_demo_finetune_model_refuses_bad_keys_in_one_line(key, value, rule):
     from grmc_plugin.errors import ConfigError
     from grmc_plugin.experiments.demo import DemoSettings
 
-    with pytest.raises(ConfigError, match=rf"finetune_model\.{key}\b.*{rule}") as info:
-        DemoSettings(finetune_model={key: value}).resolved()
+    from grmc_plugin.experiments.demo_settings import SECTION_FLAGS
+
+    # named by the flag that sets the key where there is one (--encoder-lr-scale), else by its path
+    flag = next((d for d, paths in SECTION_FLAGS.items() if f"finetune.model.{key}" in paths), None)
+    named = "--" + flag.replace("_", "-") if flag else rf"finetune\.model\.{key}\b"
+    with pytest.raises(ConfigError, match=rf"{named}.*{rule}") as info:
+        DemoSettings(finetune={"model": {key: value}}).resolved()
     assert "\n" not in str(info.value)
 
 
@@ -510,14 +572,16 @@ def test_demo_finetune_model_reaches_the_runs_and_the_report_key_by_key(tmp_path
     from grmc_plugin.experiments import tables
     from grmc_plugin.experiments.demo import DemoSettings, demo_finetune_config
 
-    s = DemoSettings(finetune_model={"max_depth": 8.0, "decoder_width": 0.25}).resolved()
-    assert s.finetune_model == {"lr_schedule": "cosine", "fused_adam": True, "max_depth": 8.0, "decoder_width": 0.25}
+    s = DemoSettings(finetune={"model": {"max_depth": 8.0, "decoder_width": 0.25}}).resolved()
+    assert s.finetune["model"] == {"lr": 1e-3, "lr_schedule": "cosine", "fused_adam": True, "max_depth": 8.0,
+                                   "decoder_width": 0.25}
+    assert s.finetune["data"] == {"batch_size": 8, "val_images": 32}  # the other subsections are the default's
     model = demo_finetune_config(s, "finetune", "random", 10, 0, tmp_path)["model"]
     assert (model["max_depth"], model["decoder_width"], model["lr_schedule"]) == (8.0, 0.25, "cosine")
     notes = tables.demo_notes(s, collections.defaultdict(int, wall_s=1.0), {"text": "v"}, "test")
     assert "fused Adam lr 0.001 (cosine), decoder width 0.25, DepthModel max_depth 8.0;" in notes
     # a key set to DepthModel's default, or to null, is not written: the cells keep their recorded configs
-    plain = DemoSettings(finetune_model={"decoder_width": 0.5, "lr_schedule": None}).resolved()
+    plain = DemoSettings(finetune={"model": {"decoder_width": 0.5, "lr_schedule": None}}).resolved()
     assert "decoder_width" not in demo_finetune_config(plain, "finetune", "random", 10, 0, tmp_path)["model"]
     assert "lr_schedule" not in demo_finetune_config(plain, "finetune", "random", 10, 0, tmp_path)["model"]
 
@@ -526,16 +590,21 @@ def test_pretrain_model_layers_key_by_key(tmp_path):
     import yaml
 
     config = tmp_path / "demo.yaml"
-    config.write_text(yaml.safe_dump({"pretrain_model": {"queue_size": 64, "bn_splits": 2}}))
-    s = _demo_settings("--config", str(config), "--set", "pretrain_model.bn_splits=null").resolved()
+    config.write_text(yaml.safe_dump({"pretrain": {"model": {"queue_size": 64, "bn_splits": 2}}}))
+    s = _demo_settings("--config", str(config), "--set", "pretrain.model.bn_splits=null").resolved()
     # default < --config < --set, each key alone; null leaves the key to the method's default
-    assert s.pretrain_model == {"queue_size": 64, "key_momentum": 0.99, "bn_splits": None, "proj_batch_norm": True}
+    assert s.pretrain["model"] == {"batch_size": 32, "lr": 0.015, "lr_schedule": "constant", "queue_size": 64,
+                                   "key_momentum": 0.99, "bn_splits": None, "proj_batch_norm": True}
+    assert s.pretrain["trainer"] == {"max_steps": 125}  # the other subsections are the default's
     assert "bn_splits" not in s.pretrain_arguments("grmc") and s.pretrain_arguments("grmc")["queue_size"] == 64
-    assert dataclasses.replace(s).pretrain_model == s.pretrain_model  # a copy keeps the dropped key dropped
+    assert dataclasses.replace(s).pretrain == s.pretrain  # a copy keeps the dropped key dropped
     b = benchmark_settings("--profile", "cpu", "--queue-size", "1024").resolved()
-    assert b.pretrain_model == {"queue_size": 1024, "key_momentum": 0.99, "bn_splits": 4, "proj_batch_norm": True}
-    with pytest.raises(ConfigError, match="pretrain_model must be a mapping of names to values"):
-        benchmark_settings("--set", "pretrain_model=3")
+    assert b.pretrain["model"] == {"batch_size": 32, "lr_schedule": "constant", "queue_size": 1024,
+                                   "key_momentum": 0.99, "bn_splits": 4, "proj_batch_norm": True}
+    with pytest.raises(ConfigError, match="pretrain must be a mapping of names to values"):
+        benchmark_settings("--set", "pretrain=3")
+    with pytest.raises(ConfigError, match="pretrain.model must be a mapping of names to values"):
+        benchmark_settings("--set", "pretrain.model=3").resolved()
 
 
 def test_demo_lr_flags_reach_every_method_and_init(tmp_path):
@@ -587,7 +656,7 @@ def test_print_config_shows_the_resolved_benchmark_and_demo_settings_without_run
 
     # an explicit value equal to the common default survives the preset (one seed, three tables)
     cpu = printed("benchmark", "--profile", "cpu", "--seeds", "0", "--tables", "1", "2", "3")
-    assert cpu["seeds"] == [0] and cpu["tables"] == [1, 2, 3] and cpu["finetune_epochs"] == 20
+    assert cpu["seeds"] == [0] and cpu["tables"] == [1, 2, 3] and cpu["finetune"]["trainer"]["max_epochs"] == 20
     assert printed("benchmark", "--profile", "cpu")["seeds"] == [0, 1, 2, 3, 4]
     demo = printed("demo", "--seeds", "4", "--precision", "32-true")
     assert demo["seeds"] == [4] and demo["precision"] == "32-true" and demo["labels"] == [10, 1000]
@@ -673,12 +742,13 @@ def test_config_file_and_set_layer_under_and_over_the_flags(tmp_path):
     import yaml
 
     config = tmp_path / "demo.yaml"
-    config.write_text(yaml.safe_dump({"seeds": [5, 6], "pretrain_steps": 7, "labels": [3, 5]}))
-    s = _demo_settings("--tiny", "--config", str(config), "--seeds", "8", "--set", "pretrain_steps=9").resolved()
+    config.write_text(yaml.safe_dump({"seeds": [5, 6], "pretrain": {"trainer": {"max_steps": 7}}, "labels": [3, 5]}))
+    s = _demo_settings("--tiny", "--config", str(config), "--seeds", "8", "--set",
+                       "pretrain.trainer.max_steps=9").resolved()
     # preset < --config < flags < --set
-    assert (s.labels, s.seeds, s.pretrain_steps, s.input_size) == ((3, 5), (8,), 9, (32, 32))
+    assert (s.labels, s.seeds, s.pretrain["trainer"]["max_steps"], s.input_size) == ((3, 5), (8,), 9, (32, 32))
     with pytest.raises(ConfigError, match=r"unknown demo setting\(s\) \['seed'\]"):
         _demo_settings("--set", "seed=1")
-    config.write_text(yaml.safe_dump({"pretrain_steps": "many"}))
-    with pytest.raises(ConfigError, match="demo.pretrain_steps must be an integer"):
-        _demo_settings("--config", str(config))
+    config.write_text(yaml.safe_dump({"pretrain": {"trainer": {"max_steps": "many"}}}))
+    with pytest.raises(ConfigError, match=r"demo.yaml: --pretrain-steps must be an integer"):
+        _demo_settings("--config", str(config))  # a section key's error names the file it is in

@@ -116,8 +116,8 @@ def imagenet_weights(tmp_path_factory) -> Path:
     return path
 
 
-QUICK = dict(quick=True, input_size=(32, 32), synthetic_unlabeled=8, synthetic_test=4, pretrain_steps=2,
-             finetune_steps=2, progress=False)
+QUICK = dict(quick=True, input_size=(32, 32), synthetic_unlabeled=8, synthetic_test=4,
+             pretrain={"trainer": {"max_steps": 2}}, finetune={"trainer": {"max_steps": 2}}, progress=False)
 
 
 @pytest.fixture(scope="module")
@@ -199,7 +199,7 @@ def test_cpu_profile_plans_table2_with_five_seeds_on_two_pretraining_seeds():
     from grmc_plugin.experiments.grid import plan_cells, pretrain_seed_for
 
     s = BenchmarkSettings(profile="cpu").resolved()
-    assert s.preset == "cpu" and not s.smoke and s.tables == (2,) and s.finetune_lr == 1e-3
+    assert s.preset == "cpu" and not s.smoke and s.tables == (2,) and s.finetune["model"]["lr"] == 1e-3
     plan = plan_cells(s)
     # random/rotation/moco/grmc x 1/10 % x 5 seeds, the frozen readout at 1 %, and random alone at 100 %
     assert len(plan.finetunes) == 4 * 2 * 5 + 4 * 5 + 5
@@ -218,7 +218,7 @@ def test_cpu_profile_plans_table2_with_five_seeds_on_two_pretraining_seeds():
     # on NYU the probe reads the training file's train split, never the test file the tables score
     nyu = dataclasses.replace(s, profile=None, nyu="nyu_data.zip", nyu_test="nyu_test.zip")
     assert benchmark_pretrain_config(nyu, "grmc", "resnet18", 0, Path("r"), "data", 2400)["probe"] == {
-        "data": "nyu_data.zip", "split": "train", "every_n_steps": s.probe_every}
+        "data": "nyu_data.zip", "split": "train", "every_n_steps": s.pretrain["probe"]["every_n_steps"]}
     from grmc_plugin.experiments.grid import benchmark_finetune_config
 
     # the profile fine-tunes with fused Adam; the other presets' cells keep their recorded settings
@@ -235,19 +235,19 @@ def test_cpu_profile_plans_table2_with_five_seeds_on_two_pretraining_seeds():
     other = benchmark_finetune_config(BenchmarkSettings(quick=True).resolved(), "random", "resnet18", "densedepth", 0,
                                       Path("r"), 0.01, 2)
     assert "fused_adam" not in other["model"] and "lr_schedule" not in other["model"]
-    with pytest.raises(ConfigError, match=r"finetune_model\.fused_adam must be true or false"):
-        BenchmarkSettings(profile="cpu", finetune_model={"fused_adam": "yes"}).resolved()
+    with pytest.raises(ConfigError, match=r"finetune\.model\.fused_adam must be true or false"):
+        BenchmarkSettings(profile="cpu", finetune={"model": {"fused_adam": "yes"}}).resolved()
     # explicit choices still win over the profile's
     assert BenchmarkSettings(profile="cpu", seeds=(3, 4)).resolved().seeds == (3, 4)
     # also where the choice equals the common default: --seeds 0 ran 5 seeds, --tables 1 2 3 ran table 2
-    chosen = BenchmarkSettings(profile="cpu", seeds=(0,), tables=(1, 2, 3), finetune_lr=1e-4).resolved()
-    assert (chosen.seeds, chosen.tables, chosen.finetune_lr) == ((0,), (1, 2, 3), 1e-4)
+    chosen = BenchmarkSettings(profile="cpu", seeds=(0,), tables=(1, 2, 3), finetune={"model": {"lr": 1e-4}}).resolved()
+    assert (chosen.seeds, chosen.tables, chosen.finetune["model"]["lr"]) == ((0,), (1, 2, 3), 1e-4)
     assert BenchmarkSettings().resolved().seeds == (0,) and BenchmarkSettings().resolved().tables == (1, 2, 3)
     with pytest.raises(ConfigError, match="--finetune-lr"):
-        BenchmarkSettings(profile="cpu", finetune_lr=-1.0).resolved()
+        BenchmarkSettings(profile="cpu", finetune={"model": {"lr": -1.0}}).resolved()
     # a key given replaces the profile's one key; DepthModel's default is left out of the cells' configs
-    plain = BenchmarkSettings(profile="cpu", finetune_model={"fused_adam": False}).resolved()
-    assert plain.finetune_model == {"lr_schedule": "cosine", "fused_adam": False}
+    plain = BenchmarkSettings(profile="cpu", finetune={"model": {"fused_adam": False}}).resolved()
+    assert plain.finetune["model"] == {"lr": 1e-3, "lr_schedule": "cosine", "fused_adam": False}
     model = benchmark_finetune_config(plain, "random", "resnet18", "densedepth", 0, Path("r"), 0.01, 10)["model"]
     assert "fused_adam" not in model and model["lr_schedule"] == "cosine"
     with pytest.raises(ConfigError, match="profile"):
@@ -328,7 +328,7 @@ def test_rerun_skips_finished_cells_and_redoes_only_unfinished_ones(quick_run, m
 
     # other settings for the same directory are refused instead of silently mixed
     with pytest.raises(ConfigError, match="other settings"):
-        run_benchmark(dataclass_replace(settings, finetune_steps=3))
+        run_benchmark(dataclass_replace(settings, finetune={**settings.finetune, "trainer": {"max_steps": 3}}))
 
 
 _FAILING_METHOD = """
@@ -419,7 +419,7 @@ def test_benchmark_markdown_shows_the_paper_only_on_nyu():
                  log10=0.05) for seed in (0, 1)]
     # laying out the table reads no file, so the NYU path need not exist
     nyu = BenchmarkSettings(nyu="nyu_data.zip", methods=("grmc",), heads=("densedepth",), tables=(1,), seeds=(0, 1),
-                            finetune_lr=1e-4)  # unresolved (the file need not exist): the header reads the lr
+                            finetune={"model": {"lr": 1e-4}})  # unresolved (the file need not exist)
     md = ex.benchmark_markdown(rows, nyu, {"test": "NYU test"}, "make3d")
     assert "| DenseDepth / densenet161 | grmc | 2 seeds | 0.805 ± 0.007 |" in md
     assert "| | | *paper* | *0.801* | *0.952* | *0.986* | *0.147* | *0.532* | *0.062* |" in md
@@ -437,7 +437,7 @@ def test_demo_runs_end_to_end_and_writes_every_figure(tmp_path, monkeypatch):
     monkeypatch.setattr(registry, "_PLUGINS", [])  # plug-ins earlier tests imported from their own tmp dirs
     # two worker processes (the default on a 2-core machine), one torch thread per cell
     result = run_demo(DemoSettings(out=str(tmp_path / "demo"), tiny=True, progress=False, frozen_readout=True,
-                                   jobs=2, finetune_model={"lr_schedule": "cosine"}))
+                                   jobs=2, finetune={"model": {"lr_schedule": "cosine"}}))
     report = Path(result["report_dir"])
     assert report == tmp_path / "demo" / "report"
     names = {p.name for p in map(Path, result["figures"].values())}
@@ -493,7 +493,7 @@ def test_demo_runs_end_to_end_and_writes_every_figure(tmp_path, monkeypatch):
     # every cell is recorded: the rerun reads them in this process instead of starting workers
     monkeypatch.setattr(demo_module, "run_in_workers", lambda *a, **k: pytest.fail("a finished demo started workers"))
     again = run_demo(DemoSettings(out=str(tmp_path / "demo"), tiny=True, progress=False, frozen_readout=True,
-                                  jobs=2, finetune_model={"lr_schedule": "cosine"}))
+                                  jobs=2, finetune={"model": {"lr_schedule": "cosine"}}))
     assert again["trained"] == 0 and again["skipped"] == 2 + 18
     assert [r["d1"] for r in again["results"]] == [r["d1"] for r in result["results"]]
     # the report names its set-up (the full run's is kept with its timing), a rerun's only where they differ
@@ -505,7 +505,7 @@ def test_demo_runs_end_to_end_and_writes_every_figure(tmp_path, monkeypatch):
     # workers' numbers to the last bit
     serial = run_demo(DemoSettings(out=str(tmp_path / "serial"), tiny=True, progress=False, jobs=1,
                                    curve_methods=("grmc",), pretrain_methods=("grmc",),
-                                   finetune_model={"lr_schedule": "cosine"}))
+                                   finetune={"model": {"lr_schedule": "cosine"}}))
     assert serial["timing"]["jobs"] == 1 and serial["trained"] == 1 + 4
     ours = {(r["method"], r["labels"], r["seed"]): r for r in result["results"] if r["protocol"] != "frozen"}
     for row in serial["results"]:
@@ -548,14 +548,15 @@ def test_demo_keeps_a_full_run_timing_written_before_a_setting_existed(tmp_path)
     s = DemoSettings().resolved()
     settings = jsonable(dataclasses.asdict(s))
     full = {"wall_s": 873.1}
-    old = {k: v for k, v in settings.items() if k != "finetune_model"}  # a results.json from before the key
+    old = {k: v for k, v in settings.items() if k != "whole_pool_seeds"}  # a results.json from before the key
     (tmp_path / "results.json").write_text(json.dumps({"settings": old, "timing": {"full_run": full}}))
     assert _previous_full_run(tmp_path / "results.json", s) == full  # it ran at the default
-    other_model = {**s.finetune_model, "encoder_lr_scale": 0.3}
-    assert _previous_full_run(tmp_path / "results.json", dataclasses.replace(s, finetune_model=other_model)) is None
-    other = {**settings, "finetune_lr": 3e-4}
-    (tmp_path / "results.json").write_text(json.dumps({"settings": other, "timing": {"full_run": full}}))
-    assert _previous_full_run(tmp_path / "results.json", s) is None
+    other_model = {**s.finetune, "model": {**s.finetune["model"], "encoder_lr_scale": 0.3}}
+    assert _previous_full_run(tmp_path / "results.json", dataclasses.replace(s, finetune=other_model)) is None
+    for other in ({**settings, "finetune": {**settings["finetune"], "model": {"lr": 3e-4}}},
+                  {**settings, "finetune_lr": 1e-3}):  # the second: a setting renamed since (not known to match)
+        (tmp_path / "results.json").write_text(json.dumps({"settings": other, "timing": {"full_run": full}}))
+        assert _previous_full_run(tmp_path / "results.json", s) is None
 
 
 def test_demo_pairs_fine_tuning_seeds_with_pretraining_seeds_in_turn():
@@ -653,11 +654,11 @@ def test_demo_settings_are_validated():
     with pytest.raises(ConfigError, match="labels"):
         DemoSettings(labels=(0,)).resolved()
     with pytest.raises(ConfigError, match="queue_size"):
-        DemoSettings(pretrain_model={"queue_size": 100}, pretrain_batch_size=32).resolved()
+        DemoSettings(pretrain={"model": {"queue_size": 100, "batch_size": 32}}).resolved()
     with pytest.raises(ConfigError, match="eval_split"):
         DemoSettings(eval_split="train").resolved()
-    with pytest.raises(ConfigError, match=r"finetune_model\.lr_schedule must be one of"):
-        DemoSettings(finetune_model={"lr_schedule": "step"}).resolved()
+    with pytest.raises(ConfigError, match=r"--finetune-lr-schedule must be one of"):
+        DemoSettings(finetune={"model": {"lr_schedule": "step"}}).resolved()
     with pytest.raises(ConfigError, match="precision must be one of"):
         DemoSettings(precision="bf16-true").resolved()  # would train bfloat16 weights
 
@@ -736,7 +737,8 @@ def test_every_nyu_table2_cell_trains_exactly_the_epochs_it_reports(tmp_path):
     nyu = tmp_path / "nyu_data.zip"
     nyu.write_bytes(b"")  # only its existence is checked while resolving the settings
     s = ex.BenchmarkSettings(nyu=str(nyu)).resolved()
-    assert (s.finetune_epochs, s.finetune_batch_size, s.checkpoint_every) == (20, 4, 2000)
+    assert s.finetune["trainer"]["max_epochs"] == 20 and s.finetune["data"]["batch_size"] == 4
+    assert s.finetune["trainer"]["checkpoint_every_n_steps"] == 2000
     steps = {}
     for fraction in s.label_fractions:
         n = num_labeled(50688, fraction=fraction)

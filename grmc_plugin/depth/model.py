@@ -294,7 +294,7 @@ class DepthModel(pl.LightningModule):
         """A one-line :class:`ConfigError` for the first bad constructor argument, before anything is built.
 
         Every declared type and range, the head and loss names, and the rules that tie two arguments
-        together; ``grmc benchmark`` and ``grmc demo`` check their ``finetune_model`` section with it.
+        together; ``grmc benchmark`` and ``grmc demo`` check their ``finetune.model`` section with it.
         """
         check_values(args, declarations(DepthModel))
         get_head(args["head"])  # fail on an unknown head before building a large encoder

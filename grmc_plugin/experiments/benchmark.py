@@ -20,10 +20,10 @@ import importlib.util
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, Callable, Literal, Mapping, Sequence
+from typing import Annotated, Any, Literal, Mapping, Sequence
 
 from grmc_plugin.checks import check_seeds, check_size, check_timm_arch
-from grmc_plugin.declared import Bound, Positive, check_values, declarations
+from grmc_plugin.declared import Bound, check_values, declarations
 from grmc_plugin.depth import list_heads
 from grmc_plugin.errors import ConfigError
 from grmc_plugin.experiments.cells import Cells
@@ -36,11 +36,10 @@ from grmc_plugin.experiments.grid import (
     pretrain_encoders,
     prior_rows,
 )
-from grmc_plugin.experiments.method_view import check_pretrain_section
 from grmc_plugin.experiments.paper import HEADS, LABEL_FRACTIONS, TABLE1_METHODS
 from grmc_plugin.experiments.parallel import fill_cells, job_count, torch_threads, usable_cores
-from grmc_plugin.experiments.finetune_view import check_finetune_section
-from grmc_plugin.experiments.presets import load_preset, with_preset
+from grmc_plugin.experiments.presets import get_path, load_preset, merge_sections, section_flag_label, with_preset
+from grmc_plugin.experiments.stages import check_sections
 from grmc_plugin.experiments.tables import benchmark_markdown
 from grmc_plugin.io import atomic_write, atomic_write_json, write_csv
 from grmc_plugin.registry import list_methods
@@ -65,29 +64,41 @@ _PROTOCOLS: dict[str, dict[str, Any]] = {
 # settings
 # ======================================================================================
 #: the settings with no flag of their own (--set or --config sets them); the others are named as flags
-WITHOUT_FLAG = ("keep_checkpoints", "pretrain_lr_schedule", "pretrain_model", "finetune_model", "probe_every",
-                "synthetic_unlabeled", "synthetic_train", "synthetic_test", "checkpoint_every")
-#: the section keys that have a flag of their own: the flag's dest -> (section, key)
-SECTION_FLAGS = {"queue_size": ("pretrain_model", "queue_size"),
-                 "finetune_lr_schedule": ("finetune_model", "lr_schedule"),
-                 "decoder_width": ("finetune_model", "decoder_width")}
-#: the constructor arguments every pretrained method gets alike, and the setting that holds each
-PRETRAIN_BUDGET = {"arch": "--arch", "input_size": "--input-size", "batch_size": "--pretrain-batch-size",
-                   "lr_schedule": "pretrain_lr_schedule"}
+WITHOUT_FLAG = ("keep_checkpoints", "pretrain", "finetune", "synthetic_unlabeled", "synthetic_train", "synthetic_test")
+#: the section keys that have a flag of their own: the flag's dest -> the dotted paths it sets
+SECTION_FLAGS = {"pretrain_batch_size": ("pretrain.model.batch_size",),
+                 "queue_size": ("pretrain.model.queue_size",),
+                 "pretrain_steps": ("pretrain.trainer.max_steps",),
+                 "pretrain_epochs": ("pretrain.trainer.max_epochs",),
+                 "finetune_batch_size": ("finetune.data.batch_size",),
+                 "finetune_steps": ("finetune.trainer.max_steps",),
+                 "finetune_epochs": ("finetune.trainer.max_epochs",),
+                 "finetune_min_steps": ("finetune.trainer.min_steps",),
+                 "finetune_lr": ("finetune.model.lr",),
+                 "finetune_lr_schedule": ("finetune.model.lr_schedule",),
+                 "decoder_width": ("finetune.model.decoder_width",),
+                 "num_workers": ("pretrain.data.num_workers", "finetune.data.num_workers")}
+#: the keys of each section's subsections beside ``model`` that the grid reads (stages.check_stage)
+PRETRAIN_LAYOUT = {"trainer": ("max_steps", "max_epochs", "checkpoint_every_n_steps"), "data": ("num_workers",),
+                   "probe": ("every_n_steps",)}
+FINETUNE_LAYOUT = {"trainer": ("max_steps", "max_epochs", "min_steps", "checkpoint_every_n_steps"),
+                   "data": ("batch_size", "num_workers")}
+#: the constructor arguments the grid gives every pretrained method itself, and the setting that holds each
+PRETRAIN_BUDGET = {"arch": "--arch", "input_size": "--input-size"}
 #: the DepthModel arguments that the grid sets per cell, and the setting that holds each
-FINETUNE_BUDGET = {"encoder": "--methods", "arch": "--arch", "head": "--heads", "lr": "--finetune-lr",
-                   "freeze_encoder": "--frozen-readout"}
+FINETUNE_BUDGET = {"encoder": "--methods", "arch": "--arch", "head": "--heads", "freeze_encoder": "--frozen-readout"}
+_LAYOUTS = {"pretrain": PRETRAIN_LAYOUT, "finetune": FINETUNE_LAYOUT}
+_BUDGETS = {"pretrain": PRETRAIN_BUDGET, "finetune": FINETUNE_BUDGET}
 
 
-def settings_label(key: str) -> str:
-    """How an error names a setting: its ``grmc benchmark`` flag, or the key where it has none."""
-    return key if key in WITHOUT_FLAG else "--" + key.replace("_", "-")
+_section_label = section_flag_label(SECTION_FLAGS)
 
 
-def section_label(section: str) -> Callable[[str], str]:
-    """How an error names a key of ``section``: its flag (``--queue-size``), or ``<section>.<key>``."""
-    flags = {where: "--" + dest.replace("_", "-") for dest, where in SECTION_FLAGS.items()}
-    return lambda key: flags.get((section, key), f"{section}.{key}")
+def settings_label(name: str) -> str:
+    """How an error names a setting: its ``grmc benchmark`` flag, or its key (a section key: its dotted path)."""
+    if "." in name:
+        return _section_label(name)
+    return name if name in WITHOUT_FLAG else "--" + name.replace("_", "-")
 
 
 @with_preset
@@ -110,7 +121,7 @@ class BenchmarkSettings:
     Example::
 
         >>> s = BenchmarkSettings(quick=True).resolved()
-        >>> s.arch, s.input_size, s.finetune_steps
+        >>> s.arch, s.input_size, s.finetune["trainer"]["max_steps"]
         ('resnet18', (32, 32), 3)
         >>> BenchmarkSettings(profile="cpu", seeds=(0,)).resolved().seeds
         (0,)
@@ -136,32 +147,27 @@ class BenchmarkSettings:
     share_pretraining: bool | None = None
     keep_checkpoints: bool | None = None
     input_size: Sequence[int] | None = None
-    pretrain_batch_size: Annotated[int | None, Bound(ge=1)] = None
-    # the ``model:`` keys of a grmc pretrain config that are not the budget above: each goes to every
-    # pretrained method whose constructor takes it (the presets: the MoCo family's queue, key momentum,
-    # shuffle-BN groups and projection BatchNorm); a key set to None is dropped, the method's default
-    pretrain_model: Mapping[str, Any] = dataclasses.field(default_factory=dict)
-    pretrain_lr_schedule: str | None = None
-    probe_every: int | None = None
-    pretrain_steps: Annotated[int | None, Bound(ge=1)] = None
-    pretrain_epochs: Annotated[int | None, Bound(ge=1)] = None
-    finetune_batch_size: Annotated[int | None, Bound(ge=1)] = None
-    finetune_steps: Annotated[int | None, Bound(ge=1)] = None
-    finetune_epochs: Annotated[int | None, Bound(ge=1)] = None
-    finetune_lr: Positive = 1e-4
-    # the ``model:`` keys of a grmc finetune config that the grid does not set per cell: DepthModel's
-    # lr_schedule ("cosine": decay over each cell's steps), decoder_width, encoder_lr_scale, fused_adam
-    # (Adam's update as one kernel per step), loss, ...; None or absent: DepthModel's default
-    finetune_model: Mapping[str, Any] = dataclasses.field(default_factory=dict)
-    # with finetune_epochs: the fewest steps of any budget (a tiny budget's epochs are a few steps)
-    finetune_min_steps: Annotated[int | None, Bound(ge=1)] = None
+    # A partial grmc pretrain config that every pretrained method shares (docs/configs.md):
+    # - model: constructor arguments (batch_size, lr_schedule, the MoCo family's queue_size, key_momentum,
+    #   bn_splits, proj_batch_norm, ...), each given to every method whose constructor takes it; None:
+    #   the method's default; arch and input_size are the grid's own;
+    # - trainer: max_steps, or max_epochs (epochs of the whole unlabeled pool, as the same number of steps
+    #   for every method), and checkpoint_every_n_steps;
+    # - data: num_workers; probe: every_n_steps of the online depth probe (absent: no probe).
+    pretrain: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    # A partial grmc finetune config that every cell shares:
+    # - model: DepthModel's arguments but the grid's per-cell encoder, arch, head and freeze_encoder (lr,
+    #   lr_schedule "cosine": decay over each cell's steps, decoder_width, encoder_lr_scale, fused_adam:
+    #   Adam's update as one kernel per step, loss, ...); None or absent: DepthModel's default;
+    # - trainer: max_steps, or max_epochs of each budget's labels with min_steps the fewest steps of any
+    #   budget (a tiny budget's epochs are a few steps), and checkpoint_every_n_steps;
+    # - data: batch_size, num_workers (NYU; the embedded scenes load in the process).
+    finetune: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     # also train the head alone on every frozen encoder at the smallest budget (the frozen-encoder protocol)
     frozen_readout: bool | None = None
     synthetic_unlabeled: int | None = None
     synthetic_train: int | None = None
     synthetic_test: int | None = None
-    num_workers: Annotated[int | None, Bound(ge=0)] = None
-    checkpoint_every: int | None = None
     device: str = "auto"
     progress: bool = True
     jobs: Annotated[int | None, Bound(ge=0)] = None
@@ -169,7 +175,9 @@ class BenchmarkSettings:
     protocol: Literal["ours", "paper"] = "ours"
 
     #: the fields that every layer (preset, --config, flags, --set) updates key by key
-    SECTIONS = ("pretrain_model", "finetune_model")
+    SECTIONS = ("pretrain", "finetune")
+    #: how an error names a setting or a section key (presets.apply_length_rule)
+    setting_label = staticmethod(settings_label)
 
     @property
     def preset(self) -> str:
@@ -192,6 +200,11 @@ class BenchmarkSettings:
         """A run whose numbers mean nothing (``--quick``): no verdict, no label-efficiency factor."""
         return self.preset == "quick"
 
+    @staticmethod
+    def check_layer(layer: Mapping[str, Any]) -> None:
+        """Each section key of one layer of settings alone (presets.layered_values)."""
+        check_sections(layer, _LAYOUTS, _BUDGETS, settings_label, tied=False)
+
     def preset_values(self, given: frozenset[str]) -> dict[str, Any]:
         """What the preset sets for the fields not in ``given`` (called when the settings are built)."""
         if self.profile not in (None, "cpu"):
@@ -200,20 +213,9 @@ class BenchmarkSettings:
             raise ConfigError("--profile cpu runs on the embedded scenes; it cannot be combined with --nyu or --quick")
         if self.nyu and self.quick:
             raise ConfigError("--quick runs on synthetic data; it cannot be combined with --nyu")
-        for stage in ("pretrain", "finetune"):
-            if getattr(self, f"{stage}_steps") and getattr(self, f"{stage}_epochs"):
-                raise ConfigError(f"give --{stage}-steps or --{stage}-epochs, not both")
         values = load_preset("benchmark", self.preset)
-        if "finetune_min_steps" in given and "finetune_epochs" not in given and (
-                "finetune_steps" in given or (values.get("finetune_steps") and not values.get("finetune_epochs"))):
-            raise ConfigError("--finetune-min-steps is the floor of a length in epochs: give --finetune-epochs with it")
-        # a length the caller gave in epochs (steps) replaces the preset's in steps (epochs)
-        for stage in ("pretrain", "finetune"):
-            for ours, theirs in (("epochs", "steps"), ("steps", "epochs")):
-                if f"{stage}_{ours}" in given and f"{stage}_{theirs}" not in given:
-                    values[f"{stage}_{theirs}"] = None
         if self.protocol == "paper":  # the paper's head: two FC layers with ReLU, no BatchNorm
-            values["pretrain_model"] = {**values.get("pretrain_model", {}), "proj_batch_norm": False}
+            values["pretrain"] = merge_sections("pretrain", values.get("pretrain"), {"model": {"proj_batch_norm": False}})
         return values
 
     def resolved(self) -> "BenchmarkSettings":
@@ -260,13 +262,14 @@ class BenchmarkSettings:
         # would blame --queue-size for a bad batch, and before a non-positive count reaches the cells
         check_values({f.name: getattr(self, f.name) for f in dataclasses.fields(self)},
                      declarations(BenchmarkSettings), label=settings_label)
-        check_pretrain_section(self.pretrain_model, section_label("pretrain_model"), PRETRAIN_BUDGET)
-        check_finetune_section(self.finetune_model, section_label("finetune_model"), FINETUNE_BUDGET)
+        check_sections(self, _LAYOUTS, _BUDGETS, settings_label)
         if self.input_size is not None:
             check_size(self.input_size, "--input-size", minimum=16)
-        if self.protocol == "paper" and self.pretrain_lr_schedule not in (None, "step"):
-            raise ConfigError(f"--protocol paper pretrains with the step schedule; this preset sets lr_schedule "
-                              f"{self.pretrain_lr_schedule!r} (the cpu profile's constant lr): use one or the other")
+        schedule = get_path(self.pretrain, "model.lr_schedule")
+        if self.protocol == "paper" and schedule not in (None, "step"):
+            raise ConfigError(f"--protocol paper pretrains with the step schedule; this preset sets "
+                              f"pretrain.model.lr_schedule {schedule!r} (the cpu profile's constant lr): use one "
+                              "or the other")
         for arch, file in self.imagenet_files().items():
             if not Path(file).is_file():
                 raise ConfigError(f"--imagenet-weights {file}: no such file (a local timm weights file for {arch})")

@@ -97,9 +97,9 @@ def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--finetune-min-steps", type=int, help="with --finetune-epochs: the fewest steps of any budget")
     p.add_argument("--finetune-lr", type=float, help="fine-tuning Adam lr")
     p.add_argument("--finetune-lr-schedule", choices=choices(DepthModel, "lr_schedule"),
-                   help="constant, or cosine decay over each cell's steps (finetune_model.lr_schedule)")
+                   help="constant, or cosine decay over each cell's steps")
     p.add_argument("--decoder-width", type=float,
-                   help="depth head channels / deepest encoder channels (finetune_model.decoder_width)")
+                   help="depth head channels / deepest encoder channels")
     p.add_argument("--frozen-readout", action=argparse.BooleanOptionalAction,
                    help="also train the head alone on every frozen encoder at the smallest budget")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], help="where every run trains")
@@ -109,10 +109,18 @@ def _benchmark_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", dest="progress", action="store_false", help="disable the progress bars")
 
 
-def _section_default(section: str, key: str) -> Any:
+def _section_default(path: str) -> Any:
     """What a section key that is not given runs with, where one value holds for every cell: DepthModel's
-    defaults (each pretraining method has its own, so a ``pretrain_model`` key shows none)."""
-    return finetune_value({}, key) if section == "finetune_model" else None
+    defaults (each pretraining method has its own, so a ``pretrain.model`` key shows none)."""
+    prefix = "finetune.model."
+    return finetune_value({}, path[len(prefix):]) if path.startswith(prefix) else None
+
+
+def _name_section_keys(p: argparse.ArgumentParser, section_flags: dict[str, tuple[str, ...]]) -> None:
+    """Each flag that sets section keys says which in its help (``--pretrain-steps``: ``pretrain.trainer.max_steps``)."""
+    for action in p._actions:
+        if action.dest in section_flags and action.help:
+            action.help += f" ({', '.join(section_flags[action.dest])})"
 
 
 def _add_jobs_flags(p: argparse.ArgumentParser, jobs_unset: str, threads_unset: str) -> None:
@@ -187,6 +195,7 @@ def add_benchmark_parser(subparsers: argparse._SubParsersAction) -> argparse.Arg
                         "grmc benchmark --nyu nyu_data.zip --nyu-test nyu_test.zip --make3d make3d/ --device cuda"))
     _benchmark_arguments(p)
     by_flag = functools.partial(flag_values, section_flags=benchmark.SECTION_FLAGS, unset=_section_default)
+    _name_section_keys(p, benchmark.SECTION_FLAGS)
     show_defaults(p, by_flag(BenchmarkSettings()), {"--profile cpu": by_flag(BenchmarkSettings(profile="cpu")),
                                                    "--nyu": by_flag(BenchmarkSettings(nyu="nyu_data.zip"))})
     p.set_defaults(func=cmd_benchmark)
@@ -202,16 +211,18 @@ def _demo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--input-size", nargs=2, type=int, metavar=("H", "W"), help="pretraining and fine-tuning size")
     p.add_argument("--pretrain-steps", type=int, help="pretraining steps of every pretrained method")
     p.add_argument("--pretrain-lr", type=float, help="SGD lr of every pretraining method")
-    p.add_argument("--finetune-steps", type=int, help="fine-tuning steps of every budget (see --finetune-epochs)")
+    p.add_argument("--finetune-steps", type=int,
+                   help="fine-tuning steps of every budget, instead of --finetune-epochs")
     p.add_argument("--finetune-lr", type=float, help="Adam lr of every init's fine-tuning")
     p.add_argument("--finetune-lr-schedule", choices=choices(DepthModel, "lr_schedule"),
-                   help="fine-tuning lr schedule (finetune_model.lr_schedule)")
+                   help="fine-tuning lr schedule")
     p.add_argument("--encoder-lr-scale", type=float,
-                   help="fine-tuning: the encoder's lr is --finetune-lr x this, the head's --finetune-lr "
-                        "(every init; not the frozen readout; finetune_model.encoder_lr_scale)")
+                   help="fine-tuning: the encoder's lr is --finetune-lr x this, the head's --finetune-lr; "
+                        "every init but the frozen readout")
     p.add_argument("--finetune-epochs", type=int,
-                   help="train each budget this many epochs of its labels, at least --finetune-steps steps "
-                        "(unset: --finetune-steps for every budget)")
+                   help="train each budget this many epochs of its labels, at least --finetune-min-steps steps ")
+    p.add_argument("--finetune-min-steps", type=int,
+                   help="with --finetune-epochs: the fewest steps of any budget")
     p.add_argument("--labels", nargs="+", type=int, help="label budgets (counts)")
     p.add_argument("--precision", choices=PRECISIONS,
                    help="Lightning precision of every pretraining and fine-tuning run (scoring stays float32; "
@@ -279,6 +290,7 @@ def add_demo_parser(subparsers: argparse._SubParsersAction) -> argparse.Argument
                         "grmc demo --tiny --out /tmp/demo_smoke"))
     _demo_arguments(p)
     defaults = flag_values(DemoSettings(), demo_settings.SECTION_FLAGS, _section_default)
+    _name_section_keys(p, demo_settings.SECTION_FLAGS)
     show_defaults(p, {**defaults, "methods": defaults["curve_methods"]})
     p.set_defaults(func=cmd_demo)
     return p

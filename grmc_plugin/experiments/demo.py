@@ -40,10 +40,12 @@ from grmc_plugin.experiments.claim import claim_check
 from grmc_plugin.experiments.demo_report import demo_figures, write_demo_index
 from grmc_plugin.experiments.demo_settings import DemoSettings
 from grmc_plugin.experiments.efficiency import EfficiencyInterval, efficiency_per_budget
-from grmc_plugin.experiments.finetune_view import finetune_arguments
+from grmc_plugin.experiments.finetune_view import finetune_arguments, finetune_value
 from grmc_plugin.experiments.method_view import method_view
 from grmc_plugin.experiments.paper import VALIDATION_SPLIT
 from grmc_plugin.experiments.parallel import job_count, run_in_workers, torch_threads, worker_state
+from grmc_plugin.experiments.presets import get_path
+from grmc_plugin.experiments.stages import stage_value
 from grmc_plugin.experiments.stats import PairedDifference, paired_difference
 from grmc_plugin.experiments.tables import demo_markdown, demo_notes, demo_table
 from grmc_plugin.io import atomic_write_json, write_csv
@@ -83,7 +85,7 @@ def run_demo(settings: DemoSettings | None = None) -> dict[str, Any]:
         if s.pretrain_methods:
             cells.note("rendering synthetic scenes")
             folder = materialize_unlabeled(out / "data" / "unlabeled", s.unlabeled_images, s.input_size,
-                                           num_workers=min(2, s.num_workers))
+                                           num_workers=min(2, stage_value(s.pretrain, "pretrain", "data.num_workers")))
         eval_set, eval_name = _demo_eval_set(s)
         advance_progress(progress)
         in_workers = jobs > 1 and not _all_recorded(s, runs)
@@ -148,15 +150,16 @@ def _demo_eval_set(s: DemoSettings) -> tuple[Any, str]:
 
 
 def demo_pretrain_config(s: DemoSettings, method: str, seed: int, run_dir: Path, folder: Path) -> dict[str, Any]:
-    steps, every = steps_multiple(s.pretrain_steps, s.pretrain_steps)
+    steps = int(get_path(s.pretrain, "trainer.max_steps"))
+    steps, every = steps_multiple(steps, steps)
     return {
         "method": method,
         "model": s.pretrain_arguments(method),
-        "data": {"path": str(folder), "num_workers": s.num_workers},
+        "data": {"path": str(folder), "num_workers": stage_value(s.pretrain, "pretrain", "data.num_workers")},
         "trainer": {"run_dir": str(run_dir), "max_steps": steps, "max_epochs": 10**6, "seed": seed,
                     "device": s.device, "progress_bar": False, "checkpoint_every_n_steps": every,
                     "log_every_n_steps": max(1, min(5, steps // 10)), **_precision(s)},
-        "probe": {"data": "synthetic", "every_n_steps": s.probe_every,
+        "probe": {"data": "synthetic", "every_n_steps": stage_value(s.pretrain, "pretrain", "probe.every_n_steps"),
                   **({"num_train": 4, "num_val": 2} if s.tiny else {})},
     }
 
@@ -207,13 +210,15 @@ def demo_finetune_config(s: DemoSettings, protocol: str, encoder: str, labels: i
                          run_dir: Path) -> dict[str, Any]:
     steps, every = steps_multiple(s.finetune_steps_for(labels), s.finetune_steps_for(labels))
     log_every, val_every = max(1, min(10, steps // 5)), s.val_every_for(labels)
+    section = get_path(s.finetune, "model") or {}
+    model = {"encoder": encoder, "arch": s.arch, "head": s.head, "lr": finetune_value(section, "lr"),
+             "freeze_encoder": protocol == "frozen"}
+    model.update({k: v for k, v in finetune_arguments(section, frozen=protocol == "frozen").items() if k != "lr"})
     return {
-        "model": {"encoder": encoder, "arch": s.arch, "head": s.head, "lr": s.finetune_lr,
-                  "freeze_encoder": protocol == "frozen",
-                  **finetune_arguments(s.finetune_model, frozen=protocol == "frozen")},
-        "data": {"num_labels": labels, "subset_seed": seed, "batch_size": s.finetune_batch_size,
+        "model": model,
+        "data": {"num_labels": labels, "subset_seed": seed, "batch_size": s.finetune_value("data.batch_size"),
                  "num_workers": 0, "synthetic_images": s.train_images, "synthetic_size": list(s.input_size),
-                 "val_data": "synthetic", "val_images": s.val_images},
+                 "val_data": "synthetic", "val_images": s.finetune_value("data.val_images")},
         "trainer": {"run_dir": str(run_dir), "max_steps": steps, "max_epochs": 10**6, "seed": seed,
                     "device": s.device, "progress_bar": False, "checkpoint_every_n_steps": every,
                     "log_every_n_steps": log_every, "val_every_n_steps": val_every, **_precision(s)},
@@ -347,6 +352,8 @@ def _previous_full_run(path: Path, s: DemoSettings) -> dict | None:
     defaults = jsonable(dataclasses.asdict(DemoSettings()))
     keys = set(mine) - {"progress", "out"}
     if any(same.get(k, defaults[k]) != mine[k] for k in keys):
+        return None
+    if set(same) - set(mine):  # written with settings that no longer exist (renamed): not known to be the same
         return None
     return (old.get("timing") or {}).get("full_run")
 

@@ -15,8 +15,6 @@ import numpy as np
 from grmc_plugin.checks import check_seeds, check_timm_arch
 from grmc_plugin.declared import (
     Bound,
-    NonNegativeInt,
-    Positive,
     PositiveInt,
     check_values,
     choices,
@@ -24,26 +22,37 @@ from grmc_plugin.declared import (
 )
 from grmc_plugin.errors import ConfigError
 from grmc_plugin.experiments.cells import epoch_steps, paired_pretrain_seed
-from grmc_plugin.experiments.finetune_view import check_finetune_section
-from grmc_plugin.experiments.method_view import check_pretrain_section, method_view
-from grmc_plugin.experiments.presets import load_preset, with_preset
+from grmc_plugin.experiments.method_view import method_view
+from grmc_plugin.experiments.presets import get_path, load_preset, section_flag_label, with_preset
+from grmc_plugin.experiments.stages import check_sections, stage_value
 from grmc_plugin.methods.base import method_arguments
 from grmc_plugin.registry import get_method, list_methods
 from grmc_plugin.runtime import fast_precision
 
 __all__ = ["PRECISIONS", "SECTION_FLAGS", "DemoSettings"]
 
-#: the constructor arguments every pretrained method gets alike, and the field that holds each
-_PRETRAIN_BUDGET = {"arch": "arch", "input_size": "input_size", "batch_size": "pretrain_batch_size",
-                    "lr": "pretrain_lr", "lr_schedule": "pretrain_lr_schedule"}
+#: the constructor arguments the demo gives every pretrained method itself, and the field that holds each
+_PRETRAIN_BUDGET = {"arch": "arch", "input_size": "input_size"}
 #: the DepthModel arguments that the demo sets per run, and the field that holds each
-_FINETUNE_BUDGET = {"encoder": "curve_methods", "arch": "arch", "head": "head", "lr": "finetune_lr",
-                    "freeze_encoder": "frozen_readout"}
-#: the section keys that have a ``grmc demo`` flag of their own: the flag's dest -> (section, key)
-SECTION_FLAGS = {"finetune_lr_schedule": ("finetune_model", "lr_schedule"),
-                 "encoder_lr_scale": ("finetune_model", "encoder_lr_scale")}
-
-
+_FINETUNE_BUDGET = {"encoder": "curve_methods", "arch": "arch", "head": "head", "freeze_encoder": "frozen_readout"}
+#: the keys of each section's subsections beside ``model`` that the demo reads (stages.check_stage)
+_PRETRAIN_LAYOUT = {"trainer": ("max_steps",), "data": ("num_workers",), "probe": ("every_n_steps",)}
+_FINETUNE_LAYOUT = {"trainer": ("max_steps", "max_epochs", "min_steps", "val_every_n_steps"),
+                    "data": ("batch_size", "val_images")}
+_LAYOUTS = {"pretrain": _PRETRAIN_LAYOUT, "finetune": _FINETUNE_LAYOUT}
+_BUDGETS = {"pretrain": _PRETRAIN_BUDGET, "finetune": _FINETUNE_BUDGET}
+#: the section keys that have a ``grmc demo`` flag of their own: the flag's dest -> the dotted paths it sets
+SECTION_FLAGS = {"pretrain_steps": ("pretrain.trainer.max_steps",),
+                 "pretrain_lr": ("pretrain.model.lr",),
+                 "finetune_steps": ("finetune.trainer.max_steps",),
+                 "finetune_epochs": ("finetune.trainer.max_epochs",),
+                 "finetune_min_steps": ("finetune.trainer.min_steps",),
+                 "finetune_lr": ("finetune.model.lr",),
+                 "finetune_lr_schedule": ("finetune.model.lr_schedule",),
+                 "encoder_lr_scale": ("finetune.model.encoder_lr_scale",),
+                 "num_workers": ("pretrain.data.num_workers",)}
+#: how an error names a section key: its flag (``--pretrain-steps``), or its dotted path
+_label = section_flag_label(SECTION_FLAGS)
 
 
 def _int_tuple(name: str, values: Any) -> tuple[int, ...]:
@@ -105,32 +114,31 @@ class DemoSettings:
     # rendered once; more distinct images than queue slots x 4, so the
     # queue rarely holds an older key of the query's own image (a false negative)
     unlabeled_images: PositiveInt = 2400
-    # two pretraining seeds of each method within the demo's budget
-    pretrain_steps: PositiveInt = 125
-    pretrain_batch_size: PositiveInt = 32
-    pretrain_lr: Positive = 0.015  # the paper's SGD lr
-    # A cosine decay to 0 within ~150 steps lets the key encoder catch up with a
-    # query encoder whose embeddings have not spread out: positives' and
-    # negatives' similarities converge at the end (docs/studies/2026-12-21-demo-settings.md).
-    pretrain_lr_schedule: str = "constant"
-    # The ``model:`` keys of a grmc pretrain config beyond the budget above, each given to every
-    # pretrained method whose constructor takes it (None: the method's default). The MoCo family's:
-    # - queue_size 512: 16 batches of keys, recent enough to come from a similar key encoder;
-    # - key_momentum 0.99: the paper's 0.999 suits 10^5 steps; after 125 steps it would leave the key
+    # A partial grmc pretrain config that both pretrained methods share (docs/configs.md): ``model``
+    # keys go to every method whose constructor takes them (None: the method's default).
+    # - trainer.max_steps 125: two pretraining seeds of each method within the demo's budget;
+    # - model.lr 0.015: the paper's SGD lr;
+    # - model.lr_schedule constant: a cosine decay to 0 within ~150 steps lets the key encoder catch up
+    #   with a query encoder whose embeddings have not spread out: positives' and negatives' similarities
+    #   converge at the end (docs/studies/2026-12-21-demo-settings.md);
+    # - model.queue_size 512: 16 batches of keys, recent enough to come from a similar key encoder;
+    # - model.key_momentum 0.99: the paper's 0.999 suits 10^5 steps; after 125 steps it would leave the key
     #   encoder 88 % at its random init, 0.99 keeps ~28 %;
-    # - bn_splits 4: single-device shuffle-BN, 4 groups of 8 with their own BN statistics;
-    # - proj_batch_norm: without BatchNorm in the projection head the queries of a batch nearly
+    # - model.bn_splits 4: single-device shuffle-BN, 4 groups of 8 with their own BN statistics;
+    # - model.proj_batch_norm: without BatchNorm in the projection head the queries of a batch nearly
     #   collapse (a shared component dominates pooled ReLU features) and the loss rises; with it the
     #   queries stay apart and grmc's loss falls after the queue fills
-    #   (docs/studies/2026-12-21-demo-settings.md).
-    pretrain_model: Mapping[str, Any] = dataclasses.field(default_factory=lambda: dict(
-        queue_size=512, key_momentum=0.99, bn_splits=4, proj_batch_norm=True))
+    #   (docs/studies/2026-12-21-demo-settings.md);
+    # - probe.every_n_steps: the online depth probe on the synthetic validation scenes.
+    pretrain: Mapping[str, Any] = dataclasses.field(default_factory=lambda: {
+        "model": dict(batch_size=32, lr=0.015, lr_schedule="constant", queue_size=512, key_momentum=0.99,
+                      bn_splits=4, proj_batch_norm=True),
+        "trainer": {"max_steps": 125}, "data": {"num_workers": 0}, "probe": {"every_n_steps": 50}})
     # One pretraining run per method: every fine-tuning seed starts from it, so the seeds' spread is the
     # fine-tuning's alone (``--pretrain-seeds 0 1`` adds the pretraining's; grmc benchmark --profile cpu
     # has two). A second seed did not fit beside the whole pool.
     pretrain_seeds: Sequence[int] = (0,)
     pretrain_methods: Sequence[str] = ("grmc", "moco")
-    probe_every: PositiveInt = 50
     train_images: PositiveInt = 1000
     # The calibrated ladder's two ends (benchmarks/calibrate.py): 1 % of the pool, the paper's smallest
     # budget, where random init sits at the prior, and the whole pool, where it climbs well above it.
@@ -144,31 +152,28 @@ class DemoSettings:
     # epochs of 1000 labels (2000 steps), so more of them would not fit the demo's 15 minutes.
     whole_pool_methods: Sequence[str] | None = ("random",)
     whole_pool_seeds: Annotated[int | None, Bound(ge=1)] = 2
-    # chosen on the validation scenes: at Adam 1e-3 every init's validation d1 with 10 labels
-    # levels off by steps 100-125; 150 steps keep a short plateau and fit the budget
-    # (docs/studies/2026-12-21-demo-settings.md).
-    finetune_steps: PositiveInt = 150
-    # None: every budget trains ``finetune_steps``. An integer: each budget trains that many epochs of
-    # its labeled set, as the paper does (20 for DenseDepth), and never fewer than ``finetune_steps``
-    # steps, so a larger budget is not scored after fewer updates per label than a smaller one.
-    # 16 rather than the paper's and --profile cpu's 20: the whole pool then trains 2000 steps instead of
-    # 2500, which is what fits the demo's 15 minutes, and random init still climbs well above the prior
-    # there (docs/studies/2026-12-21-demo-settings.md). The 1 % budget trains its 150 steps either way.
-    finetune_epochs: Annotated[int | None, Bound(ge=1)] = 16
-    finetune_batch_size: PositiveInt = 8
-    finetune_lr: Positive = 1e-3
-    # The ``model:`` keys of a grmc finetune config that the demo does not set per run, each given to
-    # every fine-tuned init (None or absent: DepthModel's default, which also checks each value;
-    # e.g. decoder_width, the head's channels / the deepest encoder channels, or encoder_lr_scale, the
-    # encoder's share of finetune_lr, never given to the frozen readout). The demo's:
-    # - lr_schedule cosine: decayed to ~0 at the last step, so a run is scored where it settled, not
+    # A partial grmc finetune config that every fine-tuned init shares; ``model`` keys are DepthModel's
+    # (None or absent: its default, which also checks each value; e.g. decoder_width, the head's channels
+    # / the deepest encoder channels, or encoder_lr_scale, the encoder's share of model.lr, never given to
+    # the frozen readout).
+    # - trainer.max_epochs 16 with min_steps 150: each budget trains that many epochs of its labeled set,
+    #   as the paper does (20 for DenseDepth), and never fewer than 150 steps, so a larger budget is not
+    #   scored after fewer updates per label than a smaller one. 16 rather than the paper's and --profile
+    #   cpu's 20: the whole pool then trains 2000 steps instead of 2500, which is what fits the demo's 15
+    #   minutes, and random init still climbs well above the prior there. The 1 % budget trains its 150
+    #   steps either way: at Adam 1e-3 every init's validation d1 with 10 labels levels off by steps
+    #   100-125, and 150 keep a short plateau (docs/studies/2026-12-21-demo-settings.md). trainer.max_steps
+    #   instead: that many steps at every budget.
+    # - trainer.val_every_n_steps 25: validation d1 at least that often (a sixth of a longer run), on
+    #   data.val_images validation scenes;
+    # - model.lr_schedule cosine: decayed to ~0 at the last step, so a run is scored where it settled, not
     #   wherever its last batches left it ("constant" keeps the lr);
-    # - fused_adam: one kernel per Adam step instead of torch's per-tensor loop on the CPU, the same
+    # - model.fused_adam: one kernel per Adam step instead of torch's per-tensor loop on the CPU, the same
     #   update, faster (docs/performance.md).
-    finetune_model: Mapping[str, Any] = dataclasses.field(default_factory=lambda: dict(
-        lr_schedule="cosine", fused_adam=True))
-    val_every: PositiveInt = 25
-    val_images: PositiveInt = 32
+    finetune: Mapping[str, Any] = dataclasses.field(default_factory=lambda: {
+        "model": dict(lr=1e-3, lr_schedule="cosine", fused_adam=True),
+        "trainer": {"max_epochs": 16, "min_steps": 150, "val_every_n_steps": 25},
+        "data": {"batch_size": 8, "val_images": 32}})
     # Lightning's precision of every pretraining and fine-tuning run; scoring always runs in float32.
     # bfloat16 convolutions with float32 weights are faster per step on a CPU with AVX512-BF16 or AMX
     # and on GPUs since Ampere, and random init learns alike (docs/studies/2026-12-21-demo-settings.md);
@@ -180,7 +185,6 @@ class DemoSettings:
     seeds: Sequence[int] = (0, 1, 2)  # three keep every init at both budgets near the 15-minute target
     test_images: PositiveInt = 100
     eval_split: Literal["test", "validation"] = "test"
-    num_workers: NonNegativeInt = 0
     device: str = "cpu"
     keep_checkpoints: Literal["all", "figures"] = "figures"
     # cells in worker processes (None / 0: one per usable core, at most 8; 1 on a GPU), each with
@@ -193,7 +197,14 @@ class DemoSettings:
     tiny: bool = False
 
     #: the fields that every layer (--tiny, --config, flags, --set) updates key by key
-    SECTIONS = ("pretrain_model", "finetune_model")
+    SECTIONS = ("pretrain", "finetune")
+    #: how an error names a section key (presets.apply_length_rule)
+    setting_label = staticmethod(_label)
+
+    @staticmethod
+    def check_layer(layer: Mapping[str, Any]) -> None:
+        """Each section key of one layer of settings alone (presets.layered_values)."""
+        check_sections(layer, _LAYOUTS, _BUDGETS, _label, tied=False)
 
     def preset_values(self, given: frozenset[str]) -> dict[str, Any]:
         """With ``tiny``: ``grmc_plugin/configs/presets/demo_tiny.yaml``, for every field the caller did not pass.
@@ -227,31 +238,34 @@ class DemoSettings:
         for name in ("seeds", "pretrain_seeds"):
             check_seeds(name, getattr(self, name))
         _check_methods(self)
-        if self.unlabeled_images < self.pretrain_batch_size:
-            raise ConfigError(f"unlabeled_images ({self.unlabeled_images}) must be >= the pretraining batch "
-                              f"({self.pretrain_batch_size})")
-        check_pretrain_section(self.pretrain_model, lambda key: f"pretrain_model.{key}", _PRETRAIN_BUDGET)
-        check_finetune_section(self.finetune_model, lambda key: f"finetune_model.{key}", _FINETUNE_BUDGET)
+        check_sections(self, _LAYOUTS, _BUDGETS, _label)
+        if get_path(self.pretrain, "trainer.max_steps") is None:
+            raise ConfigError(f"{_label('pretrain.trainer.max_steps')}: the demo pretrains every method for a "
+                              "number of steps; give one")
         for method in self.pretrain_methods:  # the rules live with the method (check_arguments)
             cls = get_method(method)
+            arguments = {**method_arguments(cls), **self.pretrain_arguments(method)}
             try:
-                cls.check_arguments({**method_arguments(cls), **self.pretrain_arguments(method)})
+                cls.check_arguments(arguments)
             except ConfigError as err:
                 raise ConfigError(f"pretraining {method}: {err}") from None
+            if self.unlabeled_images < arguments["batch_size"]:
+                raise ConfigError(f"unlabeled_images ({self.unlabeled_images}) must be >= the pretraining batch "
+                                  f"({arguments['batch_size']})")
 
     def pretrain_arguments(self, method: str) -> dict[str, Any]:
         """The constructor arguments ``method`` is pretrained with.
 
-        Every method gets the same architecture, input, batch, lr and schedule;
-        each ``pretrain_model`` key (the MoCo family's queue, key momentum,
-        shuffle-BN groups, projection BatchNorm) goes to each method whose
-        constructor takes it, and a method that sizes itself by the unlabeled
-        set (Exemplar's seed images) gets that size, as in ``grmc benchmark``.
+        Every method gets the same architecture and input; each
+        ``pretrain.model`` key (batch, lr and schedule; the MoCo family's
+        queue, key momentum, shuffle-BN groups, projection BatchNorm) goes to
+        each method whose constructor takes it, and a method that sizes itself
+        by the unlabeled set (Exemplar's seed images) gets that size, as in
+        ``grmc benchmark``.
         """
-        budget = {arg: getattr(self, field) for arg, field in _PRETRAIN_BUDGET.items()}
-        budget["input_size"] = list(self.input_size)  # a config holds lists, as YAML writes them
+        budget = {"arch": self.arch, "input_size": list(self.input_size)}  # a config holds lists, as YAML does
         view = method_view(method)
-        return {**budget, **view.section_arguments(self.pretrain_model),
+        return {**budget, **view.section_arguments(get_path(self.pretrain, "model") or {}),
                 **view.dataset_arguments(self.unlabeled_images)}
 
     @property
@@ -283,15 +297,21 @@ class DemoSettings:
         """The largest budget ``method`` is fine-tuned at: Figs. 4-5 show its first seed's network there."""
         return max(n for n in self.labels if method in self.runs_at(n)[0])
 
+    def finetune_value(self, path: str) -> Any:
+        """What every fine-tuning run gets at ``path`` of ``finetune`` (``"data.batch_size"``), default included."""
+        return stage_value(self.finetune, "finetune", path)
+
     def finetune_steps_for(self, labels: int) -> int:
-        """Optimizer steps of a fine-tuning run with ``labels`` labeled scenes (see ``finetune_epochs``)."""
-        if self.finetune_epochs is None:
-            return self.finetune_steps
-        return epoch_steps(self.finetune_epochs, labels, self.finetune_batch_size, self.finetune_steps)
+        """Optimizer steps of a fine-tuning run with ``labels`` labeled scenes (see ``finetune``)."""
+        steps = get_path(self.finetune, "trainer.max_steps")
+        if steps:
+            return int(steps)
+        return epoch_steps(self.finetune_value("trainer.max_epochs"), labels, self.finetune_value("data.batch_size"),
+                           get_path(self.finetune, "trainer.min_steps") or 1)
 
     def val_every_for(self, labels: int) -> int:
-        """Validation interval of a run with ``labels`` labels: ``val_every``, or a sixth of a longer run."""
-        return max(self.val_every, self.finetune_steps_for(labels) // 6)
+        """Validation interval of a run with ``labels`` labels: ``val_every_n_steps``, or a sixth of a longer run."""
+        return max(get_path(self.finetune, "trainer.val_every_n_steps") or 1, self.finetune_steps_for(labels) // 6)
 
     def pretrain_seed_for(self, seed: int) -> int:
         """The pretraining seed whose encoders fine-tuning seed ``seed`` starts from."""

@@ -1,4 +1,4 @@
-"""The ``finetune_model`` section of ``grmc benchmark`` and ``grmc demo``: DepthModel's own arguments.
+"""The ``finetune.model`` section of ``grmc benchmark`` and ``grmc demo``: DepthModel's own arguments.
 
 Every cell fine-tunes a :class:`~grmc_plugin.depth.DepthModel`. The grid sets
 the arguments that make one cell unlike another (``encoder``, ``arch``,
@@ -7,7 +7,7 @@ setting); every other constructor argument (``fused_adam``, ``lr_schedule``,
 ``decoder_width``, ``encoder_lr_scale``, ``loss``, ...) is a key of the
 section, as in the ``model:`` section of a ``grmc finetune`` config, and
 DepthModel's own annotations check its value. The section is the fine-tuning
-counterpart of ``pretrain_model`` (:mod:`~grmc_plugin.experiments.method_view`).
+counterpart of ``pretrain.model`` (:mod:`~grmc_plugin.experiments.method_view`).
 
 Example::
 
@@ -38,26 +38,30 @@ def _defaults() -> dict[str, Any]:
 
 
 def check_finetune_section(section: Mapping[str, Any], name: Callable[[str], str],
-                           budget: Mapping[str, str]) -> None:
-    """A one-line :class:`ConfigError` for a ``finetune_model`` key DepthModel does not take, or a bad value.
+                           budget: Mapping[str, str], tied: bool = True) -> None:
+    """A one-line :class:`ConfigError` for a ``finetune.model`` key DepthModel does not take, or a bad value.
 
     ``name(key)`` is how the error names the key (a flag, or
-    ``finetune_model.<key>``); ``budget`` maps the arguments that the grid
-    sets per cell to the setting that holds them (``{"lr": "--finetune-lr"}``).
+    ``finetune.model.<key>``); ``budget`` maps the arguments that the grid
+    sets per cell to the setting that holds them (``{"head": "--heads"}``).
+    ``tied=False`` checks each key alone, not the names and rules between
+    keys (one layer of settings, whose other keys may come from another).
     """
     known = [k for k in _defaults() if k not in budget]
     for key, value in section.items():
         if key in budget:
-            raise ConfigError(f"{name(key)}: each cell's {key} comes from {budget[key]}, not a finetune_model key")
+            raise ConfigError(f"{name(key)}: each cell's {key} comes from {budget[key]}, not a finetune.model key")
         if key not in known:
-            raise ConfigError(f"{name(key)}: DepthModel takes no {key!r} (finetune_model keys: {', '.join(known)})")
+            raise ConfigError(f"{name(key)}: DepthModel takes no {key!r} (finetune.model keys: {', '.join(known)})")
         if value is not None:
             check_values({key: value}, declarations(DepthModel), label=name)
+    if not tied:
+        return
     given = {k: v for k, v in section.items() if v is not None}
     try:  # the names (loss) and the rules between keys (min_depth < max_depth), before any cell runs
         DepthModel.check_arguments({**_defaults(), **given})
     except ConfigError as err:
-        raise ConfigError(f"finetune_model: {err}") from None
+        raise ConfigError(f"finetune.model: {err}") from None
 
 
 def finetune_arguments(section: Mapping[str, Any], frozen: bool) -> dict[str, Any]:

@@ -35,9 +35,11 @@ from grmc_plugin.experiments.cells import (
     synthetic_prior_scores,
 )
 from grmc_plugin.experiments.efficiency import fraction_key
-from grmc_plugin.experiments.finetune_view import finetune_arguments
+from grmc_plugin.experiments.finetune_view import finetune_arguments, finetune_value
 from grmc_plugin.experiments.method_view import MethodView, method_view
 from grmc_plugin.experiments.paper import SHIFT_DESCRIPTION, SHIFT_SPLIT, TABLE2_METHODS, TABLE3_METHODS, arch_for
+from grmc_plugin.experiments.presets import get_path
+from grmc_plugin.experiments.stages import stage_value
 from grmc_plugin.methods.base import method_arguments
 from grmc_plugin.registry import get_method
 
@@ -49,36 +51,38 @@ if TYPE_CHECKING:  # pragma: no cover
 # ======================================================================================
 def benchmark_pretrain_config(s: BenchmarkSettings, method: str, arch: str, seed: int, run_dir: Path,
                               data_path: str | None, num_unlabeled: int | None) -> dict:
-    view = method_view(method)
-    model: dict[str, Any] = {"arch": arch, "batch_size": s.pretrain_batch_size}
+    view, pre = method_view(method), s.pretrain
+    model: dict[str, Any] = {"arch": arch}
     model["input_size"] = list(s.input_size) if s.input_size is not None else [480, 640]
-    # the section's keys go to every method whose constructor takes them (grmc, moco, a plug-in's)
-    model.update(view.section_arguments(s.pretrain_model))
-    if s.pretrain_lr_schedule:
-        model["lr_schedule"] = s.pretrain_lr_schedule
+    # the section's model keys go to every method whose constructor takes them (grmc, moco, a plug-in's)
+    model.update(view.section_arguments(get_path(pre, "model") or {}))
     model.update(_protocol_pretrain(s, view, model, num_unlabeled))  # the same for every method
     if num_unlabeled is not None:
         model.update(view.dataset_arguments(int(num_unlabeled)))
     trainer: dict[str, Any] = {"run_dir": str(run_dir), "seed": int(seed), "device": s.device, "progress_bar": False}
-    if s.pretrain_steps:
-        steps, every = steps_multiple(s.pretrain_steps, s.checkpoint_every)
+    checkpoint_every = int(stage_value(pre, "pretrain", "trainer.checkpoint_every_n_steps"))
+    epochs = int(stage_value(pre, "pretrain", "trainer.max_epochs"))
+    if get_path(pre, "trainer.max_steps"):
+        steps, every = steps_multiple(int(get_path(pre, "trainer.max_steps")), checkpoint_every)
         trainer.update(max_steps=steps, max_epochs=10**6, checkpoint_every_n_steps=every,
                        log_every_n_steps=max(1, min(10, steps // 5)))
     elif num_unlabeled is not None:
         # Epochs over the whole unlabeled pool, as optimizer steps: every method gets the same
         # step budget, also one that trains on a subset of the pool (Exemplar's seed images
         # would otherwise get 200 epochs of 8,000 images, ~6x fewer steps).
-        steps = int(s.pretrain_epochs) * max(1, int(num_unlabeled) // int(s.pretrain_batch_size))
-        trainer.update(max_steps=steps, max_epochs=10**6, checkpoint_every_n_steps=min(int(s.checkpoint_every), steps))
+        batch = {**method_arguments(view.cls), **model}["batch_size"]
+        steps = epochs * max(1, int(num_unlabeled) // int(batch))
+        trainer.update(max_steps=steps, max_epochs=10**6, checkpoint_every_n_steps=min(checkpoint_every, steps))
     else:
-        trainer.update(max_epochs=int(s.pretrain_epochs), checkpoint_every_n_steps=s.checkpoint_every)
+        trainer.update(max_epochs=epochs, checkpoint_every_n_steps=checkpoint_every)
     cfg = {"method": method, "model": model,
-           "data": {"path": data_path, "num_workers": int(s.num_workers)}, "trainer": trainer}
-    if s.probe_every:
+           "data": {"path": data_path, "num_workers": int(stage_value(pre, "pretrain", "data.num_workers"))},
+           "trainer": trainer}
+    if get_path(pre, "probe.every_n_steps"):
         # the synthetic validation scenes, or NYU's train split: a probe on the test file would
         # let a setting be chosen on the images Tables 1 and 2 report
         probe = {"data": "synthetic"} if not s.nyu else {"data": s.nyu, "split": "train"}
-        cfg["probe"] = {**probe, "every_n_steps": int(s.probe_every)}
+        cfg["probe"] = {**probe, "every_n_steps": int(get_path(pre, "probe.every_n_steps"))}
     return cfg
 
 
@@ -117,24 +121,26 @@ def _protocol_pretrain(s: BenchmarkSettings, view: MethodView, model: Mapping[st
 
 def benchmark_finetune_config(s: BenchmarkSettings, encoder: str, arch: str, head: str, seed: int, run_dir: Path,
                               fraction: float | None, num_labeled: int, frozen: bool = False) -> dict:
-    data: dict[str, Any] = {"path": s.nyu, "batch_size": int(s.finetune_batch_size), "subset_seed": int(seed),
-                            "label_fraction": fraction}
+    ft = s.finetune
+    batch = int(stage_value(ft, "finetune", "data.batch_size"))
+    data: dict[str, Any] = {"path": s.nyu, "batch_size": batch, "subset_seed": int(seed), "label_fraction": fraction}
     if s.nyu:
-        data["num_workers"] = int(s.num_workers)
+        data["num_workers"] = int(stage_value(ft, "finetune", "data.num_workers"))
     else:
         data.update(num_workers=0, synthetic_images=int(s.synthetic_train), synthetic_size=list(s.input_size))
     trainer: dict[str, Any] = {"run_dir": str(run_dir), "seed": int(seed), "device": s.device, "progress_bar": False}
-    if s.finetune_steps:
-        total = s.finetune_steps
-    else:  # epochs -> steps, so that the last step lands on a checkpoint (see steps_multiple)
-        total = epoch_steps(s.finetune_epochs, num_labeled, s.finetune_batch_size, s.finetune_min_steps or 1)
-    steps, every = steps_multiple(total, s.checkpoint_every)
+    total = get_path(ft, "trainer.max_steps")
+    if not total:  # epochs -> steps, so that the last step lands on a checkpoint (see steps_multiple)
+        total = epoch_steps(stage_value(ft, "finetune", "trainer.max_epochs"), num_labeled, batch,
+                            get_path(ft, "trainer.min_steps") or 1)
+    steps, every = steps_multiple(total, stage_value(ft, "finetune", "trainer.checkpoint_every_n_steps"))
     trainer.update(max_steps=steps, max_epochs=10**6, checkpoint_every_n_steps=every,
                    log_every_n_steps=max(1, min(10, steps // 5)))
-    model = {"encoder": encoder, "arch": arch, "head": head, "lr": float(s.finetune_lr)}
+    section = get_path(ft, "model") or {}
+    model = {"encoder": encoder, "arch": arch, "head": head, "lr": float(finetune_value(section, "lr"))}
     if frozen:
         model["freeze_encoder"] = True
-    model.update(finetune_arguments(s.finetune_model, frozen))
+    model.update({k: v for k, v in finetune_arguments(section, frozen).items() if k != "lr"})
     model.update(s.protocol_switches["finetune"].get(head, {}))
     return {"model": model, "data": data, "trainer": trainer}
 
@@ -247,8 +253,9 @@ def unlabeled_source(run: BenchmarkRun) -> tuple[str | None, int | None]:
         return s.nyu, None
     if not s.nyu:
         run.cells.note("rendering the unlabeled synthetic images")
+        workers = int(stage_value(s.pretrain, "pretrain", "data.num_workers"))
         path = materialize_unlabeled(run.out / "data" / "unlabeled", s.synthetic_unlabeled, s.input_size,
-                                     num_workers=min(2, int(s.num_workers)))
+                                     num_workers=min(2, workers))
         return str(path), int(s.synthetic_unlabeled)
     return s.nyu, len(open_dataset(s.nyu, labeled=False))
 

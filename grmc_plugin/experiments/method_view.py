@@ -17,7 +17,7 @@ defines none, so the method base carries no benchmark protocol:
 Which shared settings a method takes (``queue_size``, ``key_momentum``,
 ``bn_splits``, ``proj_batch_norm``) is read off its constructor
 (:meth:`MethodView.takes`), and ``requires_training`` is the method's own
-attribute, which ``grmc pretrain`` reads too. A grid's ``pretrain_model``
+attribute, which ``grmc pretrain`` reads too. A grid's ``pretrain.model``
 section (the ``model:`` keys of a ``grmc pretrain`` config) goes to each
 method whose constructor takes the key (:meth:`MethodView.section_arguments`);
 :func:`check_pretrain_section` refuses a key no method takes and a value its
@@ -63,7 +63,7 @@ class MethodView:
         return argument in method_arguments(self.cls)
 
     def section_arguments(self, section: Mapping[str, Any]) -> dict[str, Any]:
-        """The keys of a ``pretrain_model`` section that the method's constructor takes (``None``: its default)."""
+        """The keys of a ``pretrain.model`` section that the method's constructor takes (``None``: its default)."""
         return {k: v for k, v in section.items() if v is not None and self.takes(k)}
 
     def images_per_epoch(self, num_images: int, model: Mapping[str, Any]) -> int:
@@ -86,12 +86,12 @@ def method_view(name: str) -> MethodView:
 
 def check_pretrain_section(section: Mapping[str, Any], name: Callable[[str], str],
                            budget: Mapping[str, str]) -> None:
-    """A one-line :class:`ConfigError` for a ``pretrain_model`` key that no method takes, or a bad value.
+    """A one-line :class:`ConfigError` for a ``pretrain.model`` key that no method takes, or a bad value.
 
     ``name(key)`` is how the error names the key (a flag, or
-    ``pretrain_model.<key>``). ``budget`` maps the constructor arguments
+    ``pretrain.model.<key>``). ``budget`` maps the constructor arguments
     that the grid gives every method alike to the setting that holds them
-    (``{"batch_size": "pretrain_batch_size"}``): they have that one home,
+    (``{"input_size": "--input-size"}``): they have that one home,
     never the section. A value is checked against the declaration of
     the first registered method that takes it; rules that tie it to other
     arguments (a queue that is a multiple of the batch) are each method's
@@ -102,7 +102,7 @@ def check_pretrain_section(section: Mapping[str, Any], name: Callable[[str], str
     for key, value in section.items():
         if key in budget:
             raise ConfigError(f"{name(key)}: every method gets the same {key}; set {budget[key]}, "
-                              "not a pretrain_model key")
+                              "not a pretrain.model key")
         takers = [v for v in trained if v.takes(key)]
         if not takers:
             raise ConfigError(f"{name(key)}: no registered pretraining method takes {key!r} "

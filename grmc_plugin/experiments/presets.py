@@ -10,15 +10,18 @@ order, lowest first::
 A value the caller gave wins over the preset even when it equals the default:
 the preset fills only the fields the caller did not pass (:func:`with_preset`),
 so ``--profile cpu --seeds 0`` runs one seed. A *section* (a field the class
-lists in ``SECTIONS``, such as ``pretrain_model``) is a mapping that every
-layer updates key by key, as ``grmc pretrain``'s ``--set model.queue_size=...``
-updates its config: ``--set pretrain_model.queue_size=1024`` changes that key
-and keeps the preset's others; a key set to ``null`` is left to the method's default.
+lists in ``SECTIONS``: ``pretrain`` and ``finetune``, partial ``grmc pretrain``
+and ``grmc finetune`` configs) is a mapping that every layer updates key by
+key at every depth, as ``grmc pretrain``'s ``--set model.queue_size=...``
+updates its config: ``--set pretrain.model.queue_size=1024`` changes that key
+and keeps the preset's others; a key set to ``null`` is left to the run's
+default. A length given in steps replaces a lower layer's in epochs and the
+other way round (:func:`apply_length_rule`).
 
 Example::
 
     >>> sorted(load_preset("demo", "tiny"))[:3]
-    ['finetune_batch_size', 'finetune_epochs', 'finetune_steps']
+    ['finetune', 'input_size', 'labels']
     >>> preset_names("benchmark")
     ['cpu', 'nyu', 'quick', 'synthetic']
 """
@@ -37,7 +40,8 @@ from grmc_plugin.declared import check_values, declarations
 from grmc_plugin.errors import ConfigError
 
 __all__ = ["PRESET_DIR", "with_preset", "preset_names", "load_preset", "layered_values", "sections_of",
-           "merge_sections", "flags_into_sections", "flag_values"]
+           "merge_sections", "get_path", "flags_into_sections", "flag_values", "section_flag_label",
+           "apply_length_rule"]
 
 #: where the preset files live (shipped with the package)
 PRESET_DIR = Path(__file__).resolve().parents[1] / "configs" / "presets"
@@ -69,9 +73,12 @@ def with_preset(cls: type[T]) -> type[T]:
         for key, value in preset.items():
             if key not in given:
                 setattr(self, key, value)
+        label = getattr(cls, "setting_label", lambda path: path)
         for key in sections_of(cls):  # defaults < preset < the caller's, key by key
-            layers = [_field_default(fields[key]), preset.get(key), getattr(self, key) if key in given else None]
-            setattr(self, key, merge_sections(key, *layers))
+            caller = getattr(self, key) if key in given else None
+            lower = merge_sections(key, _field_default(fields[key]), preset.get(key))
+            apply_length_rule(lower, caller, label, key)
+            setattr(self, key, merge_sections(key, lower, caller))
         for name in names:  # YAML, the command line and callers give lists: hold every sequence as a tuple
             if isinstance(getattr(self, name), list):
                 setattr(self, name, tuple(getattr(self, name)))
@@ -86,10 +93,11 @@ def sections_of(cls: type) -> tuple[str, ...]:
 
 
 def merge_sections(name: str, *layers: Mapping[str, Any] | None) -> dict[str, Any]:
-    """One section from its layers, lowest first: later keys win.
+    """One section from its layers, lowest first: later keys win, and a mapping merges into a mapping key by key.
 
-    A ``None`` value stays, so that it keeps overriding the layers below when
-    the settings are copied; it means "not given" to the method (its default).
+    So ``{"trainer": {"max_steps": 9}}`` over a preset's ``trainer`` keeps its
+    other keys. A ``None`` value stays, so that it keeps overriding the layers
+    below when the settings are copied; it means "not given" to the run (its default).
     """
     merged: dict[str, Any] = {}
     for layer in layers:
@@ -97,34 +105,86 @@ def merge_sections(name: str, *layers: Mapping[str, Any] | None) -> dict[str, An
             continue
         if not isinstance(layer, Mapping) or not all(isinstance(k, str) for k in layer):
             raise ConfigError(f"{name} must be a mapping of names to values, got {layer!r}")
-        merged.update(layer)
+        for key, value in layer.items():
+            below = merged.get(key)
+            if isinstance(value, Mapping):
+                merged[key] = merge_sections(f"{name}.{key}", below if isinstance(below, Mapping) else None, value)
+            else:
+                merged[key] = value
     return merged
 
 
-def flags_into_sections(flags: Mapping[str, Any], section_flags: Mapping[str, tuple[str, str]]) -> dict[str, Any]:
-    """Parsed flags with each section key's flag moved into its section.
+def get_path(section: Mapping[str, Any], path: str) -> Any:
+    """The value at a dotted ``path`` of nested mappings (``"trainer.max_steps"``), or ``None`` where there is none."""
+    value: Any = section
+    for key in path.split("."):
+        if not isinstance(value, Mapping):
+            return None
+        value = value.get(key)
+    return value
 
-    ``section_flags`` maps a flag's dest to the ``(section, key)`` it sets
-    (``{"queue_size": ("pretrain_model", "queue_size")}``).
+
+def _at_path(path: str, value: Any) -> dict[str, Any]:
+    """``"trainer.max_steps", 9`` -> ``{"trainer": {"max_steps": 9}}``."""
+    head, _, rest = path.partition(".")
+    return {head: _at_path(rest, value) if rest else value}
+
+
+def flags_into_sections(flags: Mapping[str, Any], section_flags: Mapping[str, tuple[str, ...]]) -> dict[str, Any]:
+    """Parsed flags with each section key's flag moved to the dotted paths it sets.
+
+    ``section_flags`` maps a flag's dest to the paths it sets
+    (``{"pretrain_steps": ("pretrain.trainer.max_steps",)}``; one flag may set several).
     """
     out = {k: v for k, v in flags.items() if k not in section_flags}
-    for dest, (section, key) in section_flags.items():
+    for dest, paths in section_flags.items():
         if dest in flags:
-            out[section] = {**out.get(section, {}), key: flags[dest]}
+            for path in paths:
+                section = path.partition(".")[0]
+                out[section] = merge_sections(section, out.get(section), _at_path(path, flags[dest])[section])
     return out
 
 
-def flag_values(settings: Any, section_flags: Mapping[str, tuple[str, str]],
-                unset: Callable[[str, str], Any] = lambda section, key: None) -> dict[str, Any]:
+def flag_values(settings: Any, section_flags: Mapping[str, tuple[str, ...]],
+                unset: Callable[[str], Any] = lambda path: None) -> dict[str, Any]:
     """``settings`` as its flags name it: its fields, and each section key that has a flag (by the flag's dest).
 
-    A key the section does not hold (or holds as ``None``) is ``unset(section, key)``: what it runs with.
+    A flag reads the first path it sets; where the section holds nothing (or
+    ``None``) there, it is ``unset(path)``: what the run gets.
     """
-    def value(section: str, key: str) -> Any:
-        given = getattr(settings, section).get(key)
-        return unset(section, key) if given is None else given
+    plain = dataclasses.asdict(settings)
 
-    return {**dataclasses.asdict(settings), **{dest: value(*where) for dest, where in section_flags.items()}}
+    def value(path: str) -> Any:
+        given = get_path(plain, path)
+        return unset(path) if given is None else given
+
+    return {**plain, **{dest: value(paths[0]) for dest, paths in section_flags.items()}}
+
+
+def section_flag_label(section_flags: Mapping[str, tuple[str, ...]]) -> Callable[[str], str]:
+    """How an error names a section key: the flag that sets its dotted path (``--pretrain-steps``), or the path."""
+    flags = {path: "--" + dest.replace("_", "-") for dest, paths in section_flags.items() for path in paths}
+    return lambda path: flags.get(path, path)
+
+
+def apply_length_rule(lower: dict[str, Any], caller: Mapping[str, Any] | None, label: Callable[[str], str],
+                      section: str) -> None:
+    """A run's length given in steps (epochs) by the caller replaces the lower layers' in epochs (steps).
+
+    In ``section``'s ``trainer``: ``max_steps`` and ``max_epochs`` are
+    alternatives, and ``min_steps`` (the floor of a length in epochs) goes
+    with ``max_epochs``. Both given by one caller is an error naming them.
+    """
+    given = get_path(caller or {}, "trainer") or {}
+    steps, epochs = given.get("max_steps") is not None, given.get("max_epochs") is not None
+    if steps and epochs:
+        raise ConfigError(f"give {label(f'{section}.trainer.max_steps')} or "
+                          f"{label(f'{section}.trainer.max_epochs')}, not both")
+    trainer = lower.get("trainer")
+    if not isinstance(trainer, dict) or not (steps or epochs):
+        return
+    dropped = ("max_epochs", "min_steps") if steps else ("max_steps",)
+    lower["trainer"] = {**trainer, **{key: None for key in dropped if key in trainer}}
 
 
 def _field_default(f: dataclasses.Field) -> Any:
@@ -150,8 +210,9 @@ def layered_values(cls: type, config: str | None, flags: Mapping[str, Any], sets
                    command: str) -> dict[str, Any]:
     """The keyword arguments of ``cls`` from ``--config FILE`` < explicit ``flags`` < ``--set KEY=VALUE``.
 
-    Every key is checked against ``cls``' fields and their annotations; the
-    preset comes below all of them when the settings are resolved.
+    Every key is checked against ``cls``' fields and their annotations, and
+    each section key by the class's ``check_layer`` (so an error names the
+    file it is in); the preset comes below all of them when the settings are resolved.
     """
     names = [f.name for f in dataclasses.fields(cls)]
     sections = sections_of(cls)
@@ -168,18 +229,24 @@ def layered_values(cls: type, config: str | None, flags: Mapping[str, Any], sets
         # types only: the bounds are checked once the preset is in, by the class's validate()
         check_values(layer, declarations(cls), command, source, bounds=False)
         for key, value in layer.items():
-            values[key] = merge_sections(f"{source}: {command}.{key}", values.get(key), value) if (
-                key in sections) else value
+            if key not in sections:
+                values[key] = value
+                continue
+            values[key] = merge_sections(f"{source}: {command}.{key}", values.get(key), value)
+            try:
+                getattr(cls, "check_layer", lambda layer: None)({key: value})
+            except ConfigError as err:
+                raise ConfigError(f"{source}: {err}") from None
     return values
 
 
 def _nest(sets: dict[str, Any], sections: Sequence[str]) -> dict[str, Any]:
-    """``{"pretrain_model.queue_size": 1024}`` -> ``{"pretrain_model": {"queue_size": 1024}}`` (sections only)."""
+    """``{"pretrain.model.queue_size": 1024}`` -> ``{"pretrain": {"model": {"queue_size": 1024}}}`` (sections only)."""
     out: dict[str, Any] = {}
     for key, value in sets.items():
         head, dot, rest = key.partition(".")
         if dot and head in sections and rest:
-            out[head] = {**out.get(head, {}), rest: value}
+            out[head] = merge_sections(head, out.get(head), _at_path(rest, value))
         else:
             out[key] = value
     return out

@@ -34,6 +34,8 @@ from grmc_plugin.experiments.paper import (
     ZERO_SHOT_METRICS,
     arch_for,
 )
+from grmc_plugin.experiments.presets import get_path
+from grmc_plugin.experiments.stages import stage_value
 from grmc_plugin.experiments.stats import PairedDifference, paired_difference
 from grmc_plugin.metrics import crop_description
 from grmc_plugin.runtime import environment_text
@@ -79,8 +81,11 @@ def benchmark_markdown(rows: Rows, s: BenchmarkSettings, eval_desc: Mapping[str,
 
 
 def _header_lines(s: BenchmarkSettings, eval_desc: Mapping[str, str]) -> list[str]:
-    seeds, model = list(s.seeds), s.pretrain_model
-    ft = finetune_arguments(s.finetune_model, frozen=False)  # the keys that differ from DepthModel's defaults
+    seeds, model = list(s.seeds), get_path(s.pretrain, "model") or {}
+    ft_model = get_path(s.finetune, "model") or {}
+    ft = finetune_arguments(ft_model, frozen=False)  # the keys that differ from DepthModel's defaults
+    steps, schedule, probe = (get_path(s.pretrain, "trainer.max_steps"), model.get("lr_schedule"),
+                              get_path(s.pretrain, "probe.every_n_steps"))
     lines = ["# GRMC benchmark: the paper's Tables I-III", ""]
     if s.smoke:
         lines += ["**Smoke run** (`--quick`): every cell runs a few steps on tiny images to check the pipeline; "
@@ -99,17 +104,18 @@ def _header_lines(s: BenchmarkSettings, eval_desc: Mapping[str, str]) -> list[st
         "",
         f"Preset `{s.preset}`; seeds {' '.join(map(str, seeds))} (mean ± sample std over seeds where there are "
         f"several); pretraining {pre}.",
-        f"Pretraining: input {_size_text(s.input_size)}, batch {s.pretrain_batch_size}, queue {model.get('queue_size')}, "
-        f"key momentum {model.get('key_momentum')}, " + (f"{s.pretrain_steps} steps" if s.pretrain_steps else
-                                                         f"{s.pretrain_epochs} epochs")
-        + (f", lr schedule {s.pretrain_lr_schedule}" if s.pretrain_lr_schedule else "")
+        f"Pretraining: input {_size_text(s.input_size)}, batch {model.get('batch_size')}, queue "
+        f"{model.get('queue_size')}, key momentum {model.get('key_momentum')}, "
+        + (f"{steps} steps" if steps else f"{stage_value(s.pretrain, 'pretrain', 'trainer.max_epochs')} epochs")
+        + (f", lr schedule {schedule}" if schedule else "")
         + (f", shuffle-BN as {model['bn_splits']} groups" if model.get("bn_splits") else "")
         + (", no BatchNorm in the projection head" if model.get("proj_batch_norm") is False else
            ", BatchNorm in the projection head")  # None: the methods' default, which has it
-        + (f", online depth probe every {s.probe_every} steps" if s.probe_every else "") + ".",
-        f"Fine-tuning: {'fused ' if finetune_value(ft, 'fused_adam') else ''}Adam lr {s.finetune_lr:g}"
+        + (f", online depth probe every {probe} steps" if probe else "") + ".",
+        f"Fine-tuning: {'fused ' if finetune_value(ft, 'fused_adam') else ''}Adam lr "
+        f"{finetune_value(ft_model, 'lr'):g}"
         + (f" ({ft['lr_schedule']} decay)" if "lr_schedule" in ft else "")
-        + f", batch {s.finetune_batch_size}, " + _finetune_length(s)
+        + f", batch {stage_value(s.finetune, 'finetune', 'data.batch_size')}, " + _finetune_length(s.finetune)
         + (f", decoder width {ft['decoder_width']:g}" if "decoder_width" in ft else "")
         + (f", the encoder at {ft['encoder_lr_scale']:g} x that lr" if "encoder_lr_scale" in ft else "")
         + _other_model_text(ft)
@@ -126,17 +132,18 @@ def _header_lines(s: BenchmarkSettings, eval_desc: Mapping[str, str]) -> list[st
 
 
 def _other_model_text(ft: Mapping[str, Any]) -> str:
-    """The ``finetune_model`` keys that the settings line does not spell out (``loss``, ``max_depth``, ...)."""
-    named = ("fused_adam", "lr_schedule", "decoder_width", "encoder_lr_scale")
+    """The ``finetune.model`` keys that the settings line does not spell out (``loss``, ``max_depth``, ...)."""
+    named = ("lr", "fused_adam", "lr_schedule", "decoder_width", "encoder_lr_scale")
     other = [f"{k} {v}" for k, v in ft.items() if k not in named]
     return f", DepthModel {', '.join(other)}" if other else ""
 
 
-def _finetune_length(s: BenchmarkSettings) -> str:
-    if s.finetune_steps:
-        return f"{s.finetune_steps} steps"
-    least = f" (at least {s.finetune_min_steps} steps)" if s.finetune_min_steps else ""
-    return f"{s.finetune_epochs} epochs of each budget's labels{least}"
+def _finetune_length(ft: Mapping[str, Any]) -> str:
+    if get_path(ft, "trainer.max_steps"):
+        return f"{get_path(ft, 'trainer.max_steps')} steps"
+    floor = get_path(ft, "trainer.min_steps")
+    least = f" (at least {floor} steps)" if floor else ""
+    return f"{stage_value(ft, 'finetune', 'trainer.max_epochs')} epochs of each budget's labels{least}"
 
 
 def _scored_line(zero_shot: str | None = None, clip_min: float = 1e-3) -> str:
@@ -393,8 +400,8 @@ def demo_markdown(results: Rows, s: DemoSettings) -> str:
 
 def demo_notes(s: DemoSettings, timing: Mapping[str, Any], verdict: Mapping[str, Any], eval_name: str) -> str:
     """The text above the demo's table: data, verdict, settings and timing."""
-    model = s.pretrain_model
-    ft = finetune_arguments(s.finetune_model, frozen=False)  # the keys that differ from DepthModel's defaults
+    model, ft_model = get_path(s.pretrain, "model") or {}, get_path(s.finetune, "model") or {}
+    ft = finetune_arguments(ft_model, frozen=False)  # the keys that differ from DepthModel's defaults
     lines = [
         "Synthetic indoor scenes (`grmc_plugin.data.synthetic`), not NYU Depth v2: the numbers are not comparable "
         "with the paper's.",
@@ -407,21 +414,25 @@ def demo_notes(s: DemoSettings, timing: Mapping[str, Any], verdict: Mapping[str,
         "",
         f"- encoder `{s.arch}`, head `{s.head}`, input {s.input_size[0]}x{s.input_size[1]}",
         f"- pretraining ({', '.join(s.pretrain_methods)}; identical MoCo settings): {s.unlabeled_images} unlabeled "
-        f"images, {s.pretrain_steps} steps, batch {s.pretrain_batch_size}, queue {model.get('queue_size')}, key "
-        f"momentum {model.get('key_momentum')}, SGD lr {s.pretrain_lr} ({s.pretrain_lr_schedule}), shuffle-BN as "
+        f"images, {get_path(s.pretrain, 'trainer.max_steps')} steps, batch {model.get('batch_size')}, queue "
+        f"{model.get('queue_size')}, key momentum {model.get('key_momentum')}, SGD lr {model.get('lr')} "
+        f"({model.get('lr_schedule')}), shuffle-BN as "
         f"{model.get('bn_splits')} groups, projection head {'with' if model.get('proj_batch_norm') else 'without'} "
         "BatchNorm; "
-        f"pretraining seeds {', '.join(map(str, s.pretrain_seeds))}; online depth probe every {s.probe_every} steps "
+        f"pretraining seeds {', '.join(map(str, s.pretrain_seeds))}; online depth probe every "
+        f"{stage_value(s.pretrain, 'pretrain', 'probe.every_n_steps')} steps "
         "on the synthetic validation scenes",
         f"- fine-tuning (every init alike): labels {', '.join(map(str, s.labels))} of {s.train_images} training "
         f"scenes (the same labeled subset for every init of a seed), {_length_text(s)}, batch "
-        f"{s.finetune_batch_size}, {'fused ' if finetune_value(ft, 'fused_adam') else ''}Adam lr {s.finetune_lr:g} "
+        f"{s.finetune_value('data.batch_size')}, {'fused ' if finetune_value(ft, 'fused_adam') else ''}Adam lr "
+        f"{finetune_value(ft_model, 'lr'):g} "
         f"({finetune_value(ft, 'lr_schedule')})"
         + (f", decoder width {ft['decoder_width']:g}" if "decoder_width" in ft else "")
         + (f", the encoder at {ft['encoder_lr_scale']:g} x that lr" if "encoder_lr_scale" in ft else "")
         + _other_model_text(ft) + "; "
         f"seeds {', '.join(map(str, s.seeds))}; "
-        f"validation d1 every {s.val_every} steps on {s.val_images} validation scenes"
+        f"validation d1 every {get_path(s.finetune, 'trainer.val_every_n_steps')} steps on "
+        f"{s.finetune_value('data.val_images')} validation scenes"
         + ("; the frozen readout trains the head alone with the same settings" if s.frozen_readout else ""),
         f"- evaluation: {eval_name}, {s.test_images} images (how they were scored: under the table)",
         "",
@@ -435,10 +446,12 @@ def demo_notes(s: DemoSettings, timing: Mapping[str, Any], verdict: Mapping[str,
 
 def _length_text(s: DemoSettings) -> str:
     """How long each budget fine-tunes, e.g. ``20 epochs of its labels, at least 150 steps (150, 260 steps)``."""
-    if s.finetune_epochs is None:
-        return f"{s.finetune_steps} steps"
+    if get_path(s.finetune, "trainer.max_steps"):
+        return f"{get_path(s.finetune, 'trainer.max_steps')} steps"
     steps = ", ".join(str(s.finetune_steps_for(n)) for n in s.labels)
-    return f"{s.finetune_epochs} epochs of its labels, at least {s.finetune_steps} steps ({steps} steps)"
+    floor = get_path(s.finetune, "trainer.min_steps")
+    return (f"{s.finetune_value('trainer.max_epochs')} epochs of its labels"
+            + (f", at least {floor} steps" if floor else "") + f" ({steps} steps)")
 
 
 def _timing_lines(timing: Mapping[str, Any]) -> list[str]:

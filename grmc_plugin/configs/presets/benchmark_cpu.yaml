@@ -14,29 +14,24 @@ pretrain_seeds: [0, 1]
 label_fractions: [0.01, 0.1, 1.0]
 whole_pool_methods: [random]
 input_size: [48, 64]
-pretrain_batch_size: 32
-pretrain_model:
-  queue_size: 512
-  key_momentum: 0.99
-  bn_splits: 4
-  proj_batch_norm: true
-pretrain_lr_schedule: constant
-probe_every: 50
-pretrain_steps: 300
-pretrain_epochs: null
-finetune_batch_size: 8
-finetune_steps: null
-finetune_epochs: 20
-finetune_min_steps: 150
-finetune_lr: 1.0e-3
-finetune_model:
-  lr_schedule: cosine
-  fused_adam: true
+pretrain:
+  model:
+    batch_size: 32
+    lr_schedule: constant
+    queue_size: 512
+    key_momentum: 0.99
+    bn_splits: 4
+    proj_batch_norm: true
+  trainer: {max_steps: 300, max_epochs: null, checkpoint_every_n_steps: 500}
+  data: {num_workers: 0}
+  probe: {every_n_steps: 50}
+finetune:
+  model: {lr: 1.0e-3, lr_schedule: cosine, fused_adam: true}
+  trainer: {max_steps: null, max_epochs: 20, min_steps: 150, checkpoint_every_n_steps: 500}
+  data: {batch_size: 8, num_workers: 0}
 frozen_readout: true
 synthetic_unlabeled: 2400
 synthetic_train: 1000
 synthetic_test: 100
-num_workers: 0
-checkpoint_every: 500
 jobs: 0
 threads: 1

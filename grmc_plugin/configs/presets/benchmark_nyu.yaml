@@ -3,16 +3,11 @@
 # key momentum 0.999, 200 epochs; fine-tuning Adam 1e-4, batch 4, 20 epochs (DenseDepth's).
 # One device emulates shuffle-BN with 8 groups of 8 (bn_splits; ignored under DDP).
 input_size: null
-pretrain_batch_size: 64
-pretrain_model:
-  queue_size: 16384
-  key_momentum: 0.999
-  bn_splits: 8
-pretrain_steps: null
-pretrain_epochs: 200
-finetune_batch_size: 4
-finetune_steps: null
-finetune_epochs: 20
-finetune_lr: 1.0e-4
-num_workers: 8
-checkpoint_every: 2000
+pretrain:
+  model: {batch_size: 64, queue_size: 16384, key_momentum: 0.999, bn_splits: 8}
+  trainer: {max_steps: null, max_epochs: 200, checkpoint_every_n_steps: 2000}
+  data: {num_workers: 8}
+finetune:
+  model: {lr: 1.0e-4}
+  trainer: {max_steps: null, max_epochs: 20, checkpoint_every_n_steps: 2000}
+  data: {batch_size: 4, num_workers: 8}

@@ -3,22 +3,17 @@
 # cannot train on a batch of one such map.
 arch: resnet18
 input_size: [32, 32]
-pretrain_batch_size: 8
-pretrain_model:
-  queue_size: 16
-  key_momentum: 0.99
-  bn_splits: 2
-pretrain_steps: 3
-pretrain_epochs: null
-finetune_batch_size: 4
-finetune_steps: 3
-finetune_epochs: null
-finetune_lr: 1.0e-4
+pretrain:
+  model: {batch_size: 8, queue_size: 16, key_momentum: 0.99, bn_splits: 2}
+  trainer: {max_steps: 3, max_epochs: null, checkpoint_every_n_steps: 500}
+  data: {num_workers: 0}
+finetune:
+  model: {lr: 1.0e-4}
+  trainer: {max_steps: 3, max_epochs: null, checkpoint_every_n_steps: 500}
+  data: {batch_size: 4, num_workers: 0}
 synthetic_unlabeled: 16
 synthetic_train: 200
 synthetic_test: 8
-num_workers: 0
-checkpoint_every: 500
 share_pretraining: true
 keep_checkpoints: false
 threads: 1
