@@ -117,6 +117,8 @@ class BenchmarkSettings:
     ``pretrain_seeds``: fine-tuning seed ``seeds[i]`` starts from the encoder
     of ``pretrain_seeds[i % n]`` (``None``: one pretraining per fine-tuning
     seed, or the first seed's with ``share_pretraining``).
+    ``pretrain`` and ``finetune`` hold what every cell shares, as partial
+    ``grmc pretrain`` / ``grmc finetune`` configs (:mod:`~grmc_plugin.experiments.stages`).
 
     Example::
 

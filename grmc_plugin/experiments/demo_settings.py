@@ -1,7 +1,10 @@
 """The settings of ``grmc demo`` (:class:`DemoSettings`): one dataclass, validated before anything runs.
 
 Every field is a constructor argument and a key of the demo's ``results.json``;
-:func:`~grmc_plugin.experiments.demo.run_demo` takes one of these.
+:func:`~grmc_plugin.experiments.demo.run_demo` takes one of these. The fields
+are the demo's grid (inits, budgets, seeds, scenes) and two sections, ``pretrain``
+and ``finetune``, that every run shares: partial ``grmc pretrain`` / ``grmc
+finetune`` configs (:mod:`~grmc_plugin.experiments.stages`).
 """
 
 from __future__ import annotations

@@ -78,17 +78,18 @@ class ExemplarTransform:
         self,
         input_size: int | Sequence[int],
         scale: Sequence[float] = (0.3, 1.0),
-        rotation_degrees: Degrees = 20.0,
-        hflip_prob: Probability = 0.5,
+        rotation_degrees: float = 20.0,
+        hflip_prob: float = 0.5,
         hsv_power: Sequence[float] = (0.25, 4.0),
         hsv_scale: Sequence[float] = (0.7, 1.4),
         hsv_shift: Sequence[float] = (-0.1, 0.1),
-        hue_shift: HueFraction = 0.1,
+        hue_shift: float = 0.1,
         mean: Sequence[float] = IMAGENET_MEAN,
         std: Sequence[float] = IMAGENET_STD,
     ) -> None:
+        # the method declares these (one declaration, which its argument check reads too)
         check_values(dict(rotation_degrees=rotation_degrees, hflip_prob=hflip_prob, hue_shift=hue_shift),
-                     declarations(ExemplarTransform))
+                     declarations(ExemplarCNN))
         self.input_size = size2(input_size)
         self.scale = check_range("crop_scale", scale, 0.0, 1.0, positive=True)
         self.rotation_degrees = float(rotation_degrees)
