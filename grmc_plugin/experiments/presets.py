@@ -70,11 +70,12 @@ def with_preset(cls: type[T]) -> type[T]:
         unknown = sorted(set(preset) - set(names))
         if unknown:  # a preset file is ours: a stale key is a bug that must not pass silently
             raise ConfigError(f"preset: unknown key(s) {unknown}; valid keys: {', '.join(names)}")
+        sections = sections_of(cls)
         for key, value in preset.items():
-            if key not in given:
+            if key not in given and key not in sections:
                 setattr(self, key, value)
         label = getattr(cls, "setting_label", lambda path: path)
-        for key in sections_of(cls):  # defaults < preset < the caller's, key by key
+        for key in sections:  # defaults < preset < the caller's, key by key
             caller = getattr(self, key) if key in given else None
             lower = merge_sections(key, _field_default(fields[key]), preset.get(key))
             apply_length_rule(lower, caller, label, key)
@@ -136,13 +137,9 @@ def flags_into_sections(flags: Mapping[str, Any], section_flags: Mapping[str, tu
     ``section_flags`` maps a flag's dest to the paths it sets
     (``{"pretrain_steps": ("pretrain.trainer.max_steps",)}``; one flag may set several).
     """
-    out = {k: v for k, v in flags.items() if k not in section_flags}
-    for dest, paths in section_flags.items():
-        if dest in flags:
-            for path in paths:
-                section = path.partition(".")[0]
-                out[section] = merge_sections(section, out.get(section), _at_path(path, flags[dest])[section])
-    return out
+    given = {path: flags[dest] for dest, paths in section_flags.items() if dest in flags for path in paths}
+    sections = {path.partition(".")[0] for paths in section_flags.values() for path in paths}
+    return {**{k: v for k, v in flags.items() if k not in section_flags}, **_nest(given, sorted(sections))}
 
 
 def flag_values(settings: Any, section_flags: Mapping[str, tuple[str, ...]],
