@@ -232,8 +232,8 @@ def layered_values(cls: type, config: str | None, flags: Mapping[str, Any], sets
             values[key] = merge_sections(f"{source}: {command}.{key}", values.get(key), value)
             try:
                 getattr(cls, "check_layer", lambda layer: None)({key: value})
-            except ConfigError as err:
-                raise ConfigError(f"{source}: {err}") from None
+            except ConfigError as err:  # a flag names itself; a file or --set is named
+                raise ConfigError(str(err) if layer is flags else f"{source}: {err}") from None
     return values
 
 

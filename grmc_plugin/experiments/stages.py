@@ -93,8 +93,8 @@ def check_stage(section: Mapping[str, Any], stage: str, layout: Mapping[str, Seq
                              label=lambda k, sub=sub: label(f"{stage}.{sub}.{k}"))
     steps = get_path(section, "trainer.max_steps")
     if steps is not None and steps < 1:
-        raise ConfigError(f"{label(f'{stage}.trainer.max_steps')} must be at least 1, got {steps} "
-                          f"(null: the length is {stage}.trainer.max_epochs)")
+        hint = f" (null: the length is {stage}.trainer.max_epochs)" if "max_epochs" in layout["trainer"] else ""
+        raise ConfigError(f"{label(f'{stage}.trainer.max_steps')} must be at least 1, got {steps}{hint}")
     if tied and steps is not None and get_path(section, "trainer.min_steps") is not None:
         raise ConfigError(f"{label(f'{stage}.trainer.min_steps')} is the floor of a length in epochs: give "
                           f"{label(f'{stage}.trainer.max_epochs')} with it, not {label(f'{stage}.trainer.max_steps')}")
