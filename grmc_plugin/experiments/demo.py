@@ -40,7 +40,7 @@ from grmc_plugin.experiments.claim import claim_check
 from grmc_plugin.experiments.demo_report import demo_figures, write_demo_index
 from grmc_plugin.experiments.demo_settings import DemoSettings
 from grmc_plugin.experiments.efficiency import EfficiencyInterval, efficiency_per_budget
-from grmc_plugin.experiments.finetune_view import finetune_arguments, finetune_value
+from grmc_plugin.experiments.finetune_view import cell_arguments
 from grmc_plugin.experiments.method_view import method_view
 from grmc_plugin.experiments.paper import VALIDATION_SPLIT
 from grmc_plugin.experiments.parallel import job_count, run_in_workers, torch_threads, worker_state
@@ -210,12 +210,10 @@ def demo_finetune_config(s: DemoSettings, protocol: str, encoder: str, labels: i
                          run_dir: Path) -> dict[str, Any]:
     steps, every = steps_multiple(s.finetune_steps_for(labels), s.finetune_steps_for(labels))
     log_every, val_every = max(1, min(10, steps // 5)), s.val_every_for(labels)
-    section = get_path(s.finetune, "model") or {}
-    model = {"encoder": encoder, "arch": s.arch, "head": s.head, "lr": finetune_value(section, "lr"),
-             "freeze_encoder": protocol == "frozen"}
-    model.update({k: v for k, v in finetune_arguments(section, frozen=protocol == "frozen").items() if k != "lr"})
+    frozen = protocol == "frozen"
     return {
-        "model": model,
+        "model": {"encoder": encoder, "arch": s.arch, "head": s.head, "freeze_encoder": frozen,
+                  **cell_arguments(get_path(s.finetune, "model") or {}, frozen)},
         "data": {"num_labels": labels, "subset_seed": seed, "batch_size": s.finetune_value("data.batch_size"),
                  "num_workers": 0, "synthetic_images": s.train_images, "synthetic_size": list(s.input_size),
                  "val_data": "synthetic", "val_images": s.finetune_value("data.val_images")},

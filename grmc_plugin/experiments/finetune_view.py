@@ -2,8 +2,8 @@
 
 Every cell fine-tunes a :class:`~grmc_plugin.depth.DepthModel`. The grid sets
 the arguments that make one cell unlike another (``encoder``, ``arch``,
-``head``, ``lr``, ``freeze_encoder``: the budget, each held by its own
-setting); every other constructor argument (``fused_adam``, ``lr_schedule``,
+``head``, ``freeze_encoder``, each held by a setting of its own); every other
+constructor argument (``lr``, ``fused_adam``, ``lr_schedule``,
 ``decoder_width``, ``encoder_lr_scale``, ``loss``, ...) is a key of the
 section, as in the ``model:`` section of a ``grmc finetune`` config, and
 DepthModel's own annotations check its value. The section is the fine-tuning
@@ -15,6 +15,8 @@ Example::
     {'fused_adam': True}
     >>> finetune_arguments({"encoder_lr_scale": 0.1}, frozen=True), finetune_value({}, "decoder_width")
     ({}, 0.5)
+    >>> cell_arguments({"fused_adam": True}, frozen=False)
+    {'lr': 0.0001, 'fused_adam': True}
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from grmc_plugin.declared import check_values, declarations
 from grmc_plugin.depth import DepthModel
 from grmc_plugin.errors import ConfigError
 
-__all__ = ["check_finetune_section", "finetune_arguments", "finetune_value"]
+__all__ = ["check_finetune_section", "finetune_arguments", "finetune_value", "cell_arguments"]
 
 
 @functools.lru_cache(maxsize=1)
@@ -75,6 +77,13 @@ def finetune_arguments(section: Mapping[str, Any], frozen: bool) -> dict[str, An
     defaults = _defaults()
     return {k: v for k, v in section.items() if v is not None and not _same(v, defaults.get(k))
             and not (frozen and k == "encoder_lr_scale")}
+
+
+def cell_arguments(section: Mapping[str, Any], frozen: bool) -> dict[str, Any]:
+    """The section's part of a cell's DepthModel arguments: ``lr`` always (every cell records it), then
+    :func:`finetune_arguments`."""
+    return {"lr": float(finetune_value(section, "lr")),
+            **{k: v for k, v in finetune_arguments(section, frozen).items() if k != "lr"}}
 
 
 def finetune_value(section: Mapping[str, Any], key: str) -> Any:

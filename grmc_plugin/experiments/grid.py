@@ -35,7 +35,7 @@ from grmc_plugin.experiments.cells import (
     synthetic_prior_scores,
 )
 from grmc_plugin.experiments.efficiency import fraction_key
-from grmc_plugin.experiments.finetune_view import finetune_arguments, finetune_value
+from grmc_plugin.experiments.finetune_view import cell_arguments
 from grmc_plugin.experiments.method_view import MethodView, method_view
 from grmc_plugin.experiments.paper import SHIFT_DESCRIPTION, SHIFT_SPLIT, TABLE2_METHODS, TABLE3_METHODS, arch_for
 from grmc_plugin.experiments.presets import get_path
@@ -136,11 +136,8 @@ def benchmark_finetune_config(s: BenchmarkSettings, encoder: str, arch: str, hea
     steps, every = steps_multiple(total, stage_value(ft, "finetune", "trainer.checkpoint_every_n_steps"))
     trainer.update(max_steps=steps, max_epochs=10**6, checkpoint_every_n_steps=every,
                    log_every_n_steps=max(1, min(10, steps // 5)))
-    section = get_path(ft, "model") or {}
-    model = {"encoder": encoder, "arch": arch, "head": head, "lr": float(finetune_value(section, "lr"))}
-    if frozen:
-        model["freeze_encoder"] = True
-    model.update({k: v for k, v in finetune_arguments(section, frozen).items() if k != "lr"})
+    model = {"encoder": encoder, "arch": arch, "head": head, **({"freeze_encoder": True} if frozen else {}),
+             **cell_arguments(get_path(ft, "model") or {}, frozen)}
     model.update(s.protocol_switches["finetune"].get(head, {}))
     return {"model": model, "data": data, "trainer": trainer}
 
