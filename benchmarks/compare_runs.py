@@ -31,6 +31,7 @@ import sys
 from pathlib import Path
 from typing import Any, Sequence
 
+from grmc_plugin.experiments.presets import get_path
 from grmc_plugin.experiments.stats import paired_difference
 
 # the settings that fix the scored scenes and the labeled subsets; the rest may differ between runs
@@ -97,9 +98,7 @@ def check_same_scenes(a: tuple[Path, dict[str, Any]], b: tuple[Path, dict[str, A
 
 
 def _setting(settings: dict[str, Any], path: str) -> Any:
-    value: Any = settings
-    for key in path.split("."):
-        value = value.get(key) if isinstance(value, dict) else None
+    value = get_path(settings, path)
     return settings.get(path.rsplit(".", 1)[-1]) if value is None else value
 
 

@@ -220,7 +220,7 @@ def _demo_arguments(p: argparse.ArgumentParser) -> None:
                    help="fine-tuning: the encoder's lr is --finetune-lr x this, the head's --finetune-lr; "
                         "every init but the frozen readout")
     p.add_argument("--finetune-epochs", type=int,
-                   help="train each budget this many epochs of its labels, at least --finetune-min-steps steps ")
+                   help="train each budget this many epochs of its labels, at least --finetune-min-steps steps")
     p.add_argument("--finetune-min-steps", type=int,
                    help="with --finetune-epochs: the fewest steps of any budget")
     p.add_argument("--labels", nargs="+", type=int, help="label budgets (counts)")
