@@ -116,9 +116,7 @@ def _header_lines(s: BenchmarkSettings, eval_desc: Mapping[str, str]) -> list[st
         f"{finetune_value(ft_model, 'lr'):g}"
         + (f" ({ft['lr_schedule']} decay)" if "lr_schedule" in ft else "")
         + f", batch {stage_value(s.finetune, 'finetune', 'data.batch_size')}, " + _finetune_length(s.finetune)
-        + (f", decoder width {ft['decoder_width']:g}" if "decoder_width" in ft else "")
-        + (f", the encoder at {ft['encoder_lr_scale']:g} x that lr" if "encoder_lr_scale" in ft else "")
-        + _other_model_text(ft)
+        + _model_text(ft)
         + (f"; on the whole pool only {', '.join(s.whole_pool_methods)}" if s.whole_pool_methods and 1.0 in
            table2_fractions(s) else "")
         + ("; the frozen readout trains the head alone, at the smallest budget" if s.frozen_readout else "") + ".",
@@ -131,11 +129,14 @@ def _header_lines(s: BenchmarkSettings, eval_desc: Mapping[str, str]) -> list[st
     return lines
 
 
-def _other_model_text(ft: Mapping[str, Any]) -> str:
-    """The ``finetune.model`` keys that the settings line does not spell out (``loss``, ``max_depth``, ...)."""
+def _model_text(ft: Mapping[str, Any]) -> str:
+    """The given ``finetune.model`` keys after the lr in a settings line: the decoder width, the encoder's
+    lr scale, then every other key by name (``loss``, ``max_depth``, ...)."""
     named = ("lr", "fused_adam", "lr_schedule", "decoder_width", "encoder_lr_scale")
     other = [f"{k} {v}" for k, v in ft.items() if k not in named]
-    return f", DepthModel {', '.join(other)}" if other else ""
+    return ((f", decoder width {ft['decoder_width']:g}" if "decoder_width" in ft else "")
+            + (f", the encoder at {ft['encoder_lr_scale']:g} x that lr" if "encoder_lr_scale" in ft else "")
+            + (f", DepthModel {', '.join(other)}" if other else ""))
 
 
 def _finetune_length(ft: Mapping[str, Any]) -> str:
@@ -427,9 +428,7 @@ def demo_notes(s: DemoSettings, timing: Mapping[str, Any], verdict: Mapping[str,
         f"{s.finetune_value('data.batch_size')}, {'fused ' if finetune_value(ft, 'fused_adam') else ''}Adam lr "
         f"{finetune_value(ft_model, 'lr'):g} "
         f"({finetune_value(ft, 'lr_schedule')})"
-        + (f", decoder width {ft['decoder_width']:g}" if "decoder_width" in ft else "")
-        + (f", the encoder at {ft['encoder_lr_scale']:g} x that lr" if "encoder_lr_scale" in ft else "")
-        + _other_model_text(ft) + "; "
+        + _model_text(ft) + "; "
         f"seeds {', '.join(map(str, s.seeds))}; "
         f"validation d1 every {get_path(s.finetune, 'trainer.val_every_n_steps')} steps on "
         f"{s.finetune_value('data.val_images')} validation scenes"
